@@ -1,0 +1,3 @@
+from semantify.cli import main
+
+main()

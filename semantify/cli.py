@@ -1,0 +1,77 @@
+"""The ``semantify`` command line: a thin layer that parses, calls the library, and prints.
+
+Commands live one module per concern in :mod:`semantify.commands`; each module has
+``register(app)``. Plugins add theirs through the ``register_commands`` hook. Any
+:class:`~semantify.errors.SemantifyError` becomes one line on stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import importlib
+import pkgutil
+import sys
+from typing import Annotated
+
+import typer
+
+from semantify import __version__
+from semantify.errors import SemantifyError
+
+app = typer.Typer(
+    name="semantify",
+    help="Meaningful, disentangled sliders for 3D morphable models, chosen with CLIP.",
+    no_args_is_help=True,
+    rich_markup_mode="rich",
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"semantify {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: Annotated[
+        bool, typer.Option("--version", callback=_version, is_eager=True, help="Show the version and exit.")
+    ] = False,
+) -> None:
+    """Meaningful, disentangled sliders for 3D morphable models, chosen with CLIP."""
+
+
+def _add_commands() -> None:
+    import semantify.commands as package
+
+    for info in sorted(pkgutil.iter_modules(package.__path__), key=lambda i: i.name):
+        if info.name.startswith("_"):
+            continue
+        module = importlib.import_module(f"{package.__name__}.{info.name}")
+        module.register(app)
+    from semantify.plugins import get_plugins
+
+    get_plugins().register_commands(app)
+
+
+def fail(message: str, code: int = 2) -> None:
+    """Print one error line and exit non-zero (for use inside commands)."""
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(code)
+
+
+def main() -> None:
+    try:
+        _add_commands()
+        app()
+    except SemantifyError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        typer.echo("interrupted", err=True)
+        sys.exit(130)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

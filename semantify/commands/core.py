@@ -1,0 +1,117 @@
+"""``semantify plugins`` and ``semantify descriptors``: what is installed and what it offers."""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated
+
+import typer
+
+KIND_LABELS = {"model": "model", "renderer": "renderer", "scorer": "scorer", "descriptor_set": "descriptors"}
+
+
+def plugin_rows() -> list[dict]:
+    """One row per registered name, plus one per plugin that failed to load."""
+    from semantify.plugins import get_plugins
+
+    plugins = get_plugins()
+    registries = plugins.registries()
+    rows = []
+    for kind, reg in registries.items():
+        for entry in reg:
+            info = plugins.info.get(entry.plugin)
+            rows.append(
+                {
+                    "kind": KIND_LABELS[kind],
+                    "name": entry.name,
+                    "plugin": entry.plugin,
+                    "distribution": info.distribution if info else "?",
+                    "version": info.version if info else "?",
+                    "status": "ok" if info is None or info.error is None else "error",
+                    "error": None if info is None else info.error,
+                    "summary": entry.summary,
+                }
+            )
+    for info in plugins.info.values():
+        if info.error is not None:
+            rows.append(
+                {
+                    "kind": "plugin",
+                    "name": info.name,
+                    "plugin": info.name,
+                    "distribution": info.distribution,
+                    "version": info.version,
+                    "status": "error",
+                    "error": info.error,
+                    "summary": "",
+                }
+            )
+    return rows
+
+
+def plugins_command(
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON for scripts.")] = False,
+) -> None:
+    """List installed plugins and what each registers (models, renderers, scorers, descriptor sets)."""
+    rows = plugin_rows()
+    if as_json:
+        typer.echo(json.dumps({"plugins": rows}, indent=2))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table("kind", "name", "plugin", "distribution", "version", "status")
+    for r in rows:
+        status = "[green]ok[/]" if r["status"] == "ok" else f"[red]{r['error']}[/]"
+        plugin = r["plugin"].removeprefix("semantify.default_plugins.")
+        table.add_row(r["kind"], r["name"], plugin, r["distribution"], r["version"], status)
+    Console().print(table)
+
+
+def descriptors_command(
+    name: Annotated[
+        str | None, typer.Argument(help="A preset name or a text file (one descriptor a line); omit to list presets.")
+    ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON for scripts.")] = False,
+) -> None:
+    """List the preset descriptor sets, or show one set (or check a descriptor file)."""
+    import semantify
+
+    if name is None:
+        from semantify.plugins import registry
+
+        entries = list(registry("descriptor_set"))
+        if as_json:
+            typer.echo(json.dumps([{"name": e.name, "plugin": e.plugin, "summary": e.summary} for e in entries], indent=2))
+            return
+        from rich.console import Console
+        from rich.table import Table
+
+        table = Table("name", "descriptors", "models", "description")
+        for e in entries:
+            ds = semantify.get_descriptor_set(e.name)
+            table.add_row(e.name, str(len(ds)), ", ".join(ds.models), ds.description)
+        Console().print(table)
+        return
+    ds = semantify.get_descriptor_set(name)
+    if as_json:
+        typer.echo(json.dumps(ds.to_json(), indent=2))
+        return
+    typer.echo(f"{ds.name}: {len(ds)} descriptors" + (f" for {', '.join(ds.models)}" if ds.models else ""))
+    if ds.description:
+        typer.echo(ds.description)
+    chosen = set(ds.chosen)
+    for word in ds.descriptors:
+        typer.echo(f"  {word}" + ("  *" if word in chosen else ""))
+    if chosen:
+        typer.echo("* chosen by the paper's algorithm")
+    if ds.templates:
+        typer.echo("templates: " + " | ".join(ds.templates))
+    for kind, pairs in (("antonyms", ds.antonyms), ("synonyms", ds.synonyms)):
+        if pairs:
+            typer.echo(f"{kind}: " + "; ".join(f"{a} / {b}" for a, b in pairs))
+
+
+def register(app: typer.Typer) -> None:
+    app.command("plugins")(plugins_command)
+    app.command("descriptors")(descriptors_command)

@@ -1,0 +1,479 @@
+"""What a plugin author implements: models, renderers, scorers and descriptor sets.
+
+Arrays: vertices are ``(B, V, 3)`` float32 in metres, faces ``(F, 3)`` int64, images
+``(B, n_views, H, W, 3)`` uint8. Torch is imported inside functions so that importing this
+module (and ``semantify --help``) stays fast.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from abc import ABC, abstractmethod
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from semantify.errors import DescriptorSetError, InputError
+from semantify.sampling import Sampler
+
+if TYPE_CHECKING:  # pragma: no cover
+    import torch
+
+
+# --------------------------------------------------------------------------------------------
+# Models
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class CoefficientSpace:
+    """One named group of coefficients of a model (``shape``, ``expression``, ``phenotype``...).
+
+    :param name: the keyword used in ``model.vertices(name=...)``
+    :param dim: how many coefficients the model uses (e.g. the first 10 principal components)
+    :param sampler: draws coefficient vectors for datasets (see :mod:`semantify.sampling`)
+    :param labels: optional names, one per coefficient (e.g. Anny's ``weight``, ``height``)
+    :param neutral: the value used when the space is not given; zeros by default
+    :param description: one line for ``semantify models``
+    """
+
+    name: str
+    dim: int
+    sampler: Sampler
+    labels: tuple[str, ...] | None = None
+    neutral: tuple[float, ...] | None = None
+    description: str = ""
+
+    def __post_init__(self):
+        if self.dim < 1:
+            raise ValueError(f"space {self.name!r} must have at least one coefficient")
+        if self.labels is not None and len(self.labels) != self.dim:
+            raise ValueError(f"space {self.name!r}: {len(self.labels)} labels for {self.dim} coefficients")
+        if self.neutral is not None and len(self.neutral) != self.dim:
+            raise ValueError(f"space {self.name!r}: neutral has {len(self.neutral)} values, not {self.dim}")
+
+    def neutral_array(self) -> np.ndarray:
+        if self.neutral is None:
+            return np.zeros(self.dim, np.float32)
+        return np.asarray(self.neutral, np.float32)
+
+    def coefficient_names(self) -> list[str]:
+        return list(self.labels) if self.labels else [f"{self.name}{i}" for i in range(self.dim)]
+
+
+class MorphableModel(ABC):
+    """A 3D morphable model: a fixed topology whose vertices are a function of coefficients.
+
+    Implement :attr:`faces`, :attr:`spaces` and :meth:`_vertices`. The base class validates and
+    batches the user's input in :meth:`vertices`. Variants (gender, number of components, a model
+    folder) are constructor options; put them in :attr:`options` so a bundle can rebuild the
+    model. Set ``up`` and ``front`` (unit vectors in model coordinates) so renderers frame it.
+    """
+
+    name: str = "model"
+    up: tuple[float, float, float] = (0.0, 1.0, 0.0)
+    front: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    default_space: str = "shape"
+    #: named poses the model can take (``vertices(pose="a-pose")``); empty if it has no skeleton
+    poses: tuple[str, ...] = ()
+    #: where the official files come from, shown when they are missing
+    homepage: str = ""
+
+    @property
+    @abstractmethod
+    def faces(self) -> np.ndarray:
+        """``(F, 3)`` int64 triangle indices."""
+
+    @property
+    @abstractmethod
+    def spaces(self) -> dict[str, CoefficientSpace]:
+        """The coefficient spaces by name."""
+
+    @abstractmethod
+    def _vertices(self, coefficients: dict[str, torch.Tensor], pose: Any = None) -> torch.Tensor:
+        """``(B, V, 3)`` vertices; ``coefficients`` has every space as a ``(B, dim)`` float32 tensor."""
+
+    # -- provided --------------------------------------------------------------------------
+    @property
+    def options(self) -> dict[str, Any]:
+        """Constructor options that rebuild this model (JSON-able), e.g. ``{"gender": "male"}``."""
+        return {}
+
+    @property
+    def file_hash(self) -> str | None:
+        """A hash of the model's data files, so a bundle can tell when they differ."""
+        return None
+
+    @property
+    def vertex_colors(self) -> np.ndarray | None:
+        """Optional ``(V, 3)`` uint8 colours for rendering."""
+        return None
+
+    @property
+    def num_vertices(self) -> int:
+        return int(self.neutral_vertices().shape[0])
+
+    def reference(self) -> dict[str, Any]:
+        """What a dataset or bundle stores to find this model again."""
+        return {"name": self.name, "options": self.options, "file_hash": self.file_hash}
+
+    def vertices(self, pose: Any = None, **spaces: Any) -> torch.Tensor:
+        """Vertices ``(B, V, 3)`` for coefficients given per space as ``(B, dim)`` or ``(dim,)``.
+
+        A space not given stays neutral; the batch size is the largest given (1 if none).
+        """
+        import torch
+
+        known = self.spaces
+        unknown = [name for name in spaces if name not in known]
+        if unknown:
+            raise InputError(
+                f"model {self.name!r} has no space {unknown[0]!r}; its spaces: {', '.join(known)}"
+            )
+        if pose is not None and isinstance(pose, str) and pose not in self.poses:
+            have = ", ".join(self.poses) if self.poses else "none"
+            raise InputError(f"model {self.name!r} has no pose {pose!r}; its poses: {have}")
+        tensors: dict[str, torch.Tensor] = {}
+        batch = 1
+        for name, value in spaces.items():
+            if value is None:
+                continue
+            t = torch.as_tensor(np.asarray(value) if not torch.is_tensor(value) else value)
+            t = t.to(torch.float32)
+            if t.ndim == 1:
+                t = t[None]
+            if t.ndim != 2 or t.shape[1] != known[name].dim:
+                raise InputError(
+                    f"space {name!r} of model {self.name!r} takes {known[name].dim} coefficients "
+                    f"per sample, got shape {tuple(t.shape)}"
+                )
+            tensors[name] = t
+            batch = max(batch, t.shape[0])
+        for name, t in tensors.items():
+            if t.shape[0] not in (1, batch):
+                raise InputError(f"space {name!r} has batch {t.shape[0]}, others have {batch}")
+        for name, space in known.items():
+            t = tensors.get(name)
+            if t is None:
+                t = torch.from_numpy(space.neutral_array())[None]
+            tensors[name] = t.expand(batch, -1).contiguous()
+        return self._vertices(tensors, pose)
+
+    def neutral_vertices(self) -> np.ndarray:
+        """``(V, 3)`` float32 vertices with every space neutral."""
+        return self.vertices()[0].detach().cpu().numpy()
+
+
+# --------------------------------------------------------------------------------------------
+# Rendering
+# --------------------------------------------------------------------------------------------
+_NAMED_VIEWS = {
+    "front": (0.0, 0.0),
+    "side": (90.0, 0.0),
+    "back": (180.0, 0.0),
+    "three-quarter": (45.0, 0.0),
+    "left": (-90.0, 0.0),
+    "top": (0.0, 89.0),
+}
+
+
+@dataclass(frozen=True)
+class View:
+    """A camera direction around the model: ``azimuth`` about the up axis (degrees, 0 = front,
+    90 = the mesh turned 90 degrees, i.e. its side), ``elevation`` above the horizon (degrees)."""
+
+    name: str
+    azimuth: float = 0.0
+    elevation: float = 0.0
+
+    @classmethod
+    def parse(cls, spec: str) -> View:
+        """``front``, ``side``, ``back``, ``three-quarter``, ``left``, ``top``, or ``AZ:EL`` / ``az=30,el=10``."""
+        text = spec.strip().lower()
+        if text in _NAMED_VIEWS:
+            return cls(text, *_NAMED_VIEWS[text])
+        m = re.fullmatch(r"(?:az=)?(-?\d+(?:\.\d+)?)(?:[:,](?:el=)?(-?\d+(?:\.\d+)?))?", text)
+        if not m:
+            raise InputError(
+                f"unknown view {spec!r}; use one of {', '.join(_NAMED_VIEWS)} or AZIMUTH:ELEVATION in degrees"
+            )
+        az, el = float(m.group(1)), float(m.group(2) or 0.0)
+        if not -90.0 <= el <= 90.0:
+            raise InputError(f"view {spec!r}: elevation must be within -90..90 degrees")
+        return cls(text, az, el)
+
+    @classmethod
+    def parse_list(cls, specs: str | Sequence[str]) -> list[View]:
+        items = specs.split(",") if isinstance(specs, str) else list(specs)
+        views = [cls.parse(s) for s in items if str(s).strip()]
+        if not views:
+            raise InputError("no views given; use e.g. --views front,side")
+        return views
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A fixed perspective camera: ``eye`` looks at ``target`` with ``up``; ``yfov`` in radians."""
+
+    view: View
+    eye: tuple[float, float, float]
+    target: tuple[float, float, float]
+    up: tuple[float, float, float]
+    yfov: float
+    znear: float
+    zfar: float
+
+    def camera_to_world(self) -> np.ndarray:
+        """4x4 pose in the OpenGL convention (camera looks down its -z, y up)."""
+        eye, target, up = (np.asarray(a, np.float64) for a in (self.eye, self.target, self.up))
+        z = eye - target
+        z /= np.linalg.norm(z)
+        x = np.cross(up, z)
+        if np.linalg.norm(x) < 1e-8:  # looking along up: pick any perpendicular
+            x = np.cross(np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0]), z)
+        x /= np.linalg.norm(x)
+        y = np.cross(z, x)
+        pose = np.eye(4)
+        pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = x, y, z, eye
+        return pose
+
+    def world_to_camera(self) -> np.ndarray:
+        return np.linalg.inv(self.camera_to_world())
+
+    def projection(self, aspect: float = 1.0) -> np.ndarray:
+        """4x4 OpenGL perspective projection."""
+        f = 1.0 / math.tan(self.yfov / 2)
+        n, fa = self.znear, self.zfar
+        return np.array(
+            [
+                [f / aspect, 0, 0, 0],
+                [0, f, 0, 0],
+                [0, 0, (fa + n) / (n - fa), 2 * fa * n / (n - fa)],
+                [0, 0, -1, 0],
+            ]
+        )
+
+
+def frame_cameras(
+    neutral_vertices: np.ndarray,
+    views: Sequence[View],
+    up: Sequence[float] = (0.0, 1.0, 0.0),
+    front: Sequence[float] = (0.0, 0.0, 1.0),
+    yfov: float = math.radians(30.0),
+    margin: float = 1.25,
+) -> list[Camera]:
+    """Cameras framed once from a model's neutral mesh, to be kept fixed for every sample.
+
+    The bounding sphere of the neutral mesh, enlarged by ``margin``, fills the field of view,
+    so shapes larger than neutral (taller, fatter) still fit and their size stays visible.
+    """
+    v = np.asarray(neutral_vertices, np.float64)
+    up_v = np.asarray(up, np.float64)
+    up_v /= np.linalg.norm(up_v)
+    front_v = np.asarray(front, np.float64)
+    front_v = front_v - up_v * (front_v @ up_v)
+    front_v /= np.linalg.norm(front_v)
+    right_v = np.cross(up_v, front_v)
+    center = (v.min(0) + v.max(0)) / 2
+    radius = float(np.linalg.norm(v - center, axis=1).max()) * margin
+    distance = radius / math.sin(yfov / 2)
+    cameras = []
+    for view in views:
+        az, el = math.radians(view.azimuth), math.radians(view.elevation)
+        # azimuth turns the viewing direction about up, from front towards right
+        horizontal = math.cos(az) * front_v + math.sin(az) * right_v
+        direction = math.cos(el) * horizontal + math.sin(el) * up_v
+        eye = center + distance * direction
+        cameras.append(
+            Camera(
+                view=view,
+                eye=tuple(eye.tolist()),
+                target=tuple(center.tolist()),
+                up=tuple(up_v.tolist()),
+                yfov=yfov,
+                znear=max(distance - 3 * radius, distance * 0.01),
+                zfar=distance + 3 * radius,
+            )
+        )
+    return cameras
+
+
+class Renderer(ABC):
+    """Draws meshes from fixed cameras.
+
+    A renderer may hold a context (an OpenGL context, buffers) across calls; :meth:`close`
+    releases it. Use it as a context manager in long runs.
+    """
+
+    name: str = "renderer"
+
+    @abstractmethod
+    def render(
+        self,
+        vertices: np.ndarray | torch.Tensor,
+        faces: np.ndarray,
+        cameras: Sequence[Camera],
+        size: int = 224,
+        colors: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """``(B, len(cameras), size, size, 3)`` uint8 images of ``(B, V, 3)`` vertices.
+
+        :param colors: optional ``(V, 3)`` uint8 vertex colours
+        """
+
+    def options(self) -> dict[str, Any]:
+        """JSON-able settings that affect the images (stored in the dataset manifest)."""
+        return {}
+
+    def close(self) -> None:
+        """Release resources (GL context); the renderer is not used afterwards."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+# --------------------------------------------------------------------------------------------
+# Scoring
+# --------------------------------------------------------------------------------------------
+class Scorer(ABC):
+    """Embeds samples and descriptor texts into one space; scores are their similarities.
+
+    Sample embeddings are computed once (per view) and stored in the dataset; scoring any
+    vocabulary afterwards is a matrix product, with no image passes per descriptor.
+
+    A scorer that measures the mesh itself sets ``needs_images = False`` and gets ``vertices``
+    (its embeddings then have one "view"). A scorer with a fixed vocabulary lists it in
+    :attr:`vocabulary`; ``None`` means any text can be scored.
+    """
+
+    name: str = "scorer"
+    needs_images: bool = True
+    vocabulary: tuple[str, ...] | None = None
+
+    @abstractmethod
+    def embed_samples(
+        self,
+        images: np.ndarray | None = None,
+        vertices: np.ndarray | torch.Tensor | None = None,
+        faces: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """``(B, n_views, D)`` float32 embeddings of ``(B, n_views, H, W, 3)`` uint8 images
+        (or of ``(B, V, 3)`` vertices when ``needs_images`` is false)."""
+
+    @abstractmethod
+    def embed_descriptors(self, descriptors: Sequence[str], templates: Sequence[str] | None = None) -> np.ndarray:
+        """``(K, D)`` float32 embeddings of descriptor texts; ``templates`` such as
+        ``"a photo of a {} person"`` are averaged (a prompt ensemble)."""
+
+    def similarity(self, sample_embeddings: np.ndarray, descriptor_embeddings: np.ndarray) -> np.ndarray:
+        """``(..., K)`` scores; by default ``scale * sample @ descriptor.T``."""
+        return self.scale * np.asarray(sample_embeddings, np.float32) @ np.asarray(descriptor_embeddings, np.float32).T
+
+    scale: float = 1.0
+
+    def scores(
+        self,
+        sample_embeddings: np.ndarray,
+        descriptors: Sequence[str],
+        templates: Sequence[str] | None = None,
+    ) -> np.ndarray:
+        """``(B, K)`` scores averaged over views."""
+        emb = self.embed_descriptors(list(descriptors), templates)
+        return self.similarity(sample_embeddings, emb).mean(axis=1)
+
+    def options(self) -> dict[str, Any]:
+        """JSON-able constructor options that rebuild this scorer (model, weights id...)."""
+        return {}
+
+    def reference(self) -> dict[str, Any]:
+        return {"name": self.name, "options": self.options()}
+
+
+# --------------------------------------------------------------------------------------------
+# Descriptor sets
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class DescriptorSet:
+    """A named list of descriptor words for some models and spaces.
+
+    :param templates: prompt templates with ``{}`` (averaged); empty = bare words, as the paper
+    :param synonyms: pairs that mean the same; selection keeps at most one of each pair
+    :param antonyms: pairs of opposites; selection keeps at most one of each pair
+    :param variant: the model options it was written for, e.g. ``{"gender": "female"}``
+    :param chosen: what the paper's algorithm chose from this list, for reference
+    """
+
+    name: str
+    descriptors: tuple[str, ...]
+    models: tuple[str, ...] = ()
+    spaces: tuple[str, ...] = ()
+    variant: Mapping[str, str] = field(default_factory=dict)
+    templates: tuple[str, ...] = ()
+    synonyms: tuple[tuple[str, str], ...] = ()
+    antonyms: tuple[tuple[str, str], ...] = ()
+    chosen: tuple[str, ...] = ()
+    description: str = ""
+
+    def __post_init__(self):
+        where = f"descriptor set {self.name!r}"
+        if not self.descriptors:
+            raise DescriptorSetError(f"{where} is empty; give at least one descriptor")
+        seen: dict[str, int] = {}
+        for i, word in enumerate(self.descriptors):
+            if not isinstance(word, str) or not word.strip():
+                raise DescriptorSetError(f"{where}: entry {i + 1} is blank; remove it")
+            if word != word.strip():
+                raise DescriptorSetError(f"{where}: {word!r} has surrounding spaces; remove them")
+            key = word.lower()
+            if key in seen:
+                raise DescriptorSetError(
+                    f"{where}: {word!r} appears twice (entries {seen[key] + 1} and {i + 1}); keep one"
+                )
+            seen[key] = i
+        for t in self.templates:
+            if t.count("{}") != 1:
+                raise DescriptorSetError(f"{where}: template {t!r} must contain {{}} exactly once")
+        for kind, pairs in (("synonym", self.synonyms), ("antonym", self.antonyms)):
+            for a, b in pairs:
+                for w in (a, b):
+                    if w.lower() not in seen:
+                        raise DescriptorSetError(f"{where}: {kind} pair ({a!r}, {b!r}) names {w!r}, which is not in the list")
+
+    def __len__(self) -> int:
+        return len(self.descriptors)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "descriptors": list(self.descriptors),
+            "models": list(self.models),
+            "spaces": list(self.spaces),
+            "variant": dict(self.variant),
+            "templates": list(self.templates),
+            "synonyms": [list(p) for p in self.synonyms],
+            "antonyms": [list(p) for p in self.antonyms],
+            "chosen": list(self.chosen),
+            "description": self.description,
+        }
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any], name: str | None = None) -> DescriptorSet:
+        try:
+            return cls(
+                name=name or str(data["name"]),
+                descriptors=tuple(data["descriptors"]),
+                models=tuple(data.get("models", ())),
+                spaces=tuple(data.get("spaces", ())),
+                variant=dict(data.get("variant", {})),
+                templates=tuple(data.get("templates", ())),
+                synonyms=tuple(tuple(p) for p in data.get("synonyms", ())),
+                antonyms=tuple(tuple(p) for p in data.get("antonyms", ())),
+                chosen=tuple(data.get("chosen", ())),
+                description=str(data.get("description", "")),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise DescriptorSetError(f"descriptor set {name or data.get('name')!r} is malformed: {exc}") from None

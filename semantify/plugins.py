@@ -1,0 +1,207 @@
+"""The plugin manager: built-ins by module name, then ``semantify`` entry points.
+
+A plugin that fails to import (or whose hook raises) is recorded with its error and the rest
+keep working; ``SEMANTIFY_STRICT_PLUGINS=1`` re-raises instead. Duplicate names always fail,
+naming both plugins. Hooks with no specification (misspelt names) are caught per plugin.
+"""
+
+from __future__ import annotations
+
+import difflib
+import importlib
+import importlib.metadata
+import os
+import pkgutil
+import traceback
+from dataclasses import dataclass
+from typing import Any
+
+import pluggy
+
+from semantify import hookspecs
+from semantify.errors import DuplicateNameError, PluginLoadError
+from semantify.registry import Registry
+
+ENTRY_POINT_GROUP = "semantify"
+KINDS = {
+    "model": "register_models",
+    "renderer": "register_renderers",
+    "scorer": "register_scorers",
+    "descriptor_set": "register_descriptor_sets",
+}
+
+
+def builtin_plugin_modules() -> list[str]:
+    """Module names of the built-in plugins (every module in ``semantify.default_plugins``)."""
+    import semantify.default_plugins as package
+
+    return sorted(
+        f"{package.__name__}.{info.name}"
+        for info in pkgutil.iter_modules(package.__path__)
+        if not info.name.startswith("_") and not info.ispkg
+    )
+
+
+@dataclass
+class PluginInfo:
+    """What ``semantify plugins`` shows for one plugin."""
+
+    name: str
+    module: str
+    distribution: str
+    version: str
+    builtin: bool
+    error: str | None = None
+
+    @property
+    def status(self) -> str:
+        return "ok" if self.error is None else "error"
+
+
+def strict() -> bool:
+    return os.environ.get("SEMANTIFY_STRICT_PLUGINS", "").strip().lower() in {"1", "true", "yes"}
+
+
+def _semantify_version() -> str:
+    from semantify import __version__
+
+    return __version__
+
+
+class Plugins:
+    """A pluggy manager plus the registries its plugins fill, built on first use."""
+
+    def __init__(self, load_entry_points: bool = True, load_builtins: bool = True):
+        self.pm = pluggy.PluginManager(ENTRY_POINT_GROUP)
+        self.pm.add_hookspecs(hookspecs)
+        self.info: dict[str, PluginInfo] = {}
+        self._registries: dict[str, Registry] | None = None
+        if load_builtins:
+            for module_name in builtin_plugin_modules():
+                self._load_module(module_name, module_name, "semantify", _semantify_version(), True)
+        if load_entry_points:
+            self._load_entry_points()
+
+    # -- loading -------------------------------------------------------------------------
+    def _record_error(self, name: str, exc: BaseException) -> None:
+        if strict():
+            if isinstance(exc, PluginLoadError):
+                raise exc
+            raise PluginLoadError(f"plugin {name!r} failed: {exc}") from exc
+        self.info[name].error = "".join(traceback.format_exception_only(type(exc), exc)).strip()
+
+    def _load_module(self, name, module_name, distribution, version, builtin) -> None:
+        self.info[name] = PluginInfo(name, module_name, distribution, version, builtin)
+        try:
+            module = importlib.import_module(module_name)
+        except Exception as exc:  # noqa: BLE001 - a broken plugin must not break the CLI
+            self._record_error(name, exc)
+            return
+        self.register(module, name, _info=self.info[name])
+
+    def _load_entry_points(self) -> None:
+        for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
+            if ep.name in self.info or self.pm.is_blocked(ep.name):
+                continue
+            dist = getattr(ep, "dist", None)
+            distribution = dist.metadata["Name"] if dist is not None else "?"
+            version = dist.version if dist is not None else "?"
+            self.info[ep.name] = PluginInfo(ep.name, ep.value, distribution, version, False)
+            try:
+                module = ep.load()
+            except Exception as exc:  # noqa: BLE001
+                self._record_error(ep.name, exc)
+                continue
+            self.register(module, ep.name, _info=self.info[ep.name])
+
+    def register(self, plugin: Any, name: str, _info: PluginInfo | None = None) -> None:
+        """Register a plugin object (a module or any object with hookimpls) under ``name``."""
+        if _info is None:
+            module = getattr(plugin, "__name__", type(plugin).__name__)
+            _info = PluginInfo(name, module, "(registered at run time)", "", False)
+        self.info[name] = _info
+        self._registries = None
+        try:
+            self.pm.register(plugin, name)
+        except Exception as exc:  # noqa: BLE001 - e.g. a hookimpl with unknown arguments
+            self._record_error(name, exc)
+            return
+        unknown = [h.name for h in self.pm.get_hookcallers(plugin) or [] if h.spec is None]
+        if unknown:
+            self.pm.unregister(plugin)
+            specs = list(KINDS.values()) + ["register_commands"]
+            parts = []
+            for hook in unknown:
+                close = difflib.get_close_matches(hook, specs, n=1)
+                parts.append(f"{hook!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
+            self._record_error(
+                name, PluginLoadError(f"plugin {name!r} defines unknown hook {', '.join(parts)}")
+            )
+
+    def unregister(self, name: str) -> None:
+        """Remove a plugin registered under ``name`` (tests use this to clean up)."""
+        plugin = self.pm.get_plugin(name)
+        if plugin is not None:
+            self.pm.unregister(plugin)
+        self.info.pop(name, None)
+        self._registries = None
+
+    # -- registries ----------------------------------------------------------------------
+    def registries(self) -> dict[str, Registry]:
+        if self._registries is None:
+            self._registries = self._build_registries()
+        return self._registries
+
+    def _build_registries(self) -> dict[str, Registry]:
+        registries = {kind: Registry(kind.replace("_", " ")) for kind in KINDS}
+        for kind, hook_name in KINDS.items():
+            caller = getattr(self.pm.hook, hook_name)
+            for impl in caller.get_hookimpls():  # registration order
+                name = impl.plugin_name
+                registry = registries[kind]
+
+                def register(entry_name, factory, summary="", _reg=registry, _p=name, **extra):
+                    _reg.add(entry_name, factory, _p, summary, **extra)
+
+                try:
+                    impl.function(register=register)
+                except DuplicateNameError:
+                    raise
+                except Exception as exc:  # noqa: BLE001
+                    if name in self.info:
+                        self._record_error(name, exc)
+                    else:
+                        raise
+        return registries
+
+    def registry(self, kind: str) -> Registry:
+        return self.registries()[kind]
+
+    def register_commands(self, app: Any) -> None:
+        for impl in self.pm.hook.register_commands.get_hookimpls():
+            try:
+                impl.function(app=app)
+            except Exception as exc:  # noqa: BLE001
+                self._record_error(impl.plugin_name, exc)
+
+
+_plugins: Plugins | None = None
+
+
+def get_plugins() -> Plugins:
+    """The process-wide plugin manager, loaded on first use."""
+    global _plugins
+    if _plugins is None:
+        _plugins = Plugins()
+    return _plugins
+
+
+def reset_plugins(plugins: Plugins | None = None) -> Plugins | None:
+    """Replace the process-wide manager (``None``: reload on next use); returns the old one."""
+    global _plugins
+    old, _plugins = _plugins, plugins
+    return old
+
+
+def registry(kind: str) -> Registry:
+    return get_plugins().registry(kind)

@@ -1,0 +1,94 @@
+"""Named registries of lazy factories (models, renderers, scorers, descriptor sets).
+
+A registry maps a name to a factory (a class or any callable) together with the plugin that
+registered it. Nothing is constructed until :meth:`Registry.create` is called, so a plugin can
+register a model whose files are large without loading them.
+"""
+
+from __future__ import annotations
+
+import difflib
+import fnmatch
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+from semantify.errors import DuplicateNameError, UnknownNameError
+
+
+@dataclass(frozen=True)
+class Entry:
+    """One registered name: its factory, the plugin that registered it, and a one-line summary."""
+
+    kind: str
+    name: str
+    factory: Callable[..., Any]
+    plugin: str
+    summary: str = ""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+class Registry:
+    """Names of one kind of thing (``kind`` is e.g. ``"model"``) mapped to :class:`Entry`."""
+
+    def __init__(self, kind: str):
+        self.kind = kind
+        self._entries: dict[str, Entry] = {}
+
+    def add(
+        self,
+        name: str,
+        factory: Callable[..., Any],
+        plugin: str,
+        summary: str = "",
+        **extra: Any,
+    ) -> Entry:
+        """Register ``name``; a name already taken raises :class:`DuplicateNameError`."""
+        if not isinstance(name, str) or not name.strip():
+            raise ValueError(f"plugin {plugin!r} registered a {self.kind} with an empty name")
+        if name in self._entries:
+            other = self._entries[name].plugin
+            raise DuplicateNameError(
+                f"{self.kind} name {name!r} is registered by both plugin {other!r} and plugin "
+                f"{plugin!r}; uninstall or block one of them"
+            )
+        if not summary:
+            doc = getattr(factory, "__doc__", None) or ""
+            summary = doc.strip().splitlines()[0] if doc.strip() else ""
+        entry = Entry(self.kind, name, factory, plugin, summary, dict(extra))
+        self._entries[name] = entry
+        return entry
+
+    def entry(self, name: str) -> Entry:
+        """The entry for ``name``; an unknown name lists the registered ones."""
+        try:
+            return self._entries[name]
+        except KeyError:
+            raise UnknownNameError(self.unknown_message(name)) from None
+
+    def unknown_message(self, name: str) -> str:
+        names = self.names()
+        close = difflib.get_close_matches(name, names, n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        available = ", ".join(names) if names else "none"
+        return f"unknown {self.kind} {name!r}{hint}; available: {available}"
+
+    def create(self, name: str, /, **options: Any) -> Any:
+        """Call the factory registered as ``name`` with ``options``."""
+        return self.entry(name).factory(**options)
+
+    def names(self, pattern: str | None = None) -> list[str]:
+        """Sorted names, optionally filtered by a glob such as ``"smpl*"``."""
+        names = sorted(self._entries)
+        if pattern:
+            names = [n for n in names if fnmatch.fnmatchcase(n, pattern)]
+        return names
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._entries
+
+    def __iter__(self) -> Iterator[Entry]:
+        return iter(self._entries[n] for n in self.names())
+
+    def __len__(self) -> int:
+        return len(self._entries)
