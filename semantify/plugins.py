@@ -164,7 +164,7 @@ class Plugins:
                     _reg.add(entry_name, factory, _p, summary, **extra)
 
                 try:
-                    impl.function(register=register)
+                    _call(impl, register=register)
                 except DuplicateNameError:
                     raise
                 except Exception as exc:  # noqa: BLE001
@@ -180,9 +180,14 @@ class Plugins:
     def register_commands(self, app: Any) -> None:
         for impl in self.pm.hook.register_commands.get_hookimpls():
             try:
-                impl.function(app=app)
+                _call(impl, app=app)
             except Exception as exc:  # noqa: BLE001
                 self._record_error(impl.plugin_name, exc)
+
+
+def _call(impl: Any, **kwargs: Any) -> Any:
+    """Call one hook implementation with the arguments it asks for (it may take fewer)."""
+    return impl.function(**{name: kwargs[name] for name in impl.argnames if name in kwargs})
 
 
 _plugins: Plugins | None = None

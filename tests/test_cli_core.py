@@ -1,0 +1,93 @@
+"""The command line as users run it: a separate process, its output and exit status."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from tests.test_plugins import write_distribution
+
+
+def run_cli(*args, env=None, check=False):
+    full_env = {k: v for k, v in os.environ.items() if k != "SEMANTIFY_STRICT_PLUGINS"}
+    full_env.update(env or {})
+    return subprocess.run([sys.executable, "-m", "semantify", *args], capture_output=True, text=True,
+                          env=full_env, check=check, timeout=120)
+
+
+@pytest.fixture
+def broken_site(tmp_path):
+    site = tmp_path / "site"
+    site.mkdir()
+    write_distribution(site, "semantify-broken", {"broken": "broken_plugin"},
+                       {"broken_plugin": "raise ImportError('needs a library that is not installed')\n"})
+    return {"PYTHONPATH": os.pathsep.join([str(site), os.environ.get("PYTHONPATH", "")])}
+
+
+def test_version_prints_the_package_version():
+    import semantify
+
+    result = run_cli("--version")
+    assert result.returncode == 0
+    assert result.stdout.strip() == f"semantify {semantify.__version__}"
+
+
+def test_help_path_does_not_import_torch():
+    code = textwrap.dedent("""
+        import sys
+        sys.argv = ["semantify", "--help"]
+        from semantify.cli import main
+        try:
+            main()
+        except SystemExit:
+            pass
+        heavy = [m for m in ("torch", "open_clip", "pyrender", "viser", "sklearn", "matplotlib") if m in sys.modules]
+        print("HEAVY=" + ",".join(heavy))
+    """)
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert "HEAVY=\n" in result.stdout, result.stdout + result.stderr
+    assert "plugins" in result.stdout and "descriptors" in result.stdout
+
+
+def test_plugins_json_lists_builtins_and_a_broken_plugin_with_its_error(broken_site):
+    result = run_cli("plugins", "--json", env=broken_site)
+    assert result.returncode == 0, result.stderr
+    rows = json.loads(result.stdout)["plugins"]
+    toy = [r for r in rows if r["kind"] == "model" and r["name"] == "toy"]
+    assert toy and toy[0]["distribution"] == "semantify" and toy[0]["status"] == "ok"
+    broken = [r for r in rows if r["name"] == "broken"]
+    assert broken and broken[0]["status"] == "error"
+    assert "needs a library that is not installed" in broken[0]["error"]
+    assert broken[0]["distribution"] == "semantify-broken"
+
+
+def test_other_commands_still_work_beside_a_broken_plugin(broken_site):
+    result = run_cli("descriptors", "smal", env=broken_site)
+    assert result.returncode == 0, result.stderr
+    assert "lion" in result.stdout
+
+
+def test_strict_plugins_turns_a_broken_plugin_into_a_clear_failure(broken_site):
+    result = run_cli("plugins", env={**broken_site, "SEMANTIFY_STRICT_PLUGINS": "1"})
+    assert result.returncode == 2
+    assert result.stderr.startswith("error: plugin 'broken' failed")
+    assert "Traceback" not in result.stderr
+
+
+def test_bad_descriptor_file_is_one_line_and_exit_2(tmp_path):
+    bad = tmp_path / "words.txt"
+    bad.write_text("fat\nfat\n")
+    result = run_cli("descriptors", str(bad))
+    assert result.returncode == 2
+    assert result.stderr.count("\n") == 1 and "already appears on line 1" in result.stderr
+
+
+def test_descriptors_shows_a_preset_and_marks_the_papers_choice():
+    result = run_cli("descriptors", "flame-shape")
+    assert result.returncode == 0
+    assert "long neck  *" in result.stdout and "fat / thin" in result.stdout
