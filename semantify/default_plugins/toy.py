@@ -103,7 +103,8 @@ class ToyModel(MorphableModel):
     name = "toy"
     homepage = "built in"
 
-    def __init__(self, rings: int = 48, segments: int = 40):
+    def __init__(self, rings: int = 48, segments: int = 40, model_path: str | None = None):
+        # model_path is accepted (and unused) so the toy takes the options every model takes
         self._rings, self._segments = int(rings), int(segments)
         verts, self._faces = capsule(self._rings, self._segments)
         self.v_template = verts.astype(np.float32)

@@ -1,0 +1,123 @@
+"""Anny (PyPI ``anny``, NAVER, Apache-2.0) as a :class:`~semantify.interfaces.MorphableModel`.
+
+One space, ``phenotype``: ``gender, age, muscle, weight, height, proportions``, each in
+[0, 1], neutral 0.5, sampled uniformly. The mesh has 13,718 vertices in metres, stands along
++z and faces -y (Blender's convention). Vertices are computed in float32 by Anny itself in
+its default pose, one batch at a time.
+
+The first model built on a machine makes Anny's cache (``~/.cache/anny``), which takes about
+a minute; later builds take about a second.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.metadata
+import importlib.util
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from semantify.errors import InputError
+from semantify.interfaces import CoefficientSpace, DescriptorSet, MorphableModel
+from semantify.lbs import reject_options
+from semantify.sampling import Uniform
+
+LABELS = ("gender", "age", "muscle", "weight", "height", "proportions")
+
+
+@dataclasses.dataclass(frozen=True)
+class PackageStatus:
+    """What ``semantify models`` reports for a model whose data comes in a Python package."""
+
+    label: str
+    path: Path | None
+    homepage: str = "pypi.org/project/anny"
+
+    @property
+    def found(self) -> bool:
+        return self.path is not None
+
+    def message(self) -> str:
+        return "the anny package is not installed; run: pip install anny"
+
+
+class AnnyModel(MorphableModel):
+    """Anny body model (13,718 vertices, data in the ``anny`` package); space ``phenotype``."""
+
+    name = "anny"
+    homepage = "pypi.org/project/anny"
+    default_space = "phenotype"
+    up = (0.0, 0.0, 1.0)
+    front = (0.0, -1.0, 0.0)
+
+    @classmethod
+    def variants(cls) -> list[dict[str, Any]]:
+        return [{}]
+
+    @classmethod
+    def file_status(cls, model_path=None, **_ignored) -> list[PackageStatus]:
+        spec = importlib.util.find_spec("anny")
+        where = Path(spec.origin).parent / "data" if spec is not None and spec.origin else None
+        return [PackageStatus("Anny data (in the anny package)", where)]
+
+    def __init__(self, batch_size: int = 256, model_path=None, **unknown):
+        """``batch_size``: samples per call into Anny; ``model_path`` is accepted and unused (no files)."""
+        reject_options(self.name, unknown, ("batch_size", "model_path"))
+        self.batch_size = int(batch_size)
+        if self.batch_size < 1:
+            raise InputError("batch_size must be at least 1")
+        try:
+            import anny
+            import torch
+        except ImportError:
+            raise InputError("the anny package is not installed; run: pip install anny") from None
+        self._model = anny.Anny().to(torch.float32)
+        self._model.requires_grad_(False)
+        if list(self._model.phenotype_labels) != list(LABELS):
+            raise InputError(f"this anny version has phenotypes {self._model.phenotype_labels}, expected {list(LABELS)}")
+        self._faces = np.ascontiguousarray(self._model.faces.cpu().numpy(), np.int64)
+
+    @property
+    def faces(self) -> np.ndarray:
+        return self._faces
+
+    @cached_property
+    def spaces(self) -> dict[str, CoefficientSpace]:
+        return {"phenotype": CoefficientSpace(
+            "phenotype", len(LABELS), Uniform(len(LABELS), 0.0, 1.0), LABELS, (0.5,) * len(LABELS),
+            description="gender, age, muscle, weight, height, proportions in [0, 1]")}
+
+    @property
+    def options(self) -> dict[str, Any]:
+        return {}
+
+    @property
+    def file_hash(self) -> str:
+        return "anny-" + importlib.metadata.version("anny")
+
+    def _vertices(self, coefficients, pose=None):
+        import torch
+
+        if pose is not None:
+            raise InputError("model 'anny' takes no pose here; it is shown in Anny's default pose")
+        x = coefficients["phenotype"]
+        outs = []
+        grad = torch.is_grad_enabled() and x.requires_grad
+        with torch.set_grad_enabled(grad):
+            for start in range(0, x.shape[0], self.batch_size):
+                chunk = x[start:start + self.batch_size].to(torch.float32)
+                outs.append(self._model(phenotype_kwargs=chunk)["vertices"].to(torch.float32))
+        return torch.cat(outs, 0)
+
+
+def anny_descriptor_set() -> DescriptorSet:
+    """The paper's neutral body descriptor list, for Anny's phenotype space."""
+    from semantify.default_plugins.descriptor_sets import load_preset
+
+    base = load_preset("smplx-neutral.json")
+    return dataclasses.replace(
+        base, name="anny", models=("anny",), spaces=("phenotype",), variant={}, chosen=(),
+        description="Anny body shape: the paper's neutral body list (SMPL/SMPL-X neutral)")
