@@ -389,6 +389,10 @@ class Scorer(ABC):
         """JSON-able constructor options that rebuild this scorer (model, weights id...)."""
         return {}
 
+    def bind(self, model: MorphableModel) -> None:  # noqa: B027 - optional hook, a no-op by default
+        """Learn what the scorer needs from the model it will score (e.g. its up and front axes,
+        its faces). Called by dataset generation before scoring; the default does nothing."""
+
     def reference(self) -> dict[str, Any]:
         return {"name": self.name, "options": self.options()}
 

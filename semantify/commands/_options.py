@@ -1,0 +1,108 @@
+"""Option definitions shared by ``semantify generate`` and commands that generate first
+(``fit-model``): reuse these ``Annotated`` aliases so the flags, defaults and help stay the same,
+then call :func:`semantify.dataset.generate` with the values (see :func:`generate_kwargs`).
+
+Not a command module (its name starts with ``_``), so the CLI does not register it.
+"""
+
+from __future__ import annotations
+
+import time
+from contextlib import contextmanager
+from typing import Annotated, Any
+
+import typer
+
+PANEL_MODEL = "Model"
+PANEL_DATA = "Dataset"
+PANEL_SCORER = "Scorer"
+
+PluginOpt = Annotated[str, typer.Option("--plugin", "-p", help="Model name (see `semantify plugins`), e.g. toy, anny, smplx.", rich_help_panel=PANEL_MODEL)]
+SpaceOpt = Annotated[str | None, typer.Option("--space", help="Coefficient space to sample (default: the model's default, usually shape).", rich_help_panel=PANEL_MODEL)]
+GenderOpt = Annotated[str | None, typer.Option("--gender", help="Model variant, for models that have one (female, male, neutral).", rich_help_panel=PANEL_MODEL)]
+ModelPathOpt = Annotated[str | None, typer.Option("--model-path", help="Folder or file with the model's official files.", rich_help_panel=PANEL_MODEL)]
+
+SamplesOpt = Annotated[int, typer.Option("--samples", "-n", min=1, help="How many coefficient samples to draw.", rich_help_panel=PANEL_DATA)]
+ViewsOpt = Annotated[str, typer.Option("--views", help="Comma-separated views: front, side, back, three-quarter, left, top, or AZ:EL degrees.", rich_help_panel=PANEL_DATA)]
+RendererOpt = Annotated[str | None, typer.Option("--renderer", help="soft (pure torch, default) or pyrender (offscreen OpenGL).", rich_help_panel=PANEL_DATA)]
+SizeOpt = Annotated[int, typer.Option("--size", min=16, help="Render size in pixels (square).", rich_help_panel=PANEL_DATA)]
+SeedOpt = Annotated[int, typer.Option("--seed", help="Sample i depends only on (seed, i).", rich_help_panel=PANEL_DATA)]
+ShardOpt = Annotated[str | None, typer.Option("--shard", help="Make part I of N (0-based, e.g. 0/4); join the parts with `semantify merge`.", rich_help_panel=PANEL_DATA)]
+BatchSizeOpt = Annotated[int, typer.Option("--batch-size", min=1, help="Samples rendered and encoded together.", rich_help_panel=PANEL_DATA)]
+SaveImagesOpt = Annotated[bool, typer.Option("--save-images", help="Keep every render as a PNG under OUT/images.", rich_help_panel=PANEL_DATA)]
+
+ScorerOpt = Annotated[str, typer.Option("--scorer", help="clip (CLIP similarity) or measure (mesh measurements in metres, offline).", rich_help_panel=PANEL_SCORER)]
+ClipModelOpt = Annotated[str | None, typer.Option("--clip-model", help="open_clip model name (default ViT-B-32) or a model config JSON.", rich_help_panel=PANEL_SCORER)]
+ClipWeightsOpt = Annotated[str | None, typer.Option("--clip-weights", help="Pretrained tag (default openai; downloaded once by open_clip) or a local weights file.", rich_help_panel=PANEL_SCORER)]
+QuickGeluOpt = Annotated[bool | None, typer.Option("--quick-gelu/--no-quick-gelu", help="Activation the CLIP weights were trained with (default: from the tag; True for OpenAI's).", rich_help_panel=PANEL_SCORER)]
+DeviceOpt = Annotated[str | None, typer.Option("--device", help="Torch device for CLIP (default: cuda if available, else cpu).", rich_help_panel=PANEL_SCORER)]
+
+#: defaults of the options above, for commands that declare them
+DEFAULTS: dict[str, Any] = {
+    "samples": 3000,
+    "views": "front,side",
+    "renderer": None,
+    "size": 224,
+    "seed": 0,
+    "shard": None,
+    "batch_size": 32,
+    "save_images": False,
+    "scorer": "clip",
+    "clip_model": None,
+    "clip_weights": None,
+    "quick_gelu": None,
+    "device": None,
+}
+
+
+def generate_kwargs(
+    *, plugin: str, space: str | None = None, gender: str | None = None, model_path: str | None = None, **rest: Any
+) -> dict[str, Any]:
+    """Keyword arguments for :func:`semantify.dataset.generate` from the CLI's values
+    (model options such as ``gender`` are passed to the model only when given)."""
+    model_options = {"gender": gender} if gender is not None else {}
+    return {"plugin": plugin, "space": space, "model_path": model_path, "model_options": model_options, **rest}
+
+
+@contextmanager
+def sample_progress(description: str = "generating"):
+    """A rich progress bar with samples per second; yields a ``progress(done, total)`` callback."""
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        ProgressColumn,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+    from rich.text import Text
+
+    class RateColumn(ProgressColumn):
+        """Samples per second made by this run (samples already on disk do not count)."""
+
+        def render(self, task):
+            elapsed = (task.stop_time or time.monotonic()) - task.fields["t0"]
+            made = task.completed - task.fields["first"]
+            if made <= 0 or elapsed <= 0:
+                return Text("-- samples/s", style="cyan")
+            return Text(f"{made / elapsed:.1f} samples/s", style="cyan")
+
+    bar = Progress(
+        TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), RateColumn(),
+        TimeElapsedColumn(), TimeRemainingColumn(), transient=False,
+    )
+    state: dict[str, Any] = {}
+
+    def progress(done: int, total: int) -> None:
+        if "task" not in state:  # start drawing only once work begins (errors come first, alone)
+            bar.start()
+            state["task"] = bar.add_task(description, total=total, completed=done, first=done, t0=time.monotonic())
+        else:
+            bar.update(state["task"], completed=done, total=total)
+
+    try:
+        yield progress
+    finally:
+        if "task" in state:
+            bar.stop()

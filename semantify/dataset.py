@@ -1,0 +1,712 @@
+"""Datasets: sample a model's coefficients, render the meshes, embed them with a scorer.
+
+A dataset is a folder::
+
+    manifest.json        what made it (model, space, sampler, renderer, views, scorer, seed, ...)
+    shard-00000.npz      coefficients (n, D) float32, embeddings (n, n_views, E) float32, indices (n,) int64
+    shard-00001.npz      ... one file per ``shard_size`` consecutive sample indices
+    contact_sheet.png    the first samples as rendered, so a user sees what was scored
+    images/              (with ``save_images``) ``000012-front.png``, ...
+
+Sample ``i`` depends only on ``(seed, i)`` (the space's sampler), so shard ``k`` holds the same
+samples wherever and whenever it is made: runs can be split with ``shard=(i, n)`` (shard files
+``k`` with ``k % n == i``) and joined with :func:`merge_datasets`. Shard files are written under
+a temporary name and renamed, so a killed run leaves only whole shards; running it again with the
+same arguments skips them. A folder made with other settings is refused.
+
+Scoring a vocabulary afterwards needs no rendering and no image encoding:
+``open_dataset(path).scores(["tall", "fat"])`` is one text pass and a matrix product.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+import re
+import shutil
+import zipfile
+from collections.abc import Callable, Iterable, Sequence
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from semantify.errors import DatasetError, InputError
+from semantify.interfaces import MorphableModel, Renderer, Scorer, View
+
+FORMAT = "semantify-dataset"
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+CONTACT_SHEET = "contact_sheet.png"
+IMAGES = "images"
+DEFAULT_SHARD_SIZE = 250
+DEFAULT_BATCH_SIZE = 32
+CONTACT_SAMPLES = 16
+#: samples whose meshes the fixed cameras are framed to contain (with the neutral mesh)
+FRAMING_PROBE = 64
+SHARD_RE = re.compile(r"^shard-(\d{5})\.npz$")
+#: manifest keys that may differ between runs that can be mixed (they are filled in later)
+_UNCHECKED = ("embedding_dim",)
+#: manifest keys that follow from others (reported only when nothing they follow from differs)
+_DERIVED = ("coefficient_names", "embedding_views", "vocabulary", "camera")
+
+Progress = Callable[[int, int], None]
+
+
+# --------------------------------------------------------------------------------------------
+# Small I/O helpers
+# --------------------------------------------------------------------------------------------
+def shard_name(k: int) -> str:
+    return f"shard-{k:05d}.npz"
+
+
+def _tmp_name(path: Path) -> Path:
+    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
+
+
+def write_json_atomic(path: Path, data: Any) -> None:
+    tmp = _tmp_name(path)
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=False) + "\n", encoding="utf-8")
+    tmp.replace(path)
+
+
+def write_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """A deterministic ``.npz`` (fixed timestamps, stored), written to a temp name and renamed,
+    so the same arrays always give the same bytes (resumed and merged runs match exactly)."""
+    tmp = _tmp_name(path)
+    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as zf:
+        for key, value in arrays.items():
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, np.ascontiguousarray(value), allow_pickle=False)
+            info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.external_attr = 0o644 << 16
+            zf.writestr(info, buf.getvalue())
+    tmp.replace(path)
+
+
+def _copy_atomic(src: Path, dst: Path) -> None:
+    tmp = _tmp_name(dst)
+    shutil.copyfile(src, tmp)
+    tmp.replace(dst)
+
+
+def _remove_stale_temps(folder: Path) -> None:
+    for p in folder.glob(".*.tmp-*"):
+        p.unlink(missing_ok=True)
+    images = folder / IMAGES
+    if images.is_dir():
+        for p in images.glob(".*.tmp-*"):
+            p.unlink(missing_ok=True)
+
+
+def shard_plan(samples: int, shard_size: int, shard: tuple[int, int] | None = None) -> list[range]:
+    """The sample ranges of the shard files a run is responsible for (all, or ``k % n == i``)."""
+    count = math.ceil(samples / shard_size)
+    ranges = [range(k * shard_size, min((k + 1) * shard_size, samples)) for k in range(count)]
+    if shard is None:
+        return ranges
+    i, n = shard
+    return [r for k, r in enumerate(ranges) if k % n == i]
+
+
+def parse_shard(text: str | None) -> tuple[int, int] | None:
+    """``"2/8"`` -> ``(2, 8)`` (0-based part ``i`` of ``n``); ``None`` stays ``None``."""
+    if text is None or str(text).strip() == "":
+        return None
+    m = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", str(text))
+    if not m:
+        raise InputError(f"--shard {text!r}: write I/N, e.g. 0/4 for the first of four parts")
+    return _check_shard((int(m.group(1)), int(m.group(2))))
+
+
+def _check_shard(shard) -> tuple[int, int] | None:
+    if shard is None:
+        return None
+    i, n = (int(x) for x in shard)
+    if n < 1 or not 0 <= i < n:
+        raise InputError(f"shard {i}/{n}: need 0 <= I < N (parts are numbered from 0)")
+    return i, n
+
+
+# --------------------------------------------------------------------------------------------
+# Dataset
+# --------------------------------------------------------------------------------------------
+class Dataset:
+    """A dataset folder: its manifest and the arrays of its shards (loaded on first use).
+
+    ``coefficients`` (N, D), ``embeddings`` (N, n_views, E) and ``indices`` (N,) are sorted by
+    sample index. ``num_samples`` counts the samples present; ``complete`` says whether every
+    shard the manifest calls for is there.
+    """
+
+    def __init__(self, path: str | Path, manifest: dict[str, Any], shard_files: Sequence[Path]):
+        self.path = Path(path)
+        self.manifest = manifest
+        self.shard_files = sorted(shard_files)
+        self._scorer: Scorer | None = None
+
+    def __repr__(self) -> str:
+        return f"Dataset({str(self.path)!r}, samples={self.num_samples}, space={self.space!r})"
+
+    # -- arrays ------------------------------------------------------------------------------
+    @cached_property
+    def _arrays(self) -> dict[str, np.ndarray]:
+        coeffs, embs, idx = [], [], []
+        for f in self.shard_files:
+            c, e, i = _read_shard(f)
+            coeffs.append(c)
+            embs.append(e)
+            idx.append(i)
+        if not idx:
+            dim = int(self.manifest.get("sampler", {}).get("dim", 0))
+            return {
+                "coefficients": np.zeros((0, dim), np.float32),
+                "embeddings": np.zeros((0, len(self.embedding_views), int(self.manifest.get("embedding_dim") or 0)), np.float32),
+                "indices": np.zeros(0, np.int64),
+            }
+        indices = np.concatenate(idx)
+        order = np.argsort(indices, kind="stable")
+        return {
+            "coefficients": np.concatenate(coeffs)[order],
+            "embeddings": np.concatenate(embs)[order],
+            "indices": indices[order],
+        }
+
+    @property
+    def coefficients(self) -> np.ndarray:
+        return self._arrays["coefficients"]
+
+    @property
+    def embeddings(self) -> np.ndarray:
+        return self._arrays["embeddings"]
+
+    @property
+    def indices(self) -> np.ndarray:
+        return self._arrays["indices"]
+
+    @property
+    def num_samples(self) -> int:
+        return int(len(self.indices))
+
+    @property
+    def space(self) -> str:
+        return str(self.manifest["space"])
+
+    @property
+    def views(self) -> list[View]:
+        return [View(v["name"], v["azimuth"], v["elevation"]) for v in self.manifest.get("views", [])]
+
+    @property
+    def embedding_views(self) -> list[str]:
+        """Names of the embeddings' second axis: the views, or ``["mesh"]`` for an image-free scorer."""
+        return list(self.manifest.get("embedding_views") or [v["name"] for v in self.manifest.get("views", [])])
+
+    @property
+    def vocabulary(self) -> tuple[str, ...] | None:
+        vocab = self.manifest.get("vocabulary")
+        return tuple(vocab) if vocab is not None else None
+
+    @property
+    def complete(self) -> bool:
+        expected = {shard_name(k) for k in range(len(shard_plan(int(self.manifest["samples"]), int(self.manifest["shard_size"]))))}
+        return expected <= {f.name for f in self.shard_files}
+
+    @property
+    def contact_sheet(self) -> Path | None:
+        p = self.path / CONTACT_SHEET
+        return p if p.exists() else None
+
+    # -- rebuilding what made it ---------------------------------------------------------------
+    def model(self, model_path: str | None = None) -> MorphableModel:
+        """The model, rebuilt with ``semantify.get_model(name, **options)`` (``model_path`` if given)."""
+        import semantify
+
+        ref = self.manifest["model"]
+        options = dict(ref.get("options") or {})
+        if model_path is not None:
+            options["model_path"] = model_path
+        return semantify.get_model(ref["name"], **options)
+
+    def cameras(self, model: MorphableModel | None = None) -> list:
+        """The fixed cameras the samples were rendered with (from the model's neutral mesh)."""
+        from semantify.render import model_cameras
+
+        margin = float((self.manifest.get("camera") or {}).get("margin", 1.25))
+        return model_cameras(model or self.model(), self.views, margin=margin)
+
+    def scorer(self, **overrides: Any) -> Scorer:
+        """The scorer, rebuilt from the manifest (``overrides`` such as ``device="cuda"``)."""
+        import semantify
+
+        ref = self.manifest["scorer"]
+        scorer = semantify.get_scorer(ref["name"], **{**dict(ref.get("options") or {}), **overrides})
+        if type(scorer).bind is not Scorer.bind:
+            scorer.bind(self.model())
+        return scorer
+
+    def scores(
+        self,
+        descriptors: Sequence[str],
+        templates: Sequence[str] | None = None,
+        scorer: Scorer | None = None,
+    ) -> np.ndarray:
+        """``(N, K)`` float32 scores of every sample for ``descriptors``, averaged over views.
+
+        Only the descriptor texts are encoded; the stored sample embeddings are reused.
+        """
+        if scorer is None:
+            if self._scorer is None:
+                self._scorer = self.scorer()
+            scorer = self._scorer
+        out = scorer.scores(self.embeddings, list(descriptors), list(templates) if templates else None)
+        return np.asarray(out, np.float32)
+
+
+def _read_shard(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    fix = "delete it and run the same `semantify generate` command again to redo it"
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            c = np.asarray(data["coefficients"], np.float32)
+            e = np.asarray(data["embeddings"], np.float32)
+            i = np.asarray(data["indices"], np.int64)
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as exc:
+        raise DatasetError(f"shard {path} is damaged ({exc}); {fix}") from None
+    if c.ndim != 2 or e.ndim != 3 or i.ndim != 1 or not len(c) == len(e) == len(i):
+        raise DatasetError(f"shard {path} has inconsistent arrays; {fix}")
+    return c, e, i
+
+
+def _read_manifest(folder: Path) -> dict[str, Any]:
+    path = folder / MANIFEST
+    if not folder.is_dir():
+        raise DatasetError(f"no dataset folder {folder}; make one with `semantify generate --out {folder}`")
+    if not path.is_file():
+        raise DatasetError(
+            f"{folder} is not a dataset (no {MANIFEST}); make one with `semantify generate --out {folder}`"
+        )
+    try:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as exc:
+        raise DatasetError(f"{path} is damaged ({exc}); generate the dataset again into a new folder") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        raise DatasetError(f"{path} is not a semantify dataset manifest; point to a folder made by `semantify generate`")
+    version = manifest.get("format_version")
+    if not isinstance(version, int) or version > FORMAT_VERSION:
+        raise DatasetError(
+            f"{folder} has dataset format {version}, newer than this semantify reads ({FORMAT_VERSION}); upgrade semantify"
+        )
+    return manifest
+
+
+def _shard_files(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.iterdir() if SHARD_RE.match(p.name))
+
+
+def open_dataset(path: str | Path) -> Dataset:
+    """Open a dataset folder written by :func:`generate_dataset` or :func:`merge_datasets`."""
+    folder = Path(path).expanduser()
+    manifest = _read_manifest(folder)
+    return Dataset(folder, manifest, _shard_files(folder))
+
+
+# --------------------------------------------------------------------------------------------
+# Generation
+# --------------------------------------------------------------------------------------------
+def _settings_differ(old: dict[str, Any], new: dict[str, Any], ignore: Iterable[str] = ()) -> str | None:
+    """The first setting that differs, as ``"key: old vs new"``, or ``None``."""
+    skip = set(_UNCHECKED) | set(ignore)
+    keys = list(new) + [k for k in old if k not in new]
+    keys = [k for k in keys if k not in _DERIVED] + [k for k in keys if k in _DERIVED]  # causes first
+    for key in keys:
+        if key in skip:
+            continue
+        if old.get(key) != new.get(key):
+            a, b = json.dumps(old.get(key)), json.dumps(new.get(key))
+            if len(a) > 80 or len(b) > 80:
+                return f"{key} differs"
+            return f"{key}: {a} there, {b} now"
+    return None
+
+
+def build_manifest(
+    model: MorphableModel,
+    space: str,
+    views: Sequence[View],
+    renderer: Renderer | None,
+    scorer: Scorer,
+    *,
+    samples: int,
+    size: int,
+    seed: int,
+    shard_size: int,
+    shard: tuple[int, int] | None,
+    embedding_dim: int | None = None,
+    margin: float = 1.25,
+) -> dict[str, Any]:
+    """The manifest of a run: every setting that changes what the shards hold."""
+    from semantify import __version__
+
+    sampler = model.spaces[space].sampler
+    return {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "model": model.reference(),
+        "space": space,
+        "coefficient_names": model.spaces[space].coefficient_names(),
+        "sampler": sampler.describe(),
+        "renderer": None if renderer is None else {"name": renderer.name, "options": renderer.options()},
+        "views": [{"name": v.name, "azimuth": v.azimuth, "elevation": v.elevation} for v in views],
+        "embedding_views": [v.name for v in views] if scorer.needs_images else ["mesh"],
+        "camera": {"framing": "centred on the neutral mesh; distance = its bounding sphere x margin, "
+                   "fitted so the neutral and the first samples fill 90% of every view",
+                   "margin": float(margin), "yfov_degrees": 30.0},
+        "size": int(size),
+        "scorer": scorer.reference(),
+        "vocabulary": list(scorer.vocabulary) if scorer.vocabulary is not None else None,
+        "seed": int(seed),
+        "samples": int(samples),
+        "shard_size": int(shard_size),
+        "shard": list(shard) if shard is not None else None,
+        "embedding_dim": embedding_dim,
+        "semantify_version": __version__,
+    }
+
+
+def _prepare_folder(out: Path, manifest: dict[str, Any]) -> dict[str, Any]:
+    """Create ``out`` or check that it holds a dataset made with the same settings."""
+    if out.exists() and not out.is_dir():
+        raise DatasetError(f"{out} is a file; give --out a folder")
+    if out.is_dir() and (out / MANIFEST).exists():
+        old = _read_manifest(out)
+        diff = _settings_differ(old, manifest)
+        if diff is not None:
+            raise DatasetError(
+                f"{out} holds a dataset made with other settings ({diff}); use a new --out folder, "
+                "or the same arguments to resume it"
+            )
+        if old.get("embedding_dim") is not None:
+            manifest["embedding_dim"] = old["embedding_dim"]
+        _remove_stale_temps(out)
+        return manifest
+    if out.is_dir() and any(p for p in out.iterdir() if not p.name.startswith(".")):
+        raise DatasetError(f"{out} is not empty and is not a dataset; use a new or empty --out folder")
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out / MANIFEST, manifest)
+    return manifest
+
+
+def generate_dataset(
+    out: str | Path,
+    model: MorphableModel,
+    *,
+    space: str | None = None,
+    samples: int = 3000,
+    views: Sequence[str | View] | str = ("front", "side"),
+    renderer: str | Renderer | None = "soft",
+    scorer: Scorer | str,
+    size: int = 224,
+    seed: int = 0,
+    shard: tuple[int, int] | None = None,
+    batch_size: int = DEFAULT_BATCH_SIZE,
+    save_images: bool = False,
+    progress: Progress | None = None,
+    shard_size: int = DEFAULT_SHARD_SIZE,
+) -> Dataset:
+    """Sample ``samples`` coefficient vectors of ``space``, render them, embed them; write ``out``.
+
+    :param renderer: a registered name (``"soft"``, ``"pyrender"``), a Renderer, or ``None`` when
+        the scorer needs no images (the contact sheet is then drawn with ``soft``)
+    :param scorer: a Scorer (or a registered name); ``scorer.bind(model)`` is called first
+    :param shard: ``(i, n)``: make only shard files ``k`` with ``k % n == i`` (merge them later)
+    :param progress: ``progress(done, total)`` in samples, after each batch
+    :returns: the dataset (the samples of this run's shards)
+    """
+    import semantify
+    from semantify.render import parse_views
+
+    samples, size, batch_size, shard_size = int(samples), int(size), int(batch_size), int(shard_size)
+    if samples < 1:
+        raise InputError("--samples must be at least 1")
+    if size < 16:
+        raise InputError("--size must be at least 16 pixels")
+    if batch_size < 1 or shard_size < 1:
+        raise InputError("--batch-size must be at least 1")
+    shard = _check_shard(shard)
+    space = space or model.default_space
+    if space not in model.spaces:
+        raise InputError(f"model {model.name!r} has no space {space!r}; its spaces: {', '.join(model.spaces)}")
+    if isinstance(scorer, str):
+        scorer = semantify.get_scorer(scorer)
+    view_list = parse_views(views)
+    scorer.bind(model)
+
+    own_renderer = isinstance(renderer, str)
+    if isinstance(renderer, str):
+        renderer = semantify.get_renderer(renderer)
+    if renderer is None and scorer.needs_images:
+        raise InputError(f"scorer {scorer.name!r} scores images: give a renderer (e.g. 'soft' or 'pyrender')")
+    picture_renderer = renderer
+    own_picture = False
+    if picture_renderer is None:  # image-free scorer: still draw what was scored
+        picture_renderer, own_picture = semantify.get_renderer("soft"), True
+
+    out = Path(out).expanduser()
+    margin = camera_margin(model, space, samples, seed, view_list)
+    manifest = build_manifest(
+        model, space, view_list, renderer if scorer.needs_images else None, scorer,
+        samples=samples, size=size, seed=seed, shard_size=shard_size, shard=shard, margin=margin,
+    )
+    manifest = _prepare_folder(out, manifest)
+
+    try:
+        _run(out, model, space, view_list, renderer, picture_renderer, scorer, manifest,
+             batch_size=batch_size, save_images=save_images, progress=progress)
+    finally:
+        if own_renderer and renderer is not None:
+            renderer.close()
+        if own_picture:
+            picture_renderer.close()
+    return open_dataset(out)
+
+
+def camera_margin(
+    model: MorphableModel, space: str, samples: int, seed: int, views: Sequence[View] = (), probe: int = FRAMING_PROBE
+) -> float:
+    """The framing margin of a run: fixed cameras centred on the neutral mesh, at the distance
+    where the neutral mesh and the run's first ``probe`` samples fill the views."""
+    import torch
+
+    from semantify.render import framing_margin, parse_views
+
+    coeffs = model.spaces[space].sampler.sample(np.arange(min(probe, samples)), seed)
+    with torch.no_grad():
+        verts = model.vertices(**{space: coeffs}).detach().cpu().numpy()
+    view_list = parse_views(views) if views else parse_views("front,side")
+    return framing_margin(model.neutral_vertices(), verts, view_list, up=model.up, front=model.front)
+
+
+def _run(out, model, space, views, renderer, picture_renderer, scorer, manifest, *, batch_size,
+         save_images, progress) -> None:
+    import torch
+
+    from semantify.render import contact_sheet, model_cameras, save_png
+
+    plan = shard_plan(manifest["samples"], manifest["shard_size"], _check_shard(manifest["shard"]))
+    total = sum(len(r) for r in plan)
+    shard_size = manifest["shard_size"]
+    todo = [r for r in plan if not (out / shard_name(r.start // shard_size)).exists()]
+    done = total - sum(len(r) for r in todo)
+    if progress is not None:
+        progress(done, total)
+    sampler = model.spaces[space].sampler
+    faces = model.faces
+    colors = model.vertex_colors
+    cameras = model_cameras(model, views, margin=manifest["camera"]["margin"])
+    seed = manifest["seed"]
+
+    sheet_path = out / CONTACT_SHEET
+    first = plan[0] if plan else range(0)
+    sheet_indices = list(first[:CONTACT_SAMPLES])
+    sheet_images: dict[int, np.ndarray] = {}
+    need_sheet = bool(sheet_indices) and not sheet_path.exists()
+    if need_sheet and first not in todo:  # resumed after the sheet's shard was done: draw it again
+        coeffs = sampler.sample(np.asarray(sheet_indices), seed)
+        with torch.no_grad():
+            verts = model.vertices(**{space: coeffs})
+        imgs = picture_renderer.render(verts, faces, cameras, manifest["size"], colors)
+        _write_sheet(sheet_path, imgs, sheet_indices, contact_sheet, save_png)
+        need_sheet = False
+    if save_images:
+        (out / IMAGES).mkdir(exist_ok=True)
+
+    for r in todo:
+        indices = np.arange(r.start, r.stop, dtype=np.int64)
+        coeffs = sampler.sample(indices, seed).astype(np.float32)
+        embeddings = []
+        for b0 in range(0, len(indices), batch_size):
+            idx = indices[b0 : b0 + batch_size]
+            c = coeffs[b0 : b0 + batch_size]
+            with torch.no_grad():
+                verts = model.vertices(**{space: c})
+            wants_sheet = need_sheet and r is first and b0 < CONTACT_SAMPLES
+            images = None
+            if scorer.needs_images or save_images or wants_sheet:
+                images = picture_renderer.render(verts, faces, cameras, manifest["size"], colors)
+            if scorer.needs_images:
+                emb = scorer.embed_samples(images=images)
+            else:
+                emb = scorer.embed_samples(vertices=verts, faces=faces)
+            embeddings.append(np.asarray(emb, np.float32))
+            if save_images:
+                for j, index in enumerate(idx):
+                    for k, view in enumerate(views):
+                        save_png(out / IMAGES / f"{index:06d}-{_safe(view.name)}.png", images[j, k])
+            if wants_sheet:
+                for j, index in enumerate(idx):
+                    if int(index) in sheet_indices:
+                        sheet_images[int(index)] = images[j]
+            done += len(idx)
+            if progress is not None:
+                progress(done, total)
+        emb_all = np.concatenate(embeddings)
+        if manifest.get("embedding_dim") is None:
+            manifest["embedding_dim"] = int(emb_all.shape[-1])
+            write_json_atomic(out / MANIFEST, manifest)
+        if need_sheet and r is first:
+            imgs = np.stack([sheet_images[i] for i in sheet_indices])
+            _write_sheet(sheet_path, imgs, sheet_indices, contact_sheet, save_png)
+            need_sheet = False
+        write_npz_atomic(
+            out / shard_name(r.start // shard_size),
+            {"coefficients": coeffs, "embeddings": emb_all, "indices": indices},
+        )
+
+
+def _safe(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", name)
+
+
+def _write_sheet(path, images, indices, contact_sheet, save_png) -> None:
+    save_png(path, contact_sheet(images, [f"#{i}" for i in indices]))
+
+
+# --------------------------------------------------------------------------------------------
+# Merging
+# --------------------------------------------------------------------------------------------
+def merge_datasets(sources: Sequence[str | Path], out: str | Path) -> Dataset:
+    """Join shard folders made separately (``shard=(i, n)`` runs, possibly on other machines).
+
+    Every source must have been made with the same settings (apart from ``shard``); a shard file
+    present in several sources must hold the same samples. ``out`` gets a manifest equal to that
+    of one full run (``shard`` null), so ``generate_dataset`` with the full settings can complete
+    a merge that lacks some shards.
+    """
+    if not sources:
+        raise InputError("give at least one dataset folder to merge")
+    folders = [Path(s).expanduser() for s in sources]
+    manifests = [_read_manifest(f) for f in folders]
+    base = dict(manifests[0])
+    for f, m in zip(folders[1:], manifests[1:], strict=True):
+        diff = _settings_differ(base, m, ignore=("shard",))
+        if diff is not None:
+            raise DatasetError(f"{f} was made with other settings than {folders[0]} ({diff}); merge only parts of one run")
+    base["shard"] = None
+    base["embedding_dim"] = next((m["embedding_dim"] for m in manifests if m.get("embedding_dim") is not None), None)
+    out = Path(out).expanduser()
+    base = _prepare_folder(out, base)
+    if base.get("embedding_dim") is not None:
+        write_json_atomic(out / MANIFEST, base)
+
+    chosen: dict[str, Path] = {}
+    for folder in folders:
+        for shard in _shard_files(folder):
+            if shard.name in chosen:
+                if not _same_samples(chosen[shard.name], shard):
+                    raise DatasetError(
+                        f"{shard.name} differs between {chosen[shard.name].parent} and {folder}; "
+                        "they are not parts of one run"
+                    )
+                continue
+            chosen[shard.name] = shard
+    for name, src in sorted(chosen.items()):
+        dst = out / name
+        if dst.exists():
+            if dst.resolve() == src.resolve():
+                continue
+            if not _same_samples(dst, src):
+                raise DatasetError(f"{dst} differs from {src}; merge into a new --out folder")
+            continue
+        _copy_atomic(src, dst)
+    # the contact sheet of the part that holds the first samples; saved images of every part
+    for folder, m in zip(folders, manifests, strict=True):
+        holds_first = m.get("shard") is None or m["shard"][0] == 0
+        sheet = folder / CONTACT_SHEET
+        if holds_first and sheet.exists() and not (out / CONTACT_SHEET).exists():
+            _copy_atomic(sheet, out / CONTACT_SHEET)
+        images = folder / IMAGES
+        if images.is_dir() and images.resolve() != (out / IMAGES).resolve():
+            (out / IMAGES).mkdir(exist_ok=True)
+            for png in images.glob("*.png"):
+                if not (out / IMAGES / png.name).exists():
+                    _copy_atomic(png, out / IMAGES / png.name)
+    return open_dataset(out)
+
+
+def _same_samples(a: Path, b: Path) -> bool:
+    ca, ea, ia = _read_shard(a)
+    cb, eb, ib = _read_shard(b)
+    return np.array_equal(ia, ib) and np.array_equal(ca, cb) and np.allclose(ea, eb, atol=1e-5)
+
+
+# --------------------------------------------------------------------------------------------
+# By names (what the CLI and ``fit-model`` call)
+# --------------------------------------------------------------------------------------------
+def build_scorer(
+    name: str,
+    *,
+    clip_model: str | None = None,
+    clip_weights: str | None = None,
+    device: str | None = None,
+    quick_gelu: bool | None = None,
+) -> Scorer:
+    """A registered scorer by name; the ``clip_*`` options go to ``clip`` only (given ones only)."""
+    import semantify
+
+    options: dict[str, Any] = {}
+    if name == "clip":
+        for key, value in (("model", clip_model), ("weights", clip_weights), ("device", device), ("quick_gelu", quick_gelu)):
+            if value is not None:
+                options[key] = value
+    return semantify.get_scorer(name, **options)
+
+
+def build_model(plugin: str, *, model_path: str | None = None, **model_options: Any) -> MorphableModel:
+    """``semantify.get_model(plugin, ...)`` with only the options that were given (not None)."""
+    import semantify
+
+    options = {k: v for k, v in model_options.items() if v is not None}
+    if model_path is not None:
+        options["model_path"] = model_path
+    return semantify.get_model(plugin, **options)
+
+
+def generate(
+    out: str | Path,
+    *,
+    plugin: str,
+    space: str | None = None,
+    model_path: str | None = None,
+    model_options: dict[str, Any] | None = None,
+    samples: int = 3000,
+    views: str | Sequence[str] = "front,side",
+    renderer: str | None = None,
+    scorer: str = "clip",
+    clip_model: str | None = None,
+    clip_weights: str | None = None,
+    device: str | None = None,
+    quick_gelu: bool | None = None,
+    size: int = 224,
+    seed: int = 0,
+    shard: tuple[int, int] | str | None = None,
+    batch_size: int = DEFAULT_BATCH_SIZE,
+    save_images: bool = False,
+    progress: Progress | None = None,
+) -> Dataset:
+    """:func:`generate_dataset` from names, as ``semantify generate`` takes them.
+
+    ``renderer=None`` means ``soft`` for image scorers; for an image-free scorer (``measure``)
+    it means none (the contact sheet is drawn with ``soft``), a given name draws the pictures.
+    """
+    model = build_model(plugin, model_path=model_path, **(model_options or {}))
+    scorer_obj = build_scorer(scorer, clip_model=clip_model, clip_weights=clip_weights, device=device, quick_gelu=quick_gelu)
+    if renderer is None and scorer_obj.needs_images:
+        renderer = "soft"
+    shard_value = parse_shard(shard) if isinstance(shard, str) else shard
+    return generate_dataset(
+        out, model, space=space, samples=samples, views=views, renderer=renderer, scorer=scorer_obj,
+        size=size, seed=seed, shard=shard_value, batch_size=batch_size, save_images=save_images,
+        progress=progress,
+    )

@@ -1,0 +1,1 @@
+"""Scorers: ``clip`` (:mod:`semantify.scoring.clip`) and ``measure`` (:mod:`semantify.scoring.measure`)."""

@@ -1,0 +1,133 @@
+"""Renderers: what a user sees in the images (fixed camera, views, colours), soft and pyrender."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from semantify.interfaces import View
+from semantify.render import contact_sheet, model_cameras, parse_views
+
+SIZE = 96
+
+
+def silhouette(images: np.ndarray) -> np.ndarray:
+    """Pixels that are not the white background."""
+    return (images < 250).any(-1)
+
+
+def rows_covered(mask: np.ndarray) -> int:
+    return int(mask.any(-1).sum())
+
+
+def columns_covered(mask: np.ndarray) -> int:
+    return int(mask.any(-2).sum())
+
+
+@pytest.fixture(scope="module")
+def soft():
+    from semantify.render.soft import SoftRenderer
+
+    return SoftRenderer()
+
+
+@pytest.fixture(scope="module")
+def gl():
+    from semantify.errors import RendererError
+    from semantify.render.gl import PyrenderRenderer
+
+    try:
+        renderer = PyrenderRenderer()
+        renderer.render(np.zeros((1, 3, 3), np.float32), np.array([[0, 1, 2]]), [], 8)
+    except RendererError as exc:
+        pytest.skip(f"no offscreen OpenGL platform starts here: {exc}")
+    yield renderer
+    renderer.close()
+
+
+@pytest.fixture(params=["soft", "pyrender"])
+def renderer(request):
+    return request.getfixturevalue("soft" if request.param == "soft" else "gl")
+
+
+def test_renders_are_uint8_images_per_sample_and_view(renderer, toy_model):
+    cams = model_cameras(toy_model, "front,side,back")
+    images = renderer.render(toy_model.vertices(shape=np.zeros((2, 4))), toy_model.faces, cams, SIZE)
+    assert images.shape == (2, 3, SIZE, SIZE, 3) and images.dtype == np.uint8
+    assert (images[:, :, 0, 0] >= 250).all(), "the corners show the white background"
+    fill = silhouette(images).mean()
+    assert 0.05 < fill < 0.6, "the figure is drawn, framed inside the image"
+
+
+def test_taller_shape_covers_more_rows_because_the_camera_stays_fixed(renderer, toy_model):
+    cams = model_cameras(toy_model, "front,side")
+    coeffs = np.zeros((3, 4), np.float32)
+    coeffs[1, 0], coeffs[2, 0] = 1.5, -1.5  # the toy's first shape coefficient is height
+    images = renderer.render(toy_model.vertices(shape=coeffs), toy_model.faces, cams, SIZE)
+    for view in range(2):
+        neutral, tall, short = (rows_covered(silhouette(images[i, view])) for i in range(3))
+        assert tall > neutral + 2 > short + 4
+
+
+def test_side_view_is_the_figure_turned_a_quarter_about_up(renderer, toy_model):
+    cams = model_cameras(toy_model, "front,side")
+    coeffs = np.zeros((2, 4), np.float32)
+    coeffs[1, 3] = 2.0  # belly: a bump towards the front (+z)
+    images = renderer.render(toy_model.vertices(shape=coeffs), toy_model.faces, cams, SIZE)
+    front_gain = columns_covered(silhouette(images[1, 0])) - columns_covered(silhouette(images[0, 0]))
+    side_gain = columns_covered(silhouette(images[1, 1])) - columns_covered(silhouette(images[0, 1]))
+    assert side_gain >= 3, "a forward bump widens the side silhouette"
+    assert front_gain <= 1, "but not the front one"
+
+
+def test_vertex_colors_tint_the_mesh(renderer, toy_model):
+    cams = model_cameras(toy_model, "front")
+    red = np.tile(np.array([[220, 30, 30]], np.uint8), (toy_model.num_vertices, 1))
+    images = renderer.render(toy_model.vertices(), toy_model.faces, cams, SIZE, colors=red)
+    body = images[0, 0][silhouette(images[0, 0])].astype(float)
+    assert body[:, 0].mean() > 2 * body[:, 1].mean()
+
+
+def test_soft_and_pyrender_draw_the_same_silhouette(soft, gl, toy_model):
+    cams = model_cameras(toy_model, "front,side,30:20")
+    verts = toy_model.vertices(shape=np.array([[1.0, -1.0, 0.5, 1.0]], np.float32))
+    a = silhouette(soft.render(verts, toy_model.faces, cams, SIZE))
+    b = silhouette(gl.render(verts, toy_model.faces, cams, SIZE))
+    iou = (a & b).sum() / (a | b).sum()
+    assert iou > 0.93
+
+
+def test_pyrender_keeps_one_gl_context_for_a_run(gl, toy_model):
+    cams = model_cameras(toy_model, "front")
+    gl.render(toy_model.vertices(), toy_model.faces, cams, 32)
+    context = gl._renderer
+    gl.render(toy_model.vertices(shape=np.ones((3, 4))), toy_model.faces, cams, 32)
+    assert gl._renderer is context
+
+
+def test_soft_renderer_is_deterministic_and_batch_independent(soft, toy_model):
+    cams = model_cameras(toy_model, "front")
+    coeffs = np.random.default_rng(1).standard_normal((4, 4)).astype(np.float32)
+    together = soft.render(toy_model.vertices(shape=coeffs), toy_model.faces, cams, 64)
+    alone = soft.render(toy_model.vertices(shape=coeffs[2:3]), toy_model.faces, cams, 64)
+    np.testing.assert_array_equal(together[2], alone[0])
+
+
+def test_views_parse_by_name_and_by_angles():
+    views = parse_views("front,side,three-quarter,30:10")
+    assert [(v.azimuth, v.elevation) for v in views] == [(0, 0), (90, 0), (45, 0), (30, 10)]
+    assert parse_views([View("x", 10.0, 5.0)])[0].azimuth == 10.0
+
+
+def test_contact_sheet_places_each_sample_with_its_views_side_by_side():
+    images = np.zeros((5, 2, 10, 12, 3), np.uint8)
+    sheet = contact_sheet(images, columns=3, gap=2)
+    assert sheet.shape == (2 * (10 + 2) + 2, 3 * (2 * 12 + 2) + 2, 3)
+    assert (sheet[2:12, 2:26] < 200).all()  # the first sample's two views, drawn
+
+
+def test_renderers_are_registered_lazily(fresh_plugins):
+    import semantify
+
+    assert {"soft", "pyrender"} <= set(semantify.list_renderers())
+    assert semantify.get_renderer("soft", antialias=1).options()["antialias"] == 1

@@ -1,0 +1,195 @@
+"""Scorers: CLIP scores as open_clip computes them, and measures that are right in metres."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from semantify.errors import ScorerError
+
+
+# --------------------------------------------------------------------------------------------
+# measure
+# --------------------------------------------------------------------------------------------
+def cylinder(radius=0.1, height=1.0, segments=128, rings=21):
+    """A closed cylinder standing on y=0 (up +y), as a (V, 3) mesh with (F, 3) faces."""
+    angles = np.linspace(0, 2 * np.pi, segments, endpoint=False)
+    ys = np.linspace(0, height, rings)
+    side = np.array([[radius * np.sin(a), y, radius * np.cos(a)] for y in ys for a in angles])
+    verts = np.vstack([side, [[0, 0, 0], [0, height, 0]]])
+    bottom, top = len(side), len(side) + 1
+    faces = []
+    for i in range(rings - 1):
+        for j in range(segments):
+            a, b = i * segments + j, i * segments + (j + 1) % segments
+            c, d = a + segments, b + segments
+            faces += [[a, b, d], [a, d, c]]
+    for j in range(segments):
+        faces += [[bottom, (j + 1) % segments, j],
+                  [top, (rings - 1) * segments + j, (rings - 1) * segments + (j + 1) % segments]]
+    return verts.astype(np.float32), np.asarray(faces, np.int64)
+
+
+def test_measures_of_a_cylinder_match_its_formulas():
+    from semantify.scoring.measure import measure_meshes
+
+    v, f = cylinder(radius=0.1, height=1.0)
+    names = ("height", "width", "depth", "volume", "surface area", "waist girth")
+    m = dict(zip(names, measure_meshes(v[None], f, names=names)[0], strict=True))
+    polygon = 128 * 2 * 0.1 * math.sin(math.pi / 128)  # perimeter of the 128-gon
+    assert m["height"] == pytest.approx(1.0, abs=1e-6)
+    assert m["width"] == pytest.approx(0.2, abs=1e-3) and m["depth"] == pytest.approx(0.2, abs=1e-3)
+    assert m["waist girth"] == pytest.approx(polygon, rel=1e-4)
+    assert m["volume"] == pytest.approx(math.pi * 0.01, rel=2e-3)
+    assert m["surface area"] == pytest.approx(2 * math.pi * 0.1 + 2 * math.pi * 0.01, rel=2e-3)
+
+
+def test_girth_keeps_the_largest_loop_of_the_cut():
+    from semantify.scoring.measure import measure_meshes
+
+    big_v, big_f = cylinder(radius=0.15)
+    small_v, small_f = cylinder(radius=0.04)
+    small_v = small_v + np.array([0.5, 0, 0], np.float32)  # an "arm" beside the trunk
+    v = np.vstack([big_v, small_v])
+    f = np.vstack([big_f, small_f + len(big_v)])
+    girth = measure_meshes(v[None], f, names=("chest girth",))[0, 0]
+    assert girth == pytest.approx(2 * math.pi * 0.15, rel=1e-3)
+
+
+def test_measure_scorer_follows_the_models_axes(toy_model):
+    import semantify
+
+    scorer = semantify.get_scorer("measure")
+    scorer.bind(toy_model)
+    coeffs = np.zeros((2, 4), np.float32)
+    coeffs[1, 0] = 1.0  # taller
+    emb = scorer.embed_samples(vertices=toy_model.vertices(shape=coeffs))
+    scores = scorer.scores(emb, ["height", "Waist_Girth"])
+    assert scores[0, 0] == pytest.approx(1.7, abs=1e-4)  # the toy stands 1.7 m
+    assert scores[1, 0] > scores[0, 0] + 0.03
+    assert scores[0, 1] == pytest.approx(scores[1, 1], rel=0.02), "height barely changes the girth"
+
+
+def test_an_unknown_measure_names_the_vocabulary():
+    import semantify
+
+    with pytest.raises(ScorerError, match="waist girth"):
+        semantify.get_scorer("measure").embed_descriptors(["fat"])
+
+
+def test_every_measure_is_documented():
+    from pathlib import Path
+
+    from semantify.scoring.measure import MEASURES
+
+    doc = (Path(__file__).parents[1] / "docs" / "datasets.md").read_text(encoding="utf-8")
+    missing = [m for m in MEASURES if f"`{m}`" not in doc]
+    assert not missing, f"docs/datasets.md does not define {missing}"
+
+
+# --------------------------------------------------------------------------------------------
+# clip
+# --------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def clip_scorer(tiny_clip):
+    import semantify
+
+    return semantify.get_scorer("clip", model=tiny_clip.model, weights=tiny_clip.weights)
+
+
+def direct_open_clip(tiny_clip, weights=None):
+    """The tiny model as open_clip itself loads it (model, its inference preprocess, tokenizer)."""
+    import open_clip
+
+    open_clip.add_model_config(tiny_clip.model)
+    name = tiny_clip.model.rsplit("/", 1)[-1].removesuffix(".json")
+    model, _, preprocess = open_clip.create_model_and_transforms(name, pretrained=weights or tiny_clip.weights)
+    return model.eval(), preprocess, open_clip.get_tokenizer(name)
+
+
+def test_clip_image_embeddings_equal_open_clip_on_the_same_images(clip_scorer, tiny_clip):
+    import torch
+    from PIL import Image
+
+    model, preprocess, _ = direct_open_clip(tiny_clip)
+    rng = np.random.default_rng(0)
+    for size in (tiny_clip.image_size, 80):  # the fast path, and open_clip's resize path
+        images = rng.integers(0, 256, (3, 2, size, size, 3), dtype=np.uint8)
+        ours = clip_scorer.embed_samples(images=images)
+        x = torch.stack([preprocess(Image.fromarray(im)) for im in images.reshape(-1, size, size, 3)])
+        with torch.no_grad():
+            ref = torch.nn.functional.normalize(model.encode_image(x), dim=-1).numpy()
+        np.testing.assert_allclose(ours.reshape(6, -1), ref, atol=1e-5)
+
+
+def test_clip_score_is_logit_scale_times_cosine(clip_scorer, tiny_clip):
+    import torch
+
+    model, _, tokenizer = direct_open_clip(tiny_clip)
+    images = np.random.default_rng(1).integers(0, 256, (2, 1, 64, 64, 3), dtype=np.uint8)
+    emb = clip_scorer.embed_samples(images=images)
+    scores = clip_scorer.scores(emb, ["tall", "fat"])
+    with torch.no_grad():
+        text = torch.nn.functional.normalize(model.encode_text(tokenizer(["tall", "fat"])), dim=-1).numpy()
+        scale = model.logit_scale.exp().item()
+    np.testing.assert_allclose(scores, scale * emb[:, 0] @ text.T, rtol=1e-4, atol=1e-4)
+
+
+def test_template_ensemble_averages_normalised_prompts(clip_scorer):
+    templates = ["a photo of a {} person", "a render of a {} body"]
+    ensemble = clip_scorer.embed_descriptors(["tall"], templates)[0]
+    each = clip_scorer.encode_texts([t.format("tall") for t in templates])
+    mean = each.mean(0)
+    np.testing.assert_allclose(ensemble, mean / np.linalg.norm(mean), atol=1e-6)
+    assert not np.allclose(ensemble, clip_scorer.embed_descriptors(["tall"])[0], atol=1e-3)
+
+
+def test_openai_weights_get_quick_gelu(tiny_clip, tmp_path):
+    import shutil
+
+    import open_clip
+
+    import semantify
+
+    named = tmp_path / "tiny-openai.safetensors"
+    shutil.copyfile(tiny_clip.weights, named)
+    scorer = semantify.get_scorer("clip", model=tiny_clip.model, weights=str(named))
+    assert scorer.quick_gelu is True
+    acts = {type(m).__name__ for m in scorer._model.modules()}
+    assert "QuickGELU" in acts
+    plain = semantify.get_scorer("clip", model=tiny_clip.model, weights=tiny_clip.weights)
+    assert "QuickGELU" not in {type(m).__name__ for m in plain._model.modules()}
+    assert open_clip.get_pretrained_cfg("ViT-B-32", "openai").get("quick_gelu") is True
+
+
+def test_uncached_weights_offline_raise_one_clear_error(monkeypatch, tmp_path):
+    import huggingface_hub.constants
+
+    import semantify
+    import semantify.scoring.clip as clip_module
+
+    monkeypatch.setattr(clip_module, "_online", lambda *a, **k: False)  # this machine is offline
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_CACHE", str(tmp_path / "empty-cache"))
+    monkeypatch.setenv("HOME", str(tmp_path))
+    with pytest.raises(ScorerError, match="--clip-weights FILE") as info:
+        semantify.get_scorer("clip", model="ViT-B-32", weights="openai")
+    assert "\n" not in str(info.value)
+
+
+def test_weights_that_do_not_fit_the_config_raise_a_scorer_error(tiny_clip, tmp_path):
+    import semantify
+    from tests.fixtures.clip import make_tiny_clip
+
+    other = make_tiny_clip(tmp_path, image_size=32)
+    bad_config = tmp_path / "wider.json"
+    import json
+
+    cfg = json.loads(open(other.model).read())
+    cfg["embed_dim"] = 48
+    bad_config.write_text(json.dumps(cfg))
+    with pytest.raises(ScorerError, match="cannot load CLIP"):
+        semantify.get_scorer("clip", model=str(bad_config), weights=tiny_clip.weights)
+    with pytest.raises(ScorerError, match="does not exist"):
+        semantify.get_scorer("clip", model=tiny_clip.model, weights=str(tmp_path / "missing.safetensors"))
