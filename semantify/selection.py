@@ -1,0 +1,646 @@
+"""Descriptor selection: a few descriptors that cover the shape space and are least entangled.
+
+The paper's algorithm (PAPER_NOTES.md, "Method" 4), one small function per step:
+
+1. :func:`cluster_features` + :func:`choose_clusters`: K-means on the sample embeddings
+   (averaged over views), K chosen by silhouette score over ``k_range`` (default 2..10), seeded.
+2. :func:`vote_matrix`: every sample votes for its ``top`` (5) best-scoring descriptors; the
+   votes are summed per cluster and divided by the cluster's size.
+3. :func:`assign_clusters`: each descriptor goes to the cluster with most votes. A descriptor
+   no sample voted for is dropped ("no votes"): it is never among any sample's best matches,
+   so it describes none of them well; it can still come back through ``num_descriptors`` or
+   ``include``.
+4. :func:`greedy_pick` per cluster: descriptors sorted by score variance (descending); take
+   the first, drop the rest that are its synonyms or antonyms or whose |correlation| with it
+   exceeds the threshold; repeat until the list is empty.
+5. The clusters' picks are merged, sorted by variance and filtered again the same way.
+6. :func:`meet_count`: a requested count is met by cutting the lowest-variance picks or adding
+   back dropped descriptors in variance order (flat ones and synonyms/antonyms of a pick
+   last); ``include`` words are always kept.
+
+Besides the paper: a descriptor whose score standard deviation is below ``flat_ratio`` (1%) of
+the largest is dropped as "flat" (it does not respond to the shape), and the default threshold,
+the median of all pairwise |r|, is never below ``min_threshold`` (0.3), so that unrelated
+descriptors (|r| near 0) are not taken for correlated ones. Correlations and variances are
+computed on scores averaged over views. See ``docs/selection.md``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from semantify.errors import SelectionError
+
+DEFAULT_K_RANGE = (2, 10)
+TOP_VOTES = 5
+FLAT_RATIO = 0.01
+MIN_THRESHOLD = 0.3
+
+
+# --------------------------------------------------------------------------------------------
+# Checks
+# --------------------------------------------------------------------------------------------
+def check_scores(scores: np.ndarray, descriptors: Sequence[str]) -> np.ndarray:
+    """``(N, K)`` float64 scores; one-line :class:`SelectionError` for wrong shapes or NaN."""
+    s = np.asarray(scores, np.float64)
+    if s.ndim != 2 or s.shape[1] != len(descriptors):
+        raise SelectionError(f"scores must be (samples, {len(descriptors)} descriptors), got shape {s.shape}")
+    if len(set(descriptors)) != len(descriptors):
+        dup = next(d for d in descriptors if list(descriptors).count(d) > 1)
+        raise SelectionError(f"descriptor {dup!r} appears twice; keep one")
+    bad = ~np.isfinite(s)
+    if bad.any():
+        col = int(np.nonzero(bad.any(0))[0][0])
+        row = int(np.nonzero(bad[:, col])[0][0])
+        raise SelectionError(
+            f"scores of {descriptors[col]!r} contain {int(bad[:, col].sum())} NaN/inf values "
+            f"(first at sample row {row}); regenerate the dataset or drop those samples"
+        )
+    return s
+
+
+def parse_k_range(text: str | Sequence[int]) -> tuple[int, int]:
+    """``"2..10"``, ``"4"`` or ``(2, 10)`` -> ``(2, 10)``; both ends included."""
+    if isinstance(text, str):
+        parts = text.replace("-", "..").split("..") if ".." in text or "-" in text else [text, text]
+        try:
+            lo, hi = (int(p) for p in parts)
+        except ValueError:
+            raise SelectionError(f"k range {text!r} is not LOW..HIGH, e.g. 2..10") from None
+    else:
+        lo, hi = (int(v) for v in text)
+    if lo < 2 or hi < lo:
+        raise SelectionError(f"k range {lo}..{hi} is invalid; clusters need 2 <= low <= high, e.g. 2..10")
+    return lo, hi
+
+
+# --------------------------------------------------------------------------------------------
+# 1. Clusters
+# --------------------------------------------------------------------------------------------
+def cluster_features(embeddings: np.ndarray) -> np.ndarray:
+    """``(N, n_views, E)`` (or ``(N, E)``) embeddings -> ``(N, E)`` features for K-means.
+
+    Views are averaged. Embeddings that are unit vectors (CLIP) are averaged as unit vectors and
+    renormalised, so K-means works on cosine geometry; others (measurements in their own units)
+    are standardised per column so that no unit dominates.
+    """
+    e = np.asarray(embeddings, np.float64)
+    if e.ndim == 2:
+        e = e[:, None]
+    if e.ndim != 3:
+        raise SelectionError(f"embeddings must be (samples, views, dim), got shape {e.shape}")
+    if not np.isfinite(e).all():
+        raise SelectionError("embeddings contain NaN/inf values; regenerate the dataset")
+    norms = np.linalg.norm(e, axis=-1)
+    if np.allclose(norms, 1.0, atol=1e-3):
+        f = e.mean(1)
+        return f / np.maximum(np.linalg.norm(f, axis=1, keepdims=True), 1e-12)
+    f = e.mean(1)
+    std = f.std(0)
+    return (f - f.mean(0)) / np.where(std > 1e-12, std, 1.0)
+
+
+@dataclass
+class Clusters:
+    """K-means result: ``labels`` (N,), the chosen ``k`` and the silhouette score per k tried."""
+
+    k: int
+    labels: np.ndarray
+    silhouette: dict[int, float]
+
+    def sizes(self) -> list[int]:
+        return np.bincount(self.labels, minlength=self.k).tolist()
+
+
+def choose_clusters(
+    features: np.ndarray,
+    k_range: tuple[int, int] = DEFAULT_K_RANGE,
+    seed: int = 0,
+    silhouette_samples: int = 2000,
+) -> Clusters:
+    """K-means for each k in ``k_range`` (clipped to N-1); the k with the best silhouette wins.
+
+    Raises :class:`SelectionError` when there are fewer samples than the smallest k + 1.
+    """
+    from sklearn.cluster import KMeans
+    from sklearn.metrics import silhouette_score
+
+    x = np.asarray(features, np.float64)
+    lo, hi = parse_k_range(k_range)
+    n = len(x)
+    if n < lo + 1:
+        raise SelectionError(
+            f"{n} samples are too few for {lo} clusters (silhouette needs at least {lo + 1}); "
+            "generate more samples or lower --k-range"
+        )
+    hi = min(hi, n - 1)
+    best: Clusters | None = None
+    scores: dict[int, float] = {}
+    for k in range(lo, hi + 1):
+        labels = KMeans(n_clusters=k, n_init=4, random_state=seed).fit_predict(x)
+        if len(np.unique(labels)) < 2:  # all samples identical
+            scores[k] = -1.0
+            continue
+        sample = min(n, silhouette_samples)
+        scores[k] = float(silhouette_score(x, labels, sample_size=sample if sample < n else None, random_state=seed))
+        if best is None or scores[k] > scores[best.k]:
+            best = Clusters(k, labels.astype(np.int64), scores)
+    if best is None:
+        raise SelectionError("the samples' embeddings are all identical; nothing to cluster (check the renderer)")
+    best.silhouette = scores
+    return best
+
+
+# --------------------------------------------------------------------------------------------
+# 2-3. Votes and assignment
+# --------------------------------------------------------------------------------------------
+def standardise(scores: np.ndarray) -> np.ndarray:
+    """Per-descriptor z-scores (a constant column stays zero)."""
+    s = np.asarray(scores, np.float64)
+    std = s.std(0)
+    return (s - s.mean(0)) / np.where(std > 1e-12, std, 1.0)
+
+
+def vote_matrix(scores: np.ndarray, labels: np.ndarray, k: int, top: int = TOP_VOTES) -> np.ndarray:
+    """``(k, K)`` votes: each sample votes for its ``top`` best-scoring descriptors; per cluster,
+    votes are summed and divided by the cluster's size (so each entry is in [0, 1])."""
+    s = np.asarray(scores, np.float64)
+    top = min(int(top), s.shape[1])
+    best = np.argsort(-s, axis=1, kind="stable")[:, :top]
+    onehot = np.zeros_like(s)
+    np.put_along_axis(onehot, best, 1.0, axis=1)
+    votes = np.zeros((k, s.shape[1]))
+    np.add.at(votes, np.asarray(labels), onehot)
+    sizes = np.bincount(labels, minlength=k).astype(np.float64)
+    return votes / np.maximum(sizes, 1.0)[:, None]
+
+
+def assign_clusters(votes: np.ndarray, scores: np.ndarray | None = None, labels: np.ndarray | None = None) -> np.ndarray:
+    """``(K,)`` cluster per descriptor (the most votes), ``-1`` for a descriptor with no votes.
+
+    Ties (e.g. every descriptor in every sample's top 5 when there are 5 or fewer) go to the
+    cluster where the descriptor's mean z-score is highest, when scores and labels are given.
+    """
+    v = np.asarray(votes, np.float64)
+    out = np.full(v.shape[1], -1, np.int64)
+    z_means = None
+    if scores is not None and labels is not None:
+        z = standardise(scores)
+        z_means = np.stack([z[labels == c].mean(0) if (labels == c).any() else np.full(z.shape[1], -np.inf)
+                            for c in range(v.shape[0])])
+    for j in range(v.shape[1]):
+        col = v[:, j]
+        if col.max() <= 0:
+            continue
+        tied = np.nonzero(np.isclose(col, col.max()))[0]
+        if len(tied) > 1 and z_means is not None:
+            out[j] = int(tied[np.argmax(z_means[tied, j])])
+        else:
+            out[j] = int(tied[0])
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# 4. Variance, correlation, relations, the greedy pick
+# --------------------------------------------------------------------------------------------
+def correlation_matrix(scores: np.ndarray) -> np.ndarray:
+    """``(K, K)`` Pearson correlation of score columns; a constant column correlates 0 (1 with itself)."""
+    s = np.asarray(scores, np.float64)
+    c = s - s.mean(0)
+    norm = np.linalg.norm(c, axis=0)
+    ok = norm > 1e-12
+    c = c / np.where(ok, norm, 1.0)
+    r = np.clip(c.T @ c, -1.0, 1.0)
+    r[~ok, :] = 0.0
+    r[:, ~ok] = 0.0
+    np.fill_diagonal(r, 1.0)
+    return r
+
+
+def median_threshold(corr: np.ndarray, min_threshold: float = MIN_THRESHOLD) -> float:
+    """The median of all pairwise |r| (upper triangle), but at least ``min_threshold``."""
+    r = np.abs(np.asarray(corr))
+    iu = np.triu_indices(len(r), 1)
+    med = float(np.median(r[iu])) if len(iu[0]) else 0.0
+    return max(med, float(min_threshold))
+
+
+@dataclass
+class Relations:
+    """Synonym and antonym pairs among descriptors, and where they came from."""
+
+    synonyms: set[frozenset[str]] = field(default_factory=set)
+    antonyms: set[frozenset[str]] = field(default_factory=set)
+    sources: list[str] = field(default_factory=list)
+
+    def relation(self, a: str, b: str) -> str | None:
+        pair = frozenset((a, b))
+        if pair in self.antonyms:
+            return "antonym"
+        if pair in self.synonyms:
+            return "synonym"
+        return None
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "sources": self.sources,
+            "synonyms": sorted(sorted(p) for p in self.synonyms),
+            "antonyms": sorted(sorted(p) for p in self.antonyms),
+        }
+
+
+def find_relations(
+    descriptors: Sequence[str],
+    synonyms: Iterable[Sequence[str]] = (),
+    antonyms: Iterable[Sequence[str]] = (),
+    use_wordnet: bool = True,
+) -> Relations:
+    """Pairs declared by the descriptor set plus WordNet's (when a database is found)."""
+    names = {d.lower(): d for d in descriptors}
+    rel = Relations()
+
+    def add(kind: set, a: str, b: str) -> None:
+        a2, b2 = names.get(a.lower()), names.get(b.lower())
+        if a2 and b2 and a2 != b2:
+            kind.add(frozenset((a2, b2)))
+
+    declared = 0
+    for a, b in synonyms:
+        add(rel.synonyms, a, b)
+        declared += 1
+    for a, b in antonyms:
+        add(rel.antonyms, a, b)
+        declared += 1
+    rel.sources.append(f"pairs declared by the descriptor set ({declared})")
+    if use_wordnet:
+        from semantify.wordnet import open_wordnet, relations
+
+        opened = open_wordnet()
+        if opened is None:
+            rel.sources.append("WordNet not found (install nltk and a WordNet database, e.g. apt-get install wordnet-base)")
+        else:
+            reader, where = opened
+            found = relations(reader, descriptors)
+            for a, b in found["synonyms"]:
+                add(rel.synonyms, a, b)
+            for a, b in found["antonyms"]:
+                add(rel.antonyms, a, b)
+            rel.sources.append(where)
+    else:
+        rel.sources.append("WordNet not used (turned off)")
+    return rel
+
+
+def greedy_pick(
+    order: Sequence[int],
+    corr: np.ndarray,
+    names: Sequence[str],
+    threshold: float,
+    relations: Relations | None = None,
+    forced: Iterable[int] = (),
+) -> tuple[list[int], dict[int, str]]:
+    """The paper's greedy filter over descriptor indices in ``order`` (highest variance first).
+
+    Forced indices are taken first, in the order given, and never dropped. Returns the kept
+    indices (in pick order) and ``{dropped index: reason}``.
+    """
+    forced = list(dict.fromkeys(forced))
+    queue = forced + [i for i in order if i not in set(forced)]
+    kept: list[int] = []
+    dropped: dict[int, str] = {}
+    while queue:
+        head = queue.pop(0)
+        kept.append(head)
+        rest = []
+        for j in queue:
+            if j in forced:
+                rest.append(j)
+                continue
+            kind = relations.relation(names[head], names[j]) if relations else None
+            if kind:
+                dropped[j] = f"{kind} of {names[head]}"
+            elif abs(corr[head, j]) > threshold:
+                dropped[j] = f"correlated with {names[head]} at r={corr[head, j]:.2f}"
+            else:
+                rest.append(j)
+        queue = rest
+    return kept, dropped
+
+
+def meet_count(
+    kept: Sequence[int],
+    variance: np.ndarray,
+    candidates: Sequence[int],
+    count: int | None,
+    forced: Iterable[int] = (),
+    last: Iterable[int] = (),
+) -> tuple[list[int], list[int], list[int]]:
+    """Cut the lowest-variance picks or add back other candidates by variance to reach ``count``.
+
+    Candidates in ``last`` (synonyms/antonyms of picks, flat ones) are added back only after
+    all others. Returns ``(selected, cut, added)``. Forced indices are never cut.
+    """
+    last = set(last)
+    forced = list(forced)
+    selected = list(kept)
+    if count is None:
+        return selected, [], []
+    if count < len(forced):
+        raise SelectionError(f"{len(forced)} descriptors are forced in with --include but only {count} asked for")
+    cut: list[int] = []
+    added: list[int] = []
+    if len(selected) > count:
+        removable = sorted((i for i in selected if i not in forced), key=lambda i: variance[i])
+        cut = removable[: len(selected) - count]
+        selected = [i for i in selected if i not in cut]
+    elif len(selected) < count:
+        pool = sorted((i for i in candidates if i not in selected), key=lambda i: (i in last, -variance[i]))
+        added = pool[: count - len(selected)]
+        selected += added
+    return selected, cut, added
+
+
+# --------------------------------------------------------------------------------------------
+# The whole selection
+# --------------------------------------------------------------------------------------------
+@dataclass
+class SelectionResult:
+    """What :func:`select_descriptors` returns; ``report`` is what ``selection.json`` holds."""
+
+    selected: list[str]
+    report: dict[str, Any]
+    candidates: list[str]
+    correlation: np.ndarray
+    clusters: Clusters
+    features: np.ndarray
+    assignment: np.ndarray
+
+    def write(self, folder: str | Path, plots: bool = True) -> dict[str, Path]:
+        """Write ``selection.json`` (+ ``correlation.png`` and ``clusters.png``) atomically."""
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        out = {"selection.json": folder / "selection.json"}
+        _write_json(out["selection.json"], self.report)
+        if plots:
+            out["correlation.png"] = plot_correlation(self, folder / "correlation.png")
+            out["clusters.png"] = plot_clusters(self, folder / "clusters.png")
+        return out
+
+
+def select_descriptors(
+    scores: np.ndarray,
+    descriptors: Sequence[str],
+    embeddings: np.ndarray,
+    *,
+    num_descriptors: int | None = None,
+    include: Sequence[str] = (),
+    threshold: float | str = "median",
+    min_threshold: float = MIN_THRESHOLD,
+    k_range: tuple[int, int] | str = DEFAULT_K_RANGE,
+    top: int = TOP_VOTES,
+    flat_ratio: float = FLAT_RATIO,
+    synonyms: Iterable[Sequence[str]] = (),
+    antonyms: Iterable[Sequence[str]] = (),
+    use_wordnet: bool = True,
+    standardise_votes: bool = False,
+    rank_by: str = "variance",
+    seed: int = 0,
+    progress: Callable[[str], None] | None = None,
+) -> SelectionResult:
+    """Run the whole selection on ``(N, K)`` scores (averaged over views) and ``(N, views, E)``
+    embeddings.
+
+    For scorers whose descriptors are in different units (measurements: metres, m^2, m^3),
+    ``standardise_votes`` ranks z-scores rather than raw scores when voting, and
+    ``rank_by="relative"`` orders descriptors by their squared coefficient of variation
+    (variance / mean^2, unit-free) instead of the paper's raw score variance.
+    """
+    if rank_by not in ("variance", "relative"):
+        raise SelectionError(f"rank_by must be 'variance' or 'relative', not {rank_by!r}")
+    names = [str(d) for d in descriptors]
+    s = check_scores(scores, names)
+    if len(embeddings) != len(s):
+        raise SelectionError(f"{len(s)} score rows for {len(embeddings)} embeddings; they must match")
+    missing = [w for w in include if w not in names]
+    if missing:
+        raise SelectionError(f"--include {missing[0]!r} is not among the descriptors scored: {', '.join(names)}")
+    forced = [names.index(w) for w in dict.fromkeys(include)]
+    if num_descriptors is not None and num_descriptors < 1:
+        raise SelectionError(f"--num-descriptors must be at least 1, got {num_descriptors}")
+    if num_descriptors is not None and num_descriptors > len(names):
+        raise SelectionError(f"--num-descriptors {num_descriptors} is more than the {len(names)} candidates")
+
+    def step(msg: str) -> None:
+        if progress is not None:
+            progress(msg)
+
+    step("clustering samples")
+    features = cluster_features(embeddings)
+    clusters = choose_clusters(features, parse_k_range(k_range), seed=seed)
+    step("voting")
+    vote_scores = standardise(s) if standardise_votes else s
+    votes = vote_matrix(vote_scores, clusters.labels, clusters.k, top=top)
+    assignment = assign_clusters(votes, s, clusters.labels)
+    raw_variance = s.var(0)
+    if rank_by == "relative":
+        variance = raw_variance / np.maximum(s.mean(0) ** 2, 1e-24)
+    else:
+        variance = raw_variance
+    corr = correlation_matrix(s)
+    if isinstance(threshold, str):
+        if threshold != "median":
+            raise SelectionError(f"threshold must be a number in (0, 1] or 'median', not {threshold!r}")
+        thr = median_threshold(corr, min_threshold)
+        thr_rule = f"median of pairwise |r|, at least {min_threshold}"
+    else:
+        thr = float(threshold)
+        if not 0.0 < thr <= 1.0:
+            raise SelectionError(f"threshold must be in (0, 1], got {thr}")
+        thr_rule = "given"
+    step("synonyms and antonyms")
+    relations = find_relations(names, synonyms, antonyms, use_wordnet)
+
+    reasons: dict[int, str] = {}
+    stage: dict[int, str] = {}
+    spread = np.sqrt(variance)
+    flat_limit = flat_ratio * float(spread.max()) if len(spread) else 0.0
+    eligible: list[int] = []
+    for i in range(len(names)):
+        if i in forced:
+            eligible.append(i)
+        elif spread[i] <= flat_limit:
+            what = "score standard deviation" if rank_by == "variance" else "coefficient of variation"
+            reasons[i] = f"flat: {what} {spread[i]:.3g} is below {flat_ratio:.0%} of the largest ({spread.max():.3g})"
+            stage[i] = "variance"
+        elif assignment[i] < 0:
+            reasons[i] = f"no votes: never among any sample's top {min(top, len(names))} descriptors"
+            stage[i] = "votes"
+        else:
+            eligible.append(i)
+
+    def by_variance(idx: Iterable[int]) -> list[int]:
+        return sorted(idx, key=lambda i: (-variance[i], i))
+
+    step("greedy pick per cluster")
+    cluster_picks: dict[int, list[int]] = {}
+    for c in range(clusters.k):
+        members = [i for i in eligible if assignment[i] == c and i not in forced]
+        kept, dropped = greedy_pick(by_variance(members), corr, names, thr, relations)
+        cluster_picks[c] = kept
+        for i, why in dropped.items():
+            reasons[i], stage[i] = why, "cluster"
+    merged = by_variance({i for ks in cluster_picks.values() for i in ks})
+    kept, dropped = greedy_pick(merged, corr, names, thr, relations, forced=forced)
+    for i, why in dropped.items():
+        reasons[i], stage[i] = why, "merge"
+    # forced descriptors without a cluster
+    for i in forced:
+        if i not in kept:
+            kept.append(i)
+    # add-back prefers descriptors dropped for correlation (or no votes) over flat ones and
+    # synonyms/antonyms of a pick, which would give two sliders for one word or its opposite
+    related = {i for i in range(len(names)) for k in kept if relations.relation(names[i], names[k])}
+    last = related | {i for i, st in stage.items() if st == "variance"}
+    selected, cut, added = meet_count(kept, variance, by_variance(range(len(names))), num_descriptors, forced, last)
+    for i in cut:
+        reasons[i], stage[i] = f"cut to meet --num-descriptors {num_descriptors} (lowest variance)", "count"
+    for i in added:
+        reasons[i] = f"added back to meet --num-descriptors {num_descriptors} (was: {reasons.get(i, '?')})"
+        stage[i] = "count"
+    for i in selected:
+        if i in forced:
+            reasons[i], stage[i] = "forced in with --include", "include"
+        elif i not in added:
+            reasons[i], stage[i] = "kept", "merge"
+    # order the result by variance (forced first) for a stable slider order
+    selected = [i for i in forced] + by_variance(i for i in selected if i not in forced)
+
+    candidates_report = []
+    for i, name in enumerate(names):
+        c = int(assignment[i])
+        candidates_report.append(
+            {
+                "descriptor": name,
+                "cluster": c if c >= 0 else None,
+                "votes": float(votes[c, i]) if c >= 0 else 0.0,
+                "votes_per_cluster": [round(float(v), 6) for v in votes[:, i]],
+                "variance": float(raw_variance[i]),
+                "rank_value": float(variance[i]),
+                "mean": float(s[:, i].mean()),
+                "kept": i in selected,
+                "stage": stage.get(i, ""),
+                "reason": reasons.get(i, ""),
+            }
+        )
+    report = {
+        "format": "semantify-selection",
+        "format_version": 1,
+        "selected": [names[i] for i in selected],
+        "samples": int(len(s)),
+        "clusters": {
+            "k": clusters.k,
+            "k_range": list(parse_k_range(k_range)),
+            "silhouette": {str(k): v for k, v in clusters.silhouette.items()},
+            "sizes": clusters.sizes(),
+            "features": "embeddings averaged over views",
+        },
+        "votes": {"top": min(top, len(names)), "standardised": bool(standardise_votes), "normalised_by": "cluster size"},
+        "threshold": {"value": thr, "rule": thr_rule, "uses": "absolute Pearson correlation |r| of scores averaged over views"},
+        "flat_ratio": flat_ratio,
+        "rank_by": "score variance" if rank_by == "variance" else "relative variance (variance / mean^2)",
+        "relations": relations.to_json(),
+        "cluster_picks": {str(c): [names[i] for i in v] for c, v in cluster_picks.items()},
+        "num_descriptors": num_descriptors,
+        "include": list(dict.fromkeys(include)),
+        "candidates": candidates_report,
+        "correlation": {"descriptors": names, "r": np.round(corr, 4).tolist()},
+    }
+    return SelectionResult([names[i] for i in selected], report, names, corr, clusters, features, assignment)
+
+
+# --------------------------------------------------------------------------------------------
+# Files and plots
+# --------------------------------------------------------------------------------------------
+def _write_json(path: Path, data: Mapping[str, Any]) -> None:
+    import json
+    import os
+
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def _save_figure(fig: Any, path: Path) -> Path:
+    import os
+
+    import matplotlib.pyplot as plt
+
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.png")
+    fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
+def plot_correlation(result: SelectionResult, path: str | Path) -> Path:
+    """A heatmap of the candidates' score correlations; selected descriptors in bold."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = result.candidates
+    n = len(names)
+    size = max(4.0, 0.38 * n + 2.0)
+    fig, ax = plt.subplots(figsize=(size + 1.0, size))
+    im = ax.imshow(result.correlation, vmin=-1, vmax=1, cmap="RdBu_r")
+    ax.set_xticks(range(n), names, rotation=60, ha="right", fontsize=8)
+    ax.set_yticks(range(n), names, fontsize=8)
+    chosen = set(result.selected)
+    for lab in [*ax.get_xticklabels(), *ax.get_yticklabels()]:
+        if lab.get_text() in chosen:
+            lab.set_fontweight("bold")
+            lab.set_color("darkgreen")
+    if n <= 20:
+        for i in range(n):
+            for j in range(n):
+                ax.text(j, i, f"{result.correlation[i, j]:.2f}", ha="center", va="center", fontsize=6)
+    fig.colorbar(im, ax=ax, fraction=0.046, label="Pearson r")
+    ax.set_title(f"score correlation (selected in green); threshold |r| > {result.report['threshold']['value']:.2f}")
+    return _save_figure(fig, Path(path))
+
+
+def plot_clusters(result: SelectionResult, path: str | Path) -> Path:
+    """The samples in 2-D (PCA of the clustering features), coloured by cluster, with the
+    descriptors each cluster was assigned."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = result.features - result.features.mean(0)
+    if x.shape[1] >= 2:
+        _, _, vt = np.linalg.svd(x, full_matrices=False)
+        xy = x @ vt[:2].T
+    else:
+        xy = np.concatenate([x, np.zeros_like(x)], 1)
+    labels = result.clusters.labels
+    fig, ax = plt.subplots(figsize=(7, 6))
+    cmap = plt.get_cmap("tab10")
+    for c in range(result.clusters.k):
+        m = labels == c
+        words = [result.candidates[i] for i in np.nonzero(result.assignment == c)[0]]
+        text = ", ".join(words[:6]) + ("..." if len(words) > 6 else "")
+        ax.scatter(xy[m, 0], xy[m, 1], s=6, color=cmap(c % 10), label=f"{c} ({int(m.sum())}): {text}")
+    ax.set_xlabel("PC 1")
+    ax.set_ylabel("PC 2")
+    sil = result.clusters.silhouette.get(result.clusters.k, math.nan)
+    ax.set_title(f"K-means clusters, k={result.clusters.k} (silhouette {sil:.2f})")
+    ax.legend(fontsize=7, loc="best", markerscale=2)
+    return _save_figure(fig, Path(path))
