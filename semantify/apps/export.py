@@ -1,0 +1,262 @@
+"""Export the mesh a bundle gives for some slider values, with the parameters beside it.
+
+The mesh is the one the sliders show: descriptor values (missing ones take the bundle's
+defaults) go through the mapper to coefficients; ``raw`` overrides set single coefficients
+afterwards (the raw-coefficient mode of the sliders); the model turns the coefficients into
+vertices, optionally in one of its named poses.
+
+Files are written with trimesh, with ``process=False`` so the vertex order and count stay
+exactly those of the model (a user can index vertices of the exported file as the model's).
+Every file is written to a temporary name in the same folder and renamed, so nothing
+half-written is left behind; an existing file is only replaced when ``overwrite`` is given.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from semantify.errors import InputError
+
+MESH_FORMATS = ("obj", "ply", "glb")
+
+
+# --------------------------------------------------------------------------------------------
+# Parsing user input
+# --------------------------------------------------------------------------------------------
+def parse_assignments(items: Sequence[str], option: str = "--set") -> dict[str, float]:
+    """``["fat=30", "long legs=25"]`` -> ``{"fat": 30.0, "long legs": 25.0}``.
+
+    The name may contain spaces and ``=`` (the value is after the last ``=``).
+    """
+    out: dict[str, float] = {}
+    for item in items:
+        name, sep, value = str(item).rpartition("=")
+        name = name.strip()
+        if not sep or not name:
+            raise InputError(f"{option} {item!r} is not NAME=VALUE; write e.g. {option} \"long legs\"=25")
+        try:
+            out[name] = float(value)
+        except ValueError:
+            raise InputError(f"{option} {item!r}: {value.strip()!r} is not a number") from None
+        if not np.isfinite(out[name]):
+            raise InputError(f"{option} {item!r}: the value must be a finite number")
+    return out
+
+
+def coefficient_names(bundle: Any) -> list[str]:
+    """Names of the bundle's coefficients, e.g. ``["shape0", ...]`` or a space's labels."""
+    space = bundle.model.spaces[bundle.space]
+    return space.coefficient_names()
+
+
+def coefficient_index(bundle: Any, name: str | int) -> int:
+    """Index of one coefficient, given as a label, as ``<space><i>`` (``shape3``, ``betas3``) or as ``i``."""
+    names = coefficient_names(bundle)
+    dim = len(names)
+    if isinstance(name, (int, np.integer)):
+        index = int(name)
+    else:
+        text = str(name).strip()
+        lowered = [n.lower() for n in names]
+        if text.lower() in lowered:
+            return lowered.index(text.lower())
+        digits = text.lstrip("abcdefghijklmnopqrstuvwxyz_ABCDEFGHIJKLMNOPQRSTUVWXYZ")
+        prefix = text[: len(text) - len(digits)].lower()
+        allowed = {"", bundle.space.lower(), "beta", "betas", "coefficient", "c"}
+        if not digits.isdigit() or prefix not in allowed:
+            raise InputError(
+                f"the bundle's {bundle.space!r} space has no coefficient {text!r}; "
+                f"its coefficients: {', '.join(names)} (or {bundle.space}0..{bundle.space}{dim - 1})"
+            )
+        index = int(digits)
+    if not 0 <= index < dim:
+        raise InputError(f"coefficient index {index} is out of range; the {bundle.space!r} space has {dim} (0..{dim - 1})")
+    return index
+
+
+# --------------------------------------------------------------------------------------------
+# Computing the mesh
+# --------------------------------------------------------------------------------------------
+def check_descriptors(bundle: Any, values: Mapping[str, float] | None) -> dict[str, float]:
+    """Every name in ``values`` must be one of the bundle's descriptors (message lists them)."""
+    values = dict(values or {})
+    unknown = [name for name in values if name not in bundle.descriptors]
+    if unknown:
+        raise InputError(
+            f"the bundle has no descriptor {unknown[0]!r}; its descriptors: "
+            + ", ".join(repr(d) for d in bundle.descriptors)
+        )
+    return values
+
+
+def resolve_coefficients(
+    bundle: Any,
+    values: Mapping[str, float] | None = None,
+    raw: Mapping[str | int, float] | None = None,
+) -> tuple[dict[str, float], np.ndarray]:
+    """Full descriptor values (defaults filled in) and the ``(D,)`` coefficients they give,
+    with ``raw`` coefficient overrides applied after the mapper."""
+    values = check_descriptors(bundle, values)
+    full = {name: float(values.get(name, bundle.defaults[name])) for name in bundle.descriptors}
+    coefficients = np.asarray(bundle.predict(full), np.float32).reshape(-1).copy()
+    for name, value in (raw or {}).items():
+        coefficients[coefficient_index(bundle, name)] = float(value)
+    return full, coefficients
+
+
+def vertices_for(model: Any, space: str, coefficients: np.ndarray, pose: Any = None) -> np.ndarray:
+    """``(V, 3)`` float32 vertices of ``model`` for one coefficient vector of ``space``."""
+    import torch
+
+    with torch.inference_mode():
+        v = model.vertices(pose=pose, **{space: torch.as_tensor(np.asarray(coefficients, np.float32))[None]})
+    return v[0].detach().cpu().numpy().astype(np.float32, copy=False)
+
+
+# --------------------------------------------------------------------------------------------
+# Writing files
+# --------------------------------------------------------------------------------------------
+def mesh_format(path: str | Path) -> str:
+    fmt = Path(path).suffix.lower().lstrip(".")
+    if fmt not in MESH_FORMATS:
+        raise InputError(f"cannot write {str(path)!r}: use a .obj, .ply or .glb file name")
+    return fmt
+
+
+def _atomic_write(path: Path, data: bytes, overwrite: bool) -> Path:
+    path = Path(path).expanduser()
+    if path.exists() and not overwrite:
+        raise InputError(f"{str(path)!r} already exists; choose another name or pass --force to replace it")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def mesh_bytes(vertices: np.ndarray, faces: np.ndarray, fmt: str, colors: np.ndarray | None = None) -> bytes:
+    """The file contents of a mesh in ``obj``, ``ply`` or ``glb``; vertices kept in order."""
+    import trimesh
+
+    mesh = trimesh.Trimesh(
+        vertices=np.asarray(vertices, np.float64),
+        faces=np.asarray(faces, np.int64),
+        vertex_colors=None if colors is None else np.asarray(colors),
+        process=False,
+        validate=False,
+    )
+    if fmt == "obj":
+        # no normals or texture coordinates: a reader then has nothing to split vertices on
+        data = trimesh.exchange.obj.export_obj(mesh, include_normals=False, include_texture=False, digits=8)
+    else:
+        data = mesh.export(file_type=fmt)
+    return data.encode("utf-8") if isinstance(data, str) else bytes(data)
+
+
+def write_mesh(
+    path: str | Path,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    colors: np.ndarray | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """Write a mesh (format from the suffix: .obj, .ply, .glb) atomically."""
+    fmt = mesh_format(path)
+    return _atomic_write(Path(path), mesh_bytes(vertices, faces, fmt, colors), overwrite)
+
+
+def write_json(path: str | Path, document: Mapping[str, Any], overwrite: bool = False) -> Path:
+    """Write a JSON document atomically."""
+    text = json.dumps(document, indent=2, ensure_ascii=False) + "\n"
+    return _atomic_write(Path(path), text.encode("utf-8"), overwrite)
+
+
+def read_mesh_vertices(path: str | Path) -> np.ndarray:
+    """Vertices of an exported file as trimesh loads it (``process=False``), in file order."""
+    import trimesh
+
+    loaded = trimesh.load(str(path), process=False, force="mesh")
+    return np.asarray(loaded.vertices, np.float64)
+
+
+def parameters_document(
+    bundle: Any,
+    values: Mapping[str, float],
+    coefficients: np.ndarray,
+    raw: Mapping[str | int, float] | None = None,
+    pose: Any = None,
+    extra: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """What was set, and what it gave: enough to rebuild the mesh with any 3DMM toolkit."""
+    from semantify import __version__
+
+    names = coefficient_names(bundle)
+    doc: dict[str, Any] = {
+        "format": "semantify-parameters",
+        "format_version": 1,
+        "bundle": str(getattr(bundle, "path", "")),
+        "model": bundle.model_reference,
+        "space": bundle.space,
+        "descriptors": {name: float(values[name]) for name in bundle.descriptors if name in values},
+        "raw_overrides": {str(k): float(v) for k, v in (raw or {}).items()},
+        "coefficients": {bundle.space: [float(c) for c in np.asarray(coefficients).reshape(-1)]},
+        "coefficient_names": names,
+        "pose": pose if isinstance(pose, (str, type(None))) else "custom",
+        "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "semantify_version": __version__,
+    }
+    if extra:
+        doc.update(extra)
+    return doc
+
+
+def parameters_path(mesh_path: str | Path) -> Path:
+    """``body.glb`` -> ``body.json`` beside it."""
+    return Path(mesh_path).with_suffix(".json")
+
+
+@dataclass
+class ExportResult:
+    mesh_path: Path
+    parameters_path: Path
+    values: dict[str, float]
+    coefficients: np.ndarray
+    vertices: np.ndarray
+
+
+def export_mesh(
+    bundle: Any,
+    out: str | Path,
+    values: Mapping[str, float] | None = None,
+    raw: Mapping[str | int, float] | None = None,
+    pose: Any = None,
+    overwrite: bool = False,
+) -> ExportResult:
+    """Write the mesh for ``values`` (+ ``raw`` overrides, ``pose``) to ``out`` and its
+    parameters to ``out`` with a ``.json`` suffix. Returns what was written."""
+    out = Path(out).expanduser()
+    mesh_format(out)
+    params_path = parameters_path(out)
+    for p in (out, params_path):
+        if p.exists() and not overwrite:
+            raise InputError(f"{str(p)!r} already exists; choose another name or pass --force to replace it")
+    full, coefficients = resolve_coefficients(bundle, values, raw)
+    model = bundle.model
+    vertices = vertices_for(model, bundle.space, coefficients, pose)
+    write_mesh(out, vertices, model.faces, model.vertex_colors, overwrite=overwrite)
+    write_json(params_path, parameters_document(bundle, full, coefficients, raw, pose), overwrite=overwrite)
+    return ExportResult(out, params_path, full, coefficients, vertices)

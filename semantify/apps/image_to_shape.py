@@ -1,0 +1,363 @@
+"""Zero-shot image to shape: score a photo against the bundle's descriptors, run the mapper.
+
+The photo is padded to a square (with its own border colour, so nothing is cropped away),
+resized, and embedded by the bundle's scorer exactly as the dataset's renders were; its
+scores for the bundle's descriptors (with the bundle's prompt templates) go through the
+mapper. Scores outside a slider's range are clamped to it by default (``clamp=False`` feeds
+them as they are); both are kept.
+
+Only bundles whose scores come from images (``clip``) can do this: a ``measure`` bundle's
+scores are measured on the mesh and a photo has none, which raises :class:`InputError`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from semantify.errors import InputError
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp", ".tif", ".tiff")
+
+
+# --------------------------------------------------------------------------------------------
+# Images
+# --------------------------------------------------------------------------------------------
+def load_image(source: str | Path | bytes, name: str | None = None) -> np.ndarray:
+    """``(H, W, 3)`` uint8 RGB from a file path or file bytes; a clear error if unreadable."""
+    import io
+
+    from PIL import Image, UnidentifiedImageError
+
+    label = name or (str(source) if not isinstance(source, bytes) else "the uploaded file")
+    try:
+        handle = io.BytesIO(source) if isinstance(source, bytes) else Path(source).expanduser().open("rb")
+        with handle, Image.open(handle) as img:
+            img.load()
+            if img.mode in ("RGBA", "LA", "P"):
+                rgba = img.convert("RGBA")
+                white = Image.new("RGBA", rgba.size, (255, 255, 255, 255))
+                img = Image.alpha_composite(white, rgba)
+            array = np.asarray(img.convert("RGB"), np.uint8)
+    except FileNotFoundError:
+        raise InputError(f"image {label!r} does not exist") from None
+    except IsADirectoryError:
+        raise InputError(f"image {label!r} is a folder; give image files (PNG, JPEG)") from None
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
+        raise InputError(f"cannot read image {label!r} ({type(exc).__name__}); give a PNG or JPEG file") from None
+    if array.ndim != 3 or min(array.shape[:2]) < 2:
+        raise InputError(f"image {label!r} is empty; give a PNG or JPEG file")
+    return array
+
+
+def square_image(image: np.ndarray, size: int = 224) -> np.ndarray:
+    """Pad to a square with the median border colour, then resize to ``size`` x ``size``."""
+    from PIL import Image
+
+    img = np.asarray(image, np.uint8)
+    h, w = img.shape[:2]
+    border = np.concatenate([img[0], img[-1], img[:, 0], img[:, -1]])
+    fill = np.median(border, axis=0).astype(np.uint8)
+    side = max(h, w)
+    canvas = np.empty((side, side, 3), np.uint8)
+    canvas[:] = fill
+    top, left = (side - h) // 2, (side - w) // 2
+    canvas[top : top + h, left : left + w] = img
+    return np.asarray(Image.fromarray(canvas).resize((size, size), Image.Resampling.BICUBIC), np.uint8)
+
+
+def side_by_side(left: np.ndarray, right: np.ndarray, gap: int = 8) -> np.ndarray:
+    """Two images next to each other at the same height (white gap)."""
+    from PIL import Image
+
+    height = max(left.shape[0], right.shape[0])
+
+    def fit(img):
+        img = np.asarray(img, np.uint8)
+        if img.shape[0] == height:
+            return img
+        w = max(1, round(img.shape[1] * height / img.shape[0]))
+        return np.asarray(Image.fromarray(img).resize((w, height), Image.Resampling.BICUBIC), np.uint8)
+
+    a, b = fit(left), fit(right)
+    spacer = np.full((height, gap, 3), 255, np.uint8)
+    return np.concatenate([a, spacer, b], axis=1)
+
+
+def save_png(path: str | Path, image: np.ndarray, overwrite: bool = False) -> Path:
+    import io
+
+    from PIL import Image
+
+    from semantify.apps.export import _atomic_write
+
+    buf = io.BytesIO()
+    Image.fromarray(np.asarray(image, np.uint8)).save(buf, format="PNG")
+    return _atomic_write(Path(path), buf.getvalue(), overwrite)
+
+
+# --------------------------------------------------------------------------------------------
+# Rendering (the bundle's model, cameras framed once from its neutral mesh)
+# --------------------------------------------------------------------------------------------
+def _view_list(views: Sequence[Any]) -> list:
+    from semantify.interfaces import View
+
+    out = []
+    for v in views:
+        if isinstance(v, View):
+            out.append(v)
+        elif isinstance(v, dict):
+            out.append(View(str(v.get("name", "view")), float(v.get("azimuth", 0.0)), float(v.get("elevation", 0.0))))
+        else:
+            out.append(View.parse(str(v)))
+    return out
+
+
+def dataset_facts(bundle: Any) -> dict[str, Any]:
+    """What the bundle records of its dataset (``views``, ``size``, ``renderer``), if anything:
+    ``mapper.json`` under ``"dataset"`` (or at its top level), else the manifest of the dataset
+    at ``mapper.json``'s ``dataset.path`` when it is still there."""
+    import json
+
+    meta = getattr(bundle, "meta", {}) or {}
+    facts: dict[str, Any] = {}
+    dataset = meta.get("dataset") if isinstance(meta.get("dataset"), dict) else {}
+    manifest_path = Path(str(dataset.get("path", ""))) / "manifest.json" if dataset.get("path") else None
+    sources: list[Any] = [meta, dataset]
+    if manifest_path is not None and manifest_path.is_file():  # the dataset is still where it was made
+        try:
+            sources.insert(1, json.loads(manifest_path.read_text(encoding="utf-8")))
+        except (OSError, ValueError):
+            pass
+    for source in sources:
+        if isinstance(source, dict):
+            facts.update({k: source[k] for k in ("views", "size", "renderer") if source.get(k)})
+    return facts
+
+
+def bundle_views(bundle: Any) -> list:
+    """The views the bundle's dataset was rendered from, when it records them; else front."""
+    return _view_list(dataset_facts(bundle).get("views") or ["front"])
+
+
+def bundle_renderer(bundle: Any) -> Any:
+    """The renderer the bundle's dataset used (name and options), when recorded; else ``soft``."""
+    import semantify
+
+    ref = dataset_facts(bundle).get("renderer")
+    if isinstance(ref, dict) and ref.get("name"):
+        return semantify.get_renderer(ref["name"], **dict(ref.get("options") or {}))
+    return semantify.get_renderer("soft")
+
+
+def scorer_size(scorer: Any, default: int = 224) -> int:
+    """The scorer's input size (CLIP's image size), so images take its exact path."""
+    size = getattr(scorer, "image_size", None)
+    if isinstance(size, (tuple, list)) and size:
+        return int(size[0])
+    return int(size) if isinstance(size, int) else default
+
+
+def get_renderer(renderer: Any = "soft"):
+    import semantify
+
+    return semantify.get_renderer(renderer) if isinstance(renderer, str) else renderer
+
+
+def render_meshes(
+    model: Any,
+    vertices: np.ndarray,
+    views: Sequence[Any] = ("front",),
+    size: int = 224,
+    renderer: Any = "soft",
+    colors: np.ndarray | None = None,
+) -> np.ndarray:
+    """``(B, n_views, size, size, 3)`` uint8 renders of ``(B, V, 3)`` vertices of ``model``."""
+    from semantify.interfaces import frame_cameras
+
+    cameras = frame_cameras(model.neutral_vertices(), _view_list(views), up=model.up, front=model.front)
+    r = get_renderer(renderer)
+    if colors is None:
+        colors = model.vertex_colors
+    return r.render(np.asarray(vertices, np.float32), model.faces, cameras, size=size, colors=colors)
+
+
+# --------------------------------------------------------------------------------------------
+# Scoring and fitting
+# --------------------------------------------------------------------------------------------
+def require_image_bundle(bundle: Any, scorer: Any = None) -> None:
+    """InputError unless the bundle's scores come from images (a ``measure`` bundle's do not)."""
+    ref = bundle.scorer_reference or {}
+    if ref.get("name") == "measure" or (scorer is not None and not getattr(scorer, "needs_images", True)):
+        raise InputError(
+            f"bundle {str(bundle.path)!r} was trained on {ref.get('name', 'mesh')!r} scores, which are measured on "
+            "the mesh and cannot be read from a photo; image-to-shape needs a bundle trained on CLIP scores "
+            "(semantify generate --scorer clip)"
+        )
+
+
+def image_scorer(bundle: Any, scorer: Any = None) -> Any:
+    """The bundle's scorer, checked to read images (a ``measure`` bundle raises InputError)."""
+    ref = bundle.scorer_reference or {}
+    require_image_bundle(bundle, scorer)
+    if scorer is None:
+        scorer = bundle.scorer()
+        if not getattr(scorer, "needs_images", True):
+            raise InputError(
+                f"bundle {str(bundle.path)!r} was trained on {ref.get('name')!r} scores, which do not come from "
+                "images; image-to-shape needs a bundle trained on CLIP scores (semantify generate --scorer clip)"
+            )
+    return scorer
+
+
+def score_images(bundle: Any, scorer: Any, images: np.ndarray) -> np.ndarray:
+    """``(B, K)`` scores of ``(B, H, W, 3)`` or ``(B, n_views, H, W, 3)`` uint8 images for the
+    bundle's descriptors, computed as the dataset's were (averaged over views)."""
+    images = np.asarray(images, np.uint8)
+    if images.ndim == 4:
+        images = images[:, None]
+    embeddings = scorer.embed_samples(images=images)
+    return np.asarray(scorer.scores(embeddings, bundle.descriptors, list(bundle.templates) or None), np.float32)
+
+
+def clamp_to_ranges(bundle: Any, scores: np.ndarray) -> np.ndarray:
+    lo = np.array([bundle.ranges[d][0] for d in bundle.descriptors], np.float64)
+    hi = np.array([bundle.ranges[d][1] for d in bundle.descriptors], np.float64)
+    return np.clip(np.asarray(scores, np.float64), lo, hi)
+
+
+@dataclass
+class ShapeFit:
+    """One zero-shot fit: the photo's scores, the values fed to the mapper, and its result."""
+
+    scores: dict[str, float]
+    values: dict[str, float]
+    coefficients: np.ndarray
+    vertices: np.ndarray
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "scores": self.scores,
+            "values": self.values,
+            "coefficients": [float(c) for c in self.coefficients],
+        }
+
+
+def fit_scores(bundle: Any, scores: np.ndarray, clamp: bool = True, pose: Any = None) -> list[ShapeFit]:
+    """Mapper + model for ``(B, K)`` scores."""
+    from semantify.evaluation import batch_vertices
+
+    scores = np.asarray(scores, np.float64)
+    used = clamp_to_ranges(bundle, scores) if clamp else scores
+    coefficients = np.asarray(bundle.predict_batch(used.astype(np.float32)), np.float32)
+    vertices = batch_vertices(bundle.model, bundle.space, coefficients, pose)
+    return [
+        ShapeFit(
+            scores={d: float(scores[i, k]) for k, d in enumerate(bundle.descriptors)},
+            values={d: float(used[i, k]) for k, d in enumerate(bundle.descriptors)},
+            coefficients=coefficients[i],
+            vertices=vertices[i],
+        )
+        for i in range(len(scores))
+    ]
+
+
+def fit_images(
+    bundle: Any,
+    images: Sequence[np.ndarray],
+    scorer: Any = None,
+    size: int | None = None,
+    clamp: bool = True,
+    pose: Any = None,
+) -> list[ShapeFit]:
+    """Zero-shot fits of ``(H, W, 3)`` uint8 photos (any size; padded to square and resized to
+    ``size``, by default the scorer's input size)."""
+    scorer = image_scorer(bundle, scorer)
+    size = size or scorer_size(scorer)
+    batch = np.stack([square_image(img, size) for img in images])
+    return fit_scores(bundle, score_images(bundle, scorer, batch), clamp=clamp, pose=pose)
+
+
+def fit_renders(
+    bundle: Any,
+    vertices: np.ndarray,
+    renderer: Any = None,
+    scorer: Any = None,
+    views: Sequence[Any] | None = None,
+    size: int | None = None,
+) -> tuple[list[ShapeFit], list[str]]:
+    """Render ``(B, V, 3)`` meshes as the bundle's dataset was rendered (its views, size and
+    renderer when the bundle records them) and fit them back (render-and-recover)."""
+    scorer = image_scorer(bundle, scorer)
+    views = _view_list(views) if views is not None else bundle_views(bundle)
+    size = size or int(dataset_facts(bundle).get("size") or scorer_size(scorer))
+    renderer = renderer if renderer is not None else bundle_renderer(bundle)
+    images = render_meshes(bundle.model, vertices, views, size, renderer)
+    return fit_scores(bundle, score_images(bundle, scorer, images), clamp=True), [v.name for v in views]
+
+
+# --------------------------------------------------------------------------------------------
+# Files
+# --------------------------------------------------------------------------------------------
+@dataclass
+class ImageResult:
+    image: Path
+    fit: ShapeFit
+    files: dict[str, Path]
+
+
+def image_to_shape_files(
+    bundle: Any,
+    images: Sequence[str | Path],
+    out: str | Path,
+    *,
+    renderer: Any = "soft",
+    size: int | None = None,
+    clamp: bool = True,
+    mesh_format: str = "obj",
+    overwrite: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+) -> list[ImageResult]:
+    """For each photo write ``<stem>.json`` (scores, values, coefficients), ``<stem>.<mesh_format>``
+    (the mesh) and ``<stem>.png`` (photo and render side by side) into ``out``."""
+    from semantify.apps.export import mesh_format as check_format
+    from semantify.apps.export import write_json, write_mesh
+
+    if not images:
+        raise InputError("no images given; pass one or more PNG/JPEG files")
+    require_image_bundle(bundle)
+    check_format(f"x.{mesh_format}")
+    out = Path(out).expanduser()
+    paths = [Path(p).expanduser() for p in images]
+    photos = [load_image(p) for p in paths]  # every image is checked before any work
+    scorer = image_scorer(bundle, None)
+    stems = [p.stem for p in paths]
+    if len(set(stems)) != len(stems):
+        stems = [f"{i:03d}-{s}" for i, s in enumerate(stems)]
+    if not overwrite:
+        for stem in stems:
+            for suffix in (".json", f".{mesh_format}", ".png"):
+                if (out / f"{stem}{suffix}").exists():
+                    raise InputError(
+                        f"{str(out / (stem + suffix))!r} already exists; choose another --out or pass --force"
+                    )
+    model = bundle.model
+    r = get_renderer(renderer)
+    results = []
+    for i, (path, photo, stem) in enumerate(zip(paths, photos, stems, strict=True)):
+        fit = fit_images(bundle, [photo], scorer=scorer, size=size, clamp=clamp)[0]
+        render = render_meshes(model, fit.vertices[None], ("front",), size=int(np.clip(photo.shape[0], 256, 768)), renderer=r)[0, 0]
+        files = {
+            "json": write_json(out / f"{stem}.json", {"image": str(path), "bundle": str(bundle.path),
+                                                      "space": bundle.space, **fit.to_json()}, overwrite=True),
+            "mesh": write_mesh(out / f"{stem}.{mesh_format}", fit.vertices, model.faces, overwrite=True),
+            "png": save_png(out / f"{stem}.png", side_by_side(photo, render), overwrite=True),
+        }
+        results.append(ImageResult(path, fit, files))
+        if progress is not None:
+            progress(i + 1, len(paths))
+    return results

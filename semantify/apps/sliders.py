@@ -1,0 +1,695 @@
+"""Semantic sliders in the browser, on viser.
+
+Two layers:
+
+- :class:`SliderSession` holds the state for one bundle, without any GUI: descriptor values,
+  the coefficients they give, the vertices, the pose; it sets values, raw coefficients,
+  resets, randomises, fits a photo, and saves. Tests and scripts drive it directly.
+- :class:`SlidersApp` puts one session per bundle in a viser server: one slider per
+  descriptor (the bundle's ranges and defaults), a raw-coefficient tab (one slider per
+  coefficient, the paper's baseline), reset / random, pose, save, and load-a-photo. Several
+  bundles (of the same model) stand side by side, or one at a time.
+
+Speed: a slider change runs the mapper once (a ``(1, K)`` forward pass), the model once, and
+assigns the new vertices to the mesh already in the scene (viser sends only the changed
+vertex buffer; faces, colours and materials stay on the client). Slider messages that
+arrive while an update runs are coalesced: the next update reads the latest values.
+
+The two modes stay in sync: moving a descriptor slider updates the raw sliders to the
+predicted coefficients; moving a raw slider updates the descriptor sliders to the values
+that best explain the new mesh (a short Adam fit through the mapper, warm-started).
+"""
+
+from __future__ import annotations
+
+import datetime
+import math
+import socket
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from semantify.errors import InputError
+
+MESH_COLOR = (205, 170, 150)
+
+
+# --------------------------------------------------------------------------------------------
+# State without a GUI
+# --------------------------------------------------------------------------------------------
+class SliderSession:
+    """The sliders of one bundle: values -> coefficients -> vertices, with no GUI.
+
+    :param bundle: a loaded :class:`~semantify.mapper.Bundle`
+    :param pose: one of ``bundle.model.poses`` or ``None``
+    :param seed: seeds the random button
+    """
+
+    def __init__(self, bundle: Any, pose: Any = None, seed: int = 0, name: str | None = None):
+        import torch
+
+        self.bundle = bundle
+        self.name = name or Path(str(bundle.path)).name
+        self.model = bundle.model
+        self.space = bundle.space
+        self.descriptors = list(bundle.descriptors)
+        self.ranges = {d: tuple(map(float, bundle.ranges[d])) for d in self.descriptors}
+        self.defaults = {d: float(bundle.defaults[d]) for d in self.descriptors}
+        space = self.model.spaces[self.space]
+        self.coefficient_names = space.coefficient_names()
+        low, high = space.sampler.bounds()
+        self.raw_ranges = [(float(a), float(b)) for a, b in zip(low, high, strict=True)]
+        self.faces = np.asarray(self.model.faces)
+        self._sampler = space.sampler
+        self._rng = np.random.default_rng(seed)
+        self._scores = torch.zeros(1, len(self.descriptors), dtype=torch.float32)
+        self._coefs = torch.zeros(1, space.dim, dtype=torch.float32)
+        self._check_pose(pose)
+        self.pose = pose
+        self.values: dict[str, float] = dict(self.defaults)
+        self.coefficients = np.zeros(space.dim, np.float32)
+        self.vertices = np.zeros((0, 3), np.float32)
+        self.fit_error_mm: float | None = None  # of the descriptor values after a raw change
+        self._scorer = None  # built on the first photo
+        self._predict()
+
+    # -- the fast path -------------------------------------------------------------------
+    def _predict(self) -> None:
+        import torch
+
+        with torch.inference_mode():
+            for i, d in enumerate(self.descriptors):
+                self._scores[0, i] = self.values[d]
+            coefs = self.bundle.network(self._scores)
+            self.coefficients = coefs[0].numpy().astype(np.float32, copy=True)
+            self.vertices = self.model.vertices(pose=self.pose, **{self.space: coefs})[0].numpy()
+        self.fit_error_mm = None
+
+    def _vertices_from_coefficients(self) -> None:
+        import torch
+
+        with torch.inference_mode():
+            self._coefs[0] = torch.from_numpy(self.coefficients)
+            self.vertices = self.model.vertices(pose=self.pose, **{self.space: self._coefs})[0].numpy()
+
+    # -- descriptor values ---------------------------------------------------------------
+    def _check_name(self, name: str) -> None:
+        if name not in self.ranges:
+            raise InputError(
+                f"the bundle has no descriptor {name!r}; its descriptors: " + ", ".join(repr(d) for d in self.descriptors)
+            )
+
+    def clamp(self, name: str, value: float) -> float:
+        lo, hi = self.ranges[name]
+        return float(min(max(float(value), lo), hi))
+
+    def set_value(self, name: str, value: float) -> np.ndarray:
+        """Set one descriptor (clamped to its slider range); returns the new vertices."""
+        self._check_name(name)
+        self.values[name] = self.clamp(name, value)
+        self._predict()
+        return self.vertices
+
+    def set_values(self, values: Mapping[str, float]) -> np.ndarray:
+        for name in values:
+            self._check_name(name)
+        for name, value in values.items():
+            self.values[name] = self.clamp(name, value)
+        self._predict()
+        return self.vertices
+
+    def reset(self) -> np.ndarray:
+        """Every descriptor back to its default."""
+        self.values = dict(self.defaults)
+        self._predict()
+        return self.vertices
+
+    def randomize(self) -> np.ndarray:
+        """Each descriptor uniform in its slider range."""
+        self.values = {d: float(self._rng.uniform(*self.ranges[d])) for d in self.descriptors}
+        self._predict()
+        return self.vertices
+
+    # -- raw coefficients (the baseline mode) --------------------------------------------
+    def coefficient_index(self, name: str | int) -> int:
+        from semantify.apps.export import coefficient_index
+
+        return coefficient_index(self.bundle, name)
+
+    def set_raw(self, name: str | int, value: float, fit: bool = True) -> np.ndarray:
+        """Set one raw coefficient; the descriptor values follow (a short fit) when ``fit``."""
+        self.coefficients = self.coefficients.copy()
+        self.coefficients[self.coefficient_index(name)] = float(value)
+        self._vertices_from_coefficients()
+        if fit:
+            self.fit_values_to_mesh()
+        return self.vertices
+
+    def set_coefficients(self, coefficients: Sequence[float], fit: bool = True) -> np.ndarray:
+        c = np.asarray(coefficients, np.float32).reshape(-1)
+        if c.shape[0] != len(self.coefficient_names):
+            raise InputError(f"{len(c)} coefficients given; the {self.space!r} space has {len(self.coefficient_names)}")
+        self.coefficients = c.copy()
+        self._vertices_from_coefficients()
+        if fit:
+            self.fit_values_to_mesh()
+        return self.vertices
+
+    def reset_raw(self) -> np.ndarray:
+        """Every coefficient back to the model's neutral value (the descriptor values follow)."""
+        return self.set_coefficients(self.model.spaces[self.space].neutral_array())
+
+    def randomize_raw(self) -> np.ndarray:
+        """Coefficients drawn by the model's sampler (as the dataset's were)."""
+        index = int(self._rng.integers(0, 2**31 - 1))
+        return self.set_coefficients(self._sampler.sample([index], seed=int(self._rng.integers(0, 2**31 - 1)))[0])
+
+    def fit_values_to_mesh(self, steps: int = 100, lr: float = 0.1) -> float:
+        """Descriptor values (within their ranges) whose mesh is closest to the current one,
+        warm-started from the current values. Returns the remaining error in mm."""
+        from semantify.evaluation import fit_descriptors
+
+        start = np.array([self.values[d] for d in self.descriptors], np.float32)
+        result = fit_descriptors(self.bundle, self.vertices[None], pose=self.pose, start=start,
+                                 steps=steps, lr=lr, patience=15)
+        self.values = {d: self.clamp(d, float(v)) for d, v in zip(self.descriptors, result.parameters[0], strict=True)}
+        self.fit_error_mm = float(result.error_mm[0])
+        return self.fit_error_mm
+
+    # -- pose, photo, saving -------------------------------------------------------------
+    def _check_pose(self, pose: Any) -> None:
+        if pose is not None and pose not in self.model.poses:
+            have = ", ".join(self.model.poses) if self.model.poses else "none"
+            raise InputError(f"model {self.model.name!r} has no pose {pose!r}; its poses: {have}")
+
+    def set_pose(self, pose: Any) -> np.ndarray:
+        """A named pose of the model (``None``: its rest pose); the shape stays."""
+        self._check_pose(pose)
+        self.pose = pose
+        self._vertices_from_coefficients()
+        return self.vertices
+
+    def load_photo(
+        self, image: str | Path | bytes | np.ndarray, scorer: Any = None, name: str | None = None
+    ) -> dict[str, float]:
+        """Start from a photo's zero-shot fit (CLIP bundles); returns the photo's raw scores.
+        ``name`` labels file bytes in error messages."""
+        from semantify.apps.image_to_shape import fit_images, image_scorer, load_image
+
+        photo = image if isinstance(image, np.ndarray) else load_image(image, name=name)
+        if scorer is None:  # built once (CLIP weights take seconds to load), kept for the next photo
+            if self._scorer is None:
+                self._scorer = image_scorer(self.bundle)
+            scorer = self._scorer
+        fit = fit_images(self.bundle, [photo], scorer=scorer)[0]
+        self.set_values(fit.values)
+        return fit.scores
+
+    def parameters(self) -> dict[str, Any]:
+        from semantify.apps.export import parameters_document
+
+        return parameters_document(self.bundle, self.values, self.coefficients, pose=self.pose)
+
+    def save(self, folder: str | Path, formats: Sequence[str] = ("glb",), stem: str | None = None) -> list[Path]:
+        """Write the current mesh (one file per format) and its parameters JSON into ``folder``."""
+        from semantify.apps.export import MESH_FORMATS, write_json, write_mesh
+
+        folder = Path(folder).expanduser()
+        for fmt in formats:
+            if fmt not in MESH_FORMATS:
+                raise InputError(f"cannot save as {fmt!r}; use one of {', '.join(MESH_FORMATS)}")
+        if stem is None:
+            stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+            stem = f"{self.name}-{stamp}"
+            n = 1
+            while any((folder / f"{stem}.{ext}").exists() for ext in (*formats, "json")):
+                n += 1
+                stem = f"{self.name}-{stamp}-{n}"
+        written = [write_mesh(folder / f"{stem}.{fmt}", self.vertices, self.faces, self.model.vertex_colors)
+                   for fmt in formats]
+        written.append(write_json(folder / f"{stem}.json", self.parameters()))
+        return written
+
+
+# --------------------------------------------------------------------------------------------
+# The web app
+# --------------------------------------------------------------------------------------------
+def check_port_free(host: str, port: int) -> None:
+    """Raise :class:`InputError` (one line, with the fix) when ``host:port`` cannot be bound."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((host, int(port)))
+        except OSError as exc:
+            if exc.errno in (98, 48, 10048) or "in use" in str(exc).lower():
+                raise InputError(
+                    f"port {port} on {host} is already in use (another sliders app?); "
+                    f"stop it or pick another with --port {int(port) + 1}"
+                ) from None
+            raise InputError(f"cannot listen on {host}:{port} ({exc.strerror or exc}); check --host and --port") from None
+
+
+def _quiet_stdout():
+    import contextlib
+    import io
+
+    return contextlib.redirect_stdout(io.StringIO())
+
+
+def _nice_step(lo: float, hi: float, count: int = 200) -> float:
+    span = max(hi - lo, 1e-9)
+    raw = span / count
+    magnitude = 10 ** math.floor(math.log10(raw))
+    for m in (1, 2, 5, 10):
+        if raw <= m * magnitude:
+            return float(m * magnitude)
+    return float(10 * magnitude)
+
+
+def _decimals(step: float) -> int:
+    return max(0, -math.floor(math.log10(step))) if step > 0 else 2
+
+
+def unique_names(bundles: Sequence[Any]) -> list[str]:
+    names: list[str] = []
+    for b in bundles:
+        base = Path(str(b.path)).name or "bundle"
+        name, n = base, 1
+        while name in names:
+            n += 1
+            name = f"{base}-{n}"
+        names.append(name)
+    return names
+
+
+class _Controls:
+    """The viser handles of one bundle."""
+
+    def __init__(self):
+        self.folder = None
+        self.mesh = None
+        self.sliders: dict[str, Any] = {}
+        self.raw: list[Any] = []
+        self.status = None
+        self.pending: str | None = None  # "values" or "raw": which sliders changed last
+        self.lock = threading.Lock()
+        self.last_update_ms: float | None = None
+
+
+class SlidersApp:
+    """One viser server with sliders for one or more bundles.
+
+    ``app = SlidersApp([bundle]).start()`` serves ``app.url``; ``app.set_value("fat", 30)``
+    moves a slider exactly as a user would; ``app.sessions[name]`` holds each bundle's state and
+    ``app.mesh_vertices()`` the vertices the server sends to browsers. ``app.stop()`` ends it.
+
+    :param layout: ``"side by side"`` or ``"one at a time"`` (with a dropdown to switch)
+    :param save_dir: the folder the save button writes to (changeable in the page)
+    """
+
+    def __init__(
+        self,
+        bundles: Sequence[Any],
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        pose: Any = None,
+        save_dir: str | Path = "semantify-exports",
+        layout: str = "side by side",
+        seed: int = 0,
+    ):
+        if not bundles:
+            raise InputError("no bundle given; pass one or more bundle folders")
+        if layout not in ("side by side", "one at a time"):
+            raise InputError(f"layout must be 'side by side' or 'one at a time', not {layout!r}")
+        self.host, self.port = host, int(port)
+        self.names = unique_names(bundles)
+        self.sessions: dict[str, SliderSession] = {
+            name: SliderSession(b, pose=pose, seed=seed + i, name=name)
+            for i, (name, b) in enumerate(zip(self.names, bundles, strict=True))
+        }
+        self.save_dir = Path(save_dir)
+        self.layout = layout
+        self.server = None
+        self._controls: dict[str, _Controls] = {n: _Controls() for n in self.names}
+        self._local = threading.local()
+        self.errors: list[str] = []  # messages shown in the page (e.g. an unreadable photo)
+        self._offsets = self._placements()
+
+    # -- lifecycle -----------------------------------------------------------------------
+    @property
+    def url(self) -> str:
+        host = "localhost" if self.host in ("0.0.0.0", "::") else self.host
+        return f"http://{host}:{self.port}"
+
+    def start(self) -> SlidersApp:
+        """Bind the port (a clear InputError if it is taken) and build the page."""
+        import viser
+
+        check_port_free(self.host, self.port)
+        with _quiet_stdout():  # viser prints a banner; library code does not print
+            server = viser.ViserServer(host=self.host, port=self.port, label="Semantify", verbose=False)
+        if server.get_port() != self.port:  # viser moves to the next free port; we refuse instead
+            with _quiet_stdout():
+                server.stop()
+            raise InputError(
+                f"port {self.port} on {self.host} is already in use; stop the other app or pick another with --port"
+            )
+        self.server = server
+        self._build_scene()
+        self._build_gui()
+        return self
+
+    def stop(self) -> None:
+        if self.server is not None:
+            with _quiet_stdout():
+                self.server.stop()
+            self.server = None
+
+    def __enter__(self) -> SlidersApp:
+        return self.start() if self.server is None else self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def serve_forever(self, poll: float = 0.5) -> None:
+        """Block until interrupted (Ctrl-C)."""
+        try:
+            while self.server is not None:
+                time.sleep(poll)
+        finally:
+            self.stop()
+
+    # -- state for tests and scripts -----------------------------------------------------
+    def _name(self, bundle: str | None) -> str:
+        if bundle is None:
+            return self.names[0]
+        if bundle not in self.sessions:
+            raise InputError(f"no bundle {bundle!r} in this app; open: {', '.join(self.names)}")
+        return bundle
+
+    def state(self) -> dict[str, dict[str, Any]]:
+        """Per bundle: the descriptor values, coefficients, pose and vertices (copies)."""
+        return {
+            name: {
+                "values": dict(s.values),
+                "coefficients": s.coefficients.copy(),
+                "pose": s.pose,
+                "vertices": s.vertices.copy(),
+            }
+            for name, s in self.sessions.items()
+        }
+
+    def mesh_vertices(self, bundle: str | None = None) -> np.ndarray:
+        """The vertices the server holds for the bundle's mesh (what browsers are sent)."""
+        c = self._controls[self._name(bundle)]
+        if c.mesh is None:
+            return self.sessions[self._name(bundle)].vertices.copy()
+        return np.asarray(c.mesh.vertices).copy()
+
+    def set_value(self, descriptor: str, value: float, bundle: str | None = None) -> None:
+        """Move a descriptor slider as a user would (its callbacks run; the mesh updates)."""
+        name = self._name(bundle)
+        session = self.sessions[name]
+        session._check_name(descriptor)
+        value = session.clamp(descriptor, value)
+        handle = self._controls[name].sliders.get(descriptor)
+        if handle is None:  # not started: update the state only
+            session.set_value(descriptor, value)
+            return
+        handle.value = value
+
+    def set_raw(self, coefficient: str | int, value: float, bundle: str | None = None) -> None:
+        """Move a raw-coefficient slider as a user would."""
+        name = self._name(bundle)
+        session = self.sessions[name]
+        index = session.coefficient_index(coefficient)
+        c = self._controls[name]
+        if not c.raw:
+            session.set_raw(index, value)
+            return
+        lo, hi = c.raw[index].min, c.raw[index].max
+        c.raw[index].value = float(min(max(value, lo), hi))
+
+    # -- scene ---------------------------------------------------------------------------
+    def _placements(self) -> dict[str, np.ndarray]:
+        first = self.sessions[self.names[0]].model
+        up = np.asarray(first.up, np.float64)
+        front = np.asarray(first.front, np.float64)
+        right = np.cross(up, front)
+        offsets, cursor = {}, 0.0
+        for name in self.names:
+            v = self.sessions[name].model.neutral_vertices()
+            width = float(np.ptp(v @ right)) * 1.6 + 0.05
+            offsets[name] = right * cursor
+            cursor += width
+        shift = right * (cursor - width) / 2  # centre the row on the origin
+        return {n: o - shift for n, o in offsets.items()}
+
+    def _visible(self, name: str) -> bool:
+        if self.layout == "side by side":
+            return True
+        return name == getattr(self, "_shown", self.names[0])
+
+    def _build_scene(self) -> None:
+        from semantify.interfaces import View, frame_cameras
+
+        scene = self.server.scene
+        first = self.sessions[self.names[0]].model
+        scene.set_up_direction(tuple(float(x) for x in first.up))
+        placed = []
+        for name in self.names:
+            s = self.sessions[name]
+            c = self._controls[name]
+            position = self._offsets[name] if self.layout == "side by side" else np.zeros(3)
+            c.mesh = scene.add_mesh_simple(
+                f"/bundles/{name}",
+                s.vertices,
+                s.faces,
+                color=MESH_COLOR,
+                material="standard",
+                side="double",
+                position=tuple(float(x) for x in position),
+                visible=self._visible(name),
+            )
+            placed.append(s.model.neutral_vertices() + position)
+        allv = np.concatenate(placed)
+        yfov = math.radians(40.0)
+        cam = frame_cameras(allv, [View("three-quarter", 20.0, 8.0)], up=first.up, front=first.front, yfov=yfov,
+                            margin=1.3)[0]
+        self.server.initial_camera.fov = yfov
+        self.server.initial_camera.position = cam.eye
+        self.server.initial_camera.look_at = cam.target
+        floor = float((allv @ np.asarray(first.up)).min())
+        plane = {(0, 1, 0): "xz", (0, 0, 1): "xy", (1, 0, 0): "yz"}.get(tuple(int(round(a)) for a in first.up))
+        if plane is not None:
+            scene.add_grid("/floor", width=6.0, height=6.0, plane=plane, cell_size=0.25, section_size=1.0,
+                           position=tuple(float(x) for x in np.asarray(first.up) * floor))
+
+    # -- GUI -----------------------------------------------------------------------------
+    def _build_gui(self) -> None:
+        from semantify.evaluation import is_image_bundle
+
+        gui = self.server.gui
+        gui.configure_theme(control_width="large")
+        gui.add_markdown(
+            "**Semantify**: each slider is a word; move it to make the shape more or less so. "
+            "*Raw coefficients* shows the model's own axes (the baseline)."
+        )
+        self._shown = self.names[0]
+        if len(self.names) > 1:
+            options = ["side by side", *self.names]
+            show = gui.add_dropdown("show", options, initial_value="side by side" if self.layout == "side by side"
+                                    else self.names[0], hint="several bundles side by side, or one at a time")
+            show.on_update(lambda _e: self._show(show.value))
+        poses = self.sessions[self.names[0]].model.poses
+        if poses:
+            pose = gui.add_dropdown("pose", ["rest", *poses],
+                                    initial_value=self.sessions[self.names[0]].pose or "rest")
+            pose.on_update(lambda _e: self._set_pose(None if pose.value == "rest" else pose.value))
+        with gui.add_folder("save", expand_by_default=False):
+            self._save_dir = gui.add_text("folder", str(self.save_dir))
+            self._save_format = gui.add_dropdown("mesh format", ["glb", "obj", "ply"], initial_value="glb")
+        for name in self.names:
+            s = self.sessions[name]
+            c = self._controls[name]
+            c.folder = gui.add_folder(name, visible=self._visible(name))
+            with c.folder:
+                tabs = gui.add_tab_group()
+                with tabs.add_tab("descriptors"):
+                    for d in s.descriptors:
+                        lo, hi = s.ranges[d]
+                        handle = gui.add_slider(d, min=lo, max=hi, step=_nice_step(lo, hi), initial_value=s.values[d],
+                                                hint=f"{d}: score range {lo:.3g} .. {hi:.3g}")
+                        handle.precision = _decimals(handle.step) + 1
+                        handle.on_update(lambda _e, n=name: self._changed(n, "values"))
+                        c.sliders[d] = handle
+                    buttons = gui.add_button_group("", ["reset", "random"])
+                    buttons.on_click(lambda e, n=name: self._button(n, e.target.value))
+                with tabs.add_tab("raw coefficients"):
+                    for i, label in enumerate(s.coefficient_names):
+                        lo, hi = s.raw_ranges[i]
+                        lo, hi = lo * 1.5, hi * 1.5
+                        value = float(min(max(s.coefficients[i], lo), hi))
+                        handle = gui.add_slider(label, min=lo, max=hi, step=_nice_step(lo, hi), initial_value=value)
+                        handle.precision = _decimals(handle.step) + 1
+                        handle.on_update(lambda _e, n=name: self._changed(n, "raw"))
+                        c.raw.append(handle)
+                    raw_buttons = gui.add_button_group("", ["reset", "random"])
+                    raw_buttons.on_click(lambda e, n=name: self._button(n, "raw " + e.target.value))
+                save = gui.add_button("save mesh + parameters", icon="device-floppy")
+                save.on_click(lambda _e, n=name: self._save(n))
+                upload = gui.add_upload_button(
+                    "start from a photo", icon="photo", mime_type="image/*",
+                    disabled=not is_image_bundle(s.bundle),
+                    hint="zero-shot fit of a photo (CLIP bundles)" if is_image_bundle(s.bundle)
+                    else "needs a bundle trained on CLIP scores",
+                )
+                upload.on_upload(lambda _e, n=name, u=upload: self._photo(n, u.value))
+                c.status = gui.add_markdown("")
+
+    # -- callbacks -----------------------------------------------------------------------
+    @property
+    def _quiet(self) -> bool:
+        return getattr(self._local, "quiet", False)
+
+    def _changed(self, name: str, source: str) -> None:
+        """A slider moved. Coalesce: whoever holds the lock processes the latest values."""
+        if self._quiet:
+            return
+        c = self._controls[name]
+        c.pending = source
+        while c.pending is not None:
+            if not c.lock.acquire(blocking=False):
+                return  # the running update picks up the latest slider values
+            try:
+                while c.pending is not None:
+                    source, c.pending = c.pending, None
+                    try:
+                        self._apply(name, source)
+                    except Exception as exc:  # noqa: BLE001 - shown in the page, the app keeps running
+                        self._report(name, exc)
+            finally:
+                c.lock.release()
+
+    def _apply(self, name: str, source: str) -> None:
+        s, c = self.sessions[name], self._controls[name]
+        t0 = time.perf_counter()
+        if source == "values":
+            s.set_values({d: float(h.value) for d, h in c.sliders.items()})
+        else:
+            s.set_coefficients([float(h.value) for h in c.raw], fit=True)
+        self._push(name, sync="raw" if source == "values" else "values")
+        c.last_update_ms = (time.perf_counter() - t0) * 1000
+
+    def _push(self, name: str, sync: str = "both") -> None:
+        """Send the session's vertices to the mesh and show its values on the other sliders."""
+        s, c = self.sessions[name], self._controls[name]
+        if c.mesh is not None:
+            c.mesh.vertices = s.vertices
+        self._local.quiet = True
+        try:
+            if sync in ("values", "both"):
+                for d, h in c.sliders.items():
+                    h.value = float(min(max(s.values[d], h.min), h.max))
+            if sync in ("raw", "both"):
+                for i, h in enumerate(c.raw):
+                    h.value = float(min(max(s.coefficients[i], h.min), h.max))
+        finally:
+            self._local.quiet = False
+        if c.status is not None:
+            note = f"fit to the raw mesh: {s.fit_error_mm:.1f} mm" if s.fit_error_mm is not None else ""
+            c.status.content = note
+
+    def _locked(self, name: str, action: Callable[[], Any]) -> bool:
+        """Run a button's action under the bundle's lock; an error is shown in the page."""
+        c = self._controls[name]
+        with c.lock:
+            try:
+                action()
+            except Exception as exc:  # noqa: BLE001 - shown in the page, the app keeps running
+                self._report(name, exc)
+                return False
+            self._push(name)
+        return True
+
+    def _report(self, name: str, exc: Exception) -> None:
+        from semantify.errors import SemantifyError
+
+        message = str(exc) if isinstance(exc, SemantifyError) else f"{type(exc).__name__}: {exc}"
+        self.errors.append(message)
+        c = self._controls[name]
+        if c.status is not None:
+            c.status.content = f"**error:** {message}"
+
+    def _button(self, name: str, which: str) -> None:
+        s = self.sessions[name]
+        actions = {"reset": s.reset, "random": s.randomize, "raw random": s.randomize_raw, "raw reset": s.reset_raw}
+        self._locked(name, actions[which])
+
+    def _set_pose(self, pose: Any) -> None:
+        for name in self.names:
+            self._locked(name, lambda s=self.sessions[name]: s.set_pose(pose))
+
+    def _show(self, choice: str) -> None:
+        if choice == "side by side":
+            self.layout = "side by side"
+        else:
+            self.layout, self._shown = "one at a time", choice
+        for name in self.names:
+            c = self._controls[name]
+            position = self._offsets[name] if self.layout == "side by side" else np.zeros(3)
+            c.mesh.position = tuple(float(x) for x in position)
+            c.mesh.visible = self._visible(name)
+            c.folder.visible = self._visible(name)
+
+    def _save(self, name: str) -> list[Path]:
+        s, c = self.sessions[name], self._controls[name]
+        folder = Path(self._save_dir.value or self.save_dir).expanduser()
+        paths: list[Path] = []
+        if self._locked(name, lambda: paths.extend(s.save(folder, formats=(self._save_format.value,)))):
+            c.status.content = "saved " + ", ".join(p.name for p in paths) + f" in {folder}"
+        return paths
+
+    def _photo(self, name: str, uploaded: Any) -> None:
+        s, c = self.sessions[name], self._controls[name]
+        if self._locked(name, lambda: s.load_photo(bytes(uploaded.content), name=uploaded.name)):
+            c.status.content = f"started from the photo {uploaded.name}"
+
+
+def serve(
+    bundle_paths: Sequence[str | Path],
+    host: str = "127.0.0.1",
+    port: int = 8080,
+    model_path: str | Path | None = None,
+    pose: Any = None,
+    save_dir: str | Path = "semantify-exports",
+    layout: str = "side by side",
+    torch_threads: int | None = 1,
+    image: str | Path | None = None,
+) -> SlidersApp:
+    """Load bundles and start the app (returns it running; call ``serve_forever()`` to block).
+
+    :param image: start every bundle from this photo's zero-shot fit (CLIP bundles)
+    :param torch_threads: torch's intra-op threads for this process; 1 is fastest for one
+        slider's ``(1, K)`` forward pass (with 2+ threads on a busy machine an update can take
+        20 ms instead of 1 ms). ``None`` leaves torch's setting alone.
+    """
+    import torch
+
+    from semantify.mapper import load_bundle
+
+    if torch_threads is not None:
+        torch.set_num_threads(int(torch_threads))
+    bundles = [load_bundle(p, model_path=model_path) for p in bundle_paths]
+    app = SlidersApp(bundles, host=host, port=port, pose=pose, save_dir=save_dir, layout=layout)
+    if image is not None:  # before the server starts, so an unreadable photo leaves no server behind
+        from semantify.apps.image_to_shape import load_image
+
+        photo = load_image(image)
+        for session in app.sessions.values():
+            session.load_photo(photo)
+    return app.start()

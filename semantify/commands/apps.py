@@ -1,0 +1,176 @@
+"""``semantify sliders``, ``image-to-shape``, ``export`` and ``evaluate``: what users do with a bundle."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+BundleArg = Annotated[Path, typer.Argument(help="A bundle folder written by `semantify train`.", show_default=False)]
+ModelPathOpt = Annotated[
+    Path | None, typer.Option("--model-path", help="Folder with the model's official files (licensed models).")
+]
+
+
+def _load(bundle: Path, model_path: Path | None):
+    from semantify.mapper import load_bundle
+
+    return load_bundle(bundle, model_path=model_path)
+
+
+def sliders_command(
+    bundles: Annotated[list[Path], typer.Argument(help="One or more bundle folders (same model: side by side).",
+                                                  show_default=False)],
+    host: Annotated[str, typer.Option(help="Address to listen on (0.0.0.0 for every interface).")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="Port to listen on; a port in use is an error.")] = 8080,
+    model_path: ModelPathOpt = None,
+    pose: Annotated[str | None, typer.Option(help="Start in a named pose of the model (e.g. a-pose).")] = None,
+    save_dir: Annotated[Path, typer.Option("--save-dir", help="Where the save button writes meshes.")] = Path(
+        "semantify-exports"
+    ),
+    one_at_a_time: Annotated[
+        bool, typer.Option("--one-at-a-time", help="Show one bundle at a time (switch in the page).")
+    ] = False,
+    image: Annotated[
+        Path | None, typer.Option("--image", help="Start from this photo's zero-shot fit (CLIP bundles).")
+    ] = None,
+) -> None:
+    """Open the web sliders: one slider per descriptor, the mesh updates as you move them."""
+    from semantify.apps.sliders import serve
+
+    app = serve(bundles, host=host, port=port, model_path=model_path, pose=pose, save_dir=save_dir,
+                layout="one at a time" if one_at_a_time else "side by side", image=image)
+    typer.echo(f"sliders for {', '.join(app.names)} at {app.url}  (Ctrl-C to stop)")
+    app.serve_forever()
+
+
+def image_to_shape_command(
+    bundle: BundleArg,
+    images: Annotated[list[Path], typer.Argument(help="Photos (PNG, JPEG).", show_default=False)],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for the results.")] = Path("image-to-shape"),
+    mesh_format: Annotated[str, typer.Option("--format", help="Mesh format: obj, ply or glb.")] = "obj",
+    no_clamp: Annotated[
+        bool, typer.Option("--no-clamp", help="Feed scores outside the slider ranges as they are.")
+    ] = False,
+    force: Annotated[bool, typer.Option("--force", help="Replace results already in --out.")] = False,
+    model_path: ModelPathOpt = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON for scripts.")] = False,
+) -> None:
+    """Zero-shot shape from photos: descriptor scores, coefficients, mesh, and photo | render PNG."""
+    from rich.progress import Progress
+
+    from semantify.apps.image_to_shape import image_to_shape_files
+
+    b = _load(bundle, model_path)
+    with Progress(transient=True, disable=as_json) as bar:
+        task = bar.add_task("fitting photos", total=len(images))
+        results = image_to_shape_files(
+            b, images, out, clamp=not no_clamp, mesh_format=mesh_format, overwrite=force,
+            progress=lambda done, total: bar.update(task, completed=done),
+        )
+    if as_json:
+        typer.echo(json.dumps([{"image": str(r.image), **r.fit.to_json(),
+                                "files": {k: str(v) for k, v in r.files.items()}} for r in results], indent=2))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table("image", *b.descriptors, "files")
+    for r in results:
+        table.add_row(r.image.name, *(f"{r.fit.scores[d]:.3g}" for d in b.descriptors),
+                      ", ".join(p.name for p in r.files.values()))
+    Console().print(table)
+    typer.echo(f"wrote {len(results)} result(s) to {out}")
+
+
+def export_command(
+    bundle: BundleArg,
+    out: Annotated[Path, typer.Option("--out", "-o", help="Mesh file: .obj, .ply or .glb (parameters go beside it as .json).",
+                                      show_default=False)],
+    set_: Annotated[list[str] | None, typer.Option("--set", help='Descriptor value, e.g. --set fat=30 --set "long legs"=25.')] = None,
+    raw: Annotated[list[str] | None, typer.Option("--raw", help="Override one coefficient after the mapper, e.g. --raw shape0=1.2.")] = None,
+    pose: Annotated[str | None, typer.Option(help="A named pose of the model (e.g. a-pose).")] = None,
+    force: Annotated[bool, typer.Option("--force", help="Replace existing files.")] = False,
+    model_path: ModelPathOpt = None,
+) -> None:
+    """Write the mesh the sliders show for some descriptor values, with its parameters JSON."""
+    from semantify.apps.export import export_mesh, parse_assignments
+
+    values = parse_assignments(set_ or [], "--set")
+    raw_values = parse_assignments(raw or [], "--raw")
+    b = _load(bundle, model_path)
+    result = export_mesh(b, out, values=values, raw=raw_values, pose=pose, overwrite=force)
+    typer.echo(f"wrote {result.mesh_path} ({len(result.vertices)} vertices) and {result.parameters_path}")
+
+
+def evaluate_command(
+    bundle: BundleArg,
+    theta: Annotated[float, typer.Option(help="Covered-vertex threshold on the normalised displacement.")] = 0.3,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Folder for evaluation.json and coverage.png "
+                                             "[default: BUNDLE/evaluation].")] = None,
+    targets: Annotated[int, typer.Option(help="Held-out target shapes for expressiveness (0 to skip).")] = 16,
+    steps: Annotated[int, typer.Option(help="Most optimisation steps per target.")] = 1000,
+    recover: Annotated[bool | None, typer.Option("--recover/--no-recover",
+                                                 help="Render-and-recover [default: CLIP bundles only].")] = None,
+    seed: Annotated[int, typer.Option(help="Seed of the held-out targets.")] = 0,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the JSON report instead of tables.")] = False,
+    model_path: ModelPathOpt = None,
+) -> None:
+    """Coverage and overlap per descriptor, expressiveness against raw coefficients, render-and-recover."""
+    from rich.console import Console
+    from rich.progress import Progress
+
+    from semantify.evaluation import evaluate_bundle, summary_rows, write_report
+
+    b = _load(bundle, model_path)
+    with Progress(transient=True, disable=as_json) as bar:
+        tasks: dict[str, int] = {}
+
+        def progress(stage, done, total):
+            if stage not in tasks:
+                tasks[stage] = bar.add_task(stage, total=total)
+            bar.update(tasks[stage], completed=done)
+
+        report = evaluate_bundle(b, theta=theta, targets=targets, steps=steps, seed=seed, recover=recover,
+                                 progress=progress)
+        write_report(report, out if out is not None else Path(bundle) / "evaluation", model=b.model)
+    if as_json:
+        typer.echo(json.dumps(report.to_json(), indent=2))
+        return
+    from rich.table import Table
+
+    console = Console()
+    c = report.coverage
+    table = Table("descriptor", "covered", "exclusive", "mean IoU with others",
+                  title=f"coverage / overlap (theta {c.theta:g}, {c.num_vertices} vertices)")
+    for row in summary_rows(report):
+        table.add_row(row["descriptor"], f"{row['covered']:.1%}",
+                      "" if row["exclusive"] is None else f"{row['exclusive']:.1%}", f"{row['iou']:.1%}")
+    console.print(table)
+    console.print(f"coverage {c.coverage:.1%}   overlap: mean pairwise IoU (paper) {c.overlap_iou:.1%}, "
+                  f"shared hits 1-|union|/sum|covered| (public code) {c.overlap_shared:.1%}")
+    e = report.expressiveness
+    if e:
+        t = Table("sliders", "count", "vertex error mm (mean)", "median", "steps (mean)",
+                  title=f"expressiveness: {e['targets']} held-out targets (neutral mesh: {e['neutral_error_mm_mean']:.1f} mm)")
+        for label, key in (("descriptors", "descriptors"), ("raw coefficients", "raw_coefficients")):
+            r = e[key]
+            t.add_row(label, str(r["count"]), f"{r['error_mm_mean']:.2f}", f"{r['error_mm_median']:.2f}",
+                      f"{r['steps_mean']:.0f}")
+        console.print(t)
+    rr = report.render_and_recover
+    if rr:
+        console.print(f"render-and-recover ({rr['targets']} shapes, views {', '.join(rr['views'])}): "
+                      f"{rr['error_mm_mean']:.1f} mm (neutral mesh: {rr['neutral_error_mm_mean']:.1f} mm)")
+    for note in report.notes:
+        console.print(f"note: {note}")
+    console.print(f"wrote {report.files.get('json')}" + (f" and {report.files['heatmap']}" if "heatmap" in report.files else ""))
+
+
+def register(app: typer.Typer) -> None:
+    app.command("sliders")(sliders_command)
+    app.command("image-to-shape")(image_to_shape_command)
+    app.command("export")(export_command)
+    app.command("evaluate")(evaluate_command)
