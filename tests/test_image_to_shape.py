@@ -52,8 +52,9 @@ def test_a_dataset_render_fits_to_what_the_mapper_gives_for_its_dataset_scores(c
     model = clip_bundle.model
     picks = [0, 7, 42]
     verts = model.vertices(shape=ds.coefficients[picks]).numpy()
-    renders = render_meshes(model, verts, ("front",), size=clip_app_bundle.size,
-                            renderer=semantify.get_renderer("soft", antialias=1))[:, 0]
+    renders = render_meshes(model, verts, ds.views, size=clip_app_bundle.size,
+                            renderer=semantify.get_renderer("soft", antialias=1),
+                            margin=ds.manifest["camera"]["margin"])[:, 0]
     fits = fit_images(clip_bundle, list(renders), clamp=False)
     expected = ds.scores(list(clip_bundle.descriptors))[picks]
     got = np.array([[f.scores[d] for d in clip_bundle.descriptors] for f in fits])

@@ -22,6 +22,7 @@ import numpy as np
 from semantify.errors import InputError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp", ".tif", ".tiff")
+DEFAULT_MARGIN = 1.25  # frame_cameras' default, for bundles that record no camera
 
 
 # --------------------------------------------------------------------------------------------
@@ -118,7 +119,7 @@ def _view_list(views: Sequence[Any]) -> list:
 
 
 def dataset_facts(bundle: Any) -> dict[str, Any]:
-    """What the bundle records of its dataset (``views``, ``size``, ``renderer``), if anything:
+    """What the bundle records of its dataset (``views``, ``size``, ``renderer``, ``camera``), if anything:
     ``mapper.json`` under ``"dataset"`` (or at its top level), else the manifest of the dataset
     at ``mapper.json``'s ``dataset.path`` when it is still there."""
     import json
@@ -135,13 +136,19 @@ def dataset_facts(bundle: Any) -> dict[str, Any]:
             pass
     for source in sources:
         if isinstance(source, dict):
-            facts.update({k: source[k] for k in ("views", "size", "renderer") if source.get(k)})
+            facts.update({k: source[k] for k in ("views", "size", "renderer", "camera") if source.get(k)})
     return facts
 
 
 def bundle_views(bundle: Any) -> list:
     """The views the bundle's dataset was rendered from, when it records them; else front."""
     return _view_list(dataset_facts(bundle).get("views") or ["front"])
+
+
+def bundle_margin(bundle: Any) -> float:
+    """The camera framing margin the bundle's dataset used (see ``semantify.render.framing_margin``)."""
+    camera = dataset_facts(bundle).get("camera")
+    return float(camera.get("margin", DEFAULT_MARGIN)) if isinstance(camera, dict) else DEFAULT_MARGIN
 
 
 def bundle_renderer(bundle: Any) -> Any:
@@ -175,11 +182,13 @@ def render_meshes(
     size: int = 224,
     renderer: Any = "soft",
     colors: np.ndarray | None = None,
+    margin: float | None = None,
 ) -> np.ndarray:
-    """``(B, n_views, size, size, 3)`` uint8 renders of ``(B, V, 3)`` vertices of ``model``."""
-    from semantify.interfaces import frame_cameras
+    """``(B, n_views, size, size, 3)`` uint8 renders of ``(B, V, 3)`` vertices of ``model``,
+    from cameras framed on its neutral mesh with ``margin`` (a dataset's, to render as it did)."""
+    from semantify.render import model_cameras
 
-    cameras = frame_cameras(model.neutral_vertices(), _view_list(views), up=model.up, front=model.front)
+    cameras = model_cameras(model, _view_list(views), margin=DEFAULT_MARGIN if margin is None else margin)
     r = get_renderer(renderer)
     if colors is None:
         colors = model.vertex_colors
@@ -296,7 +305,7 @@ def fit_renders(
     views = _view_list(views) if views is not None else bundle_views(bundle)
     size = size or int(dataset_facts(bundle).get("size") or scorer_size(scorer))
     renderer = renderer if renderer is not None else bundle_renderer(bundle)
-    images = render_meshes(bundle.model, vertices, views, size, renderer)
+    images = render_meshes(bundle.model, vertices, views, size, renderer, margin=bundle_margin(bundle))
     return fit_scores(bundle, score_images(bundle, scorer, images), clamp=True), [v.name for v in views]
 
 

@@ -296,6 +296,7 @@ def dataset_facts(dataset: Dataset) -> dict[str, Any]:
         "views": m.get("views"),
         "size": m.get("size"),
         "renderer": m.get("renderer"),
+        "camera": m.get("camera"),
         "sampler": m.get("sampler"),
     }
 
