@@ -326,7 +326,7 @@ class Renderer(ABC):
         """JSON-able settings that affect the images (stored in the dataset manifest)."""
         return {}
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027 - optional hook, a no-op by default
         """Release resources (GL context); the renderer is not used afterwards."""
 
     def __enter__(self):

@@ -23,7 +23,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from semantify.errors import InputError, ModelFileError
-from semantify.interfaces import MorphableModel
+from semantify.interfaces import CoefficientSpace, MorphableModel
+from semantify.sampling import ClippedNormal
 
 if TYPE_CHECKING:  # pragma: no cover
     import torch
@@ -218,6 +219,22 @@ class LBSModel(MorphableModel):
             else torch.as_tensor(np.asarray(posedirs, np.float32).reshape(V * 3, -1).T).contiguous()
         )
 
+    def _setup_from_file(self, data: Mapping[str, Any], dirs: Mapping[str, np.ndarray], source: str) -> None:
+        """:meth:`_setup` from an official model dict (keys ``v_template``, ``f``, ``J_regressor``,
+        ``weights``, ``kintree_table``, ``posedirs``), given the blend shapes chosen per space."""
+        from semantify.modelfiles import dense
+
+        self._setup(
+            v_template=dense(data["v_template"]),
+            faces=dense(data["f"]),
+            dirs=dirs,
+            J_regressor=dense(data["J_regressor"]),
+            weights=dense(data["weights"]),
+            kintree_table=dense(data["kintree_table"]),
+            posedirs=dense(data["posedirs"]),
+            source=source,
+        )
+
     @property
     def faces(self) -> np.ndarray:
         return self._faces
@@ -311,6 +328,16 @@ def take_components(
             f"pass {option}={available} or fewer, or use the full official file"
         )
     return np.asarray(dirs[:, :, start:start + count], np.float32)
+
+
+def shape_expression_spaces(num_betas: int, num_expression: int, label: str) -> dict[str, CoefficientSpace]:
+    """The ``shape`` (k=2) and ``expression`` (k=4) spaces of a model such as FLAME or SMPL-X."""
+    return {
+        "shape": CoefficientSpace("shape", num_betas, ClippedNormal(num_betas, k=2.0),
+                                  description=f"first {num_betas} {label} shape components (betas)"),
+        "expression": CoefficientSpace("expression", num_expression, ClippedNormal(num_expression, k=4.0),
+                                       description=f"first {num_expression} {label} expression components"),
+    }
 
 
 def a_pose(num_joints: int, left_shoulder: int = 16, right_shoulder: int = 17, degrees: float = 45.0) -> np.ndarray:

@@ -44,6 +44,16 @@ class PackageStatus:
         return "the anny package is not installed; run: pip install anny"
 
 
+def _quiet_warp() -> None:
+    """Anny skins with NVIDIA Warp, which prints its start-up banner to stdout at INFO level;
+    library code must not print, so raise Warp's log level to warnings (unless set higher)."""
+    try:
+        import warp.config
+    except ImportError:
+        return
+    warp.config.log_level = max(int(getattr(warp.config, "log_level", 0)), 30)  # 30 = warp.LOG_WARNING
+
+
 class AnnyModel(MorphableModel):
     """Anny body model (13,718 vertices, data in the ``anny`` package); space ``phenotype``."""
 
@@ -70,6 +80,7 @@ class AnnyModel(MorphableModel):
         if self.batch_size < 1:
             raise InputError("batch_size must be at least 1")
         try:
+            _quiet_warp()
             import anny
             import torch
         except ImportError:

@@ -15,10 +15,17 @@ import numpy as np
 
 from semantify.errors import InputError, ModelFileError, ModelFilesNotFoundError
 from semantify.interfaces import CoefficientSpace
-from semantify.lbs import LBS_KEYS, LBSModel, check_joint_count, reject_options, require_keys, take_components
+from semantify.lbs import (
+    LBS_KEYS,
+    LBSModel,
+    check_joint_count,
+    reject_options,
+    require_keys,
+    shape_expression_spaces,
+    take_components,
+)
 from semantify.modelfiles import dense, file_hash, load_model_file
 from semantify.modelpaths import FileStatus, locate
-from semantify.sampling import ClippedNormal
 
 GENDERS = ("generic", "male", "female")
 NUM_SHAPE_IN_FILE = 300
@@ -84,25 +91,11 @@ class FLAME(LBSModel):
             "expression": take_components(shapedirs, NUM_SHAPE_IN_FILE, self.num_expression,
                                           total - NUM_SHAPE_IN_FILE, source, "num_expression", "expression"),
         }
-        self._setup(
-            v_template=dense(data["v_template"]),
-            faces=dense(data["f"]),
-            dirs=dirs,
-            J_regressor=dense(data["J_regressor"]),
-            weights=dense(data["weights"]),
-            kintree_table=dense(data["kintree_table"]),
-            posedirs=dense(data["posedirs"]),
-            source=source,
-        )
+        self._setup_from_file(data, dirs, source)
 
     @cached_property
     def spaces(self) -> dict[str, CoefficientSpace]:
-        return {
-            "shape": CoefficientSpace("shape", self.num_betas, ClippedNormal(self.num_betas, k=2.0),
-                                      description=f"first {self.num_betas} FLAME shape components"),
-            "expression": CoefficientSpace("expression", self.num_expression, ClippedNormal(self.num_expression, k=4.0),
-                                           description=f"first {self.num_expression} FLAME expression components"),
-        }
+        return shape_expression_spaces(self.num_betas, self.num_expression, "FLAME")
 
     @property
     def options(self) -> dict[str, Any]:

@@ -102,16 +102,7 @@ class SMAL(LBSModel):
         self.num_betas_in_file = shapedirs.shape[2]
         dirs = {"shape": take_components(shapedirs, 0, self.num_betas, shapedirs.shape[2], source, "num_betas", "shape")}
         v_template = dense(data["v_template"])
-        self._setup(
-            v_template=v_template,
-            faces=dense(data["f"]),
-            dirs=dirs,
-            J_regressor=dense(data["J_regressor"]),
-            weights=dense(data["weights"]),
-            kintree_table=dense(data["kintree_table"]),
-            posedirs=dense(data["posedirs"]),
-            source=source,
-        )
+        self._setup_from_file(data, dirs, source)
         self.up, self.front = view_axes(np.asarray(v_template, np.float64))
         self.data_path = None
         self.family_means = self.family_covs = None

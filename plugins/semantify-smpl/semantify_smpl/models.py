@@ -27,6 +27,7 @@ from semantify.lbs import (
     check_joint_count,
     reject_options,
     require_keys,
+    shape_expression_spaces,
     take_components,
 )
 from semantify.modelfiles import dense, file_hash, load_model_file
@@ -84,18 +85,6 @@ class _Body(LBSModel):
         check_joint_count(data["kintree_table"], self.expected_joints, source, self.label, self.file_names(gender))
         return status.path, data
 
-    def _build(self, data: dict[str, Any], source: str, dirs: dict[str, np.ndarray]) -> None:
-        self._setup(
-            v_template=dense(data["v_template"]),
-            faces=dense(data["f"]),
-            dirs=dirs,
-            J_regressor=dense(data["J_regressor"]),
-            weights=dense(data["weights"]),
-            kintree_table=dense(data["kintree_table"]),
-            posedirs=dense(data["posedirs"]),
-            source=source,
-        )
-
     def named_pose(self, name: str) -> np.ndarray:
         if name == "a-pose":
             return a_pose(self.num_joints)
@@ -129,7 +118,7 @@ class SMPL(_Body):
             raise_shape(self.path.name, "shapedirs", shapedirs.shape, "(vertices, 3, components)")
         dirs = {"shape": take_components(shapedirs, 0, self.num_betas, shapedirs.shape[2], self.path.name,
                                          "num_betas", "shape")}
-        self._build(data, self.path.name, dirs)
+        self._setup_from_file(data, dirs, self.path.name)
 
     @cached_property
     def spaces(self) -> dict[str, CoefficientSpace]:
@@ -178,16 +167,11 @@ class SMPLX(_Body):
             "expression": take_components(shapedirs, n_shape, self.num_expression, total - n_shape, source,
                                           "num_expression", "expression"),
         }
-        self._build(data, source, dirs)
+        self._setup_from_file(data, dirs, source)
 
     @cached_property
     def spaces(self) -> dict[str, CoefficientSpace]:
-        return {
-            "shape": CoefficientSpace("shape", self.num_betas, ClippedNormal(self.num_betas, k=2.0),
-                                      description=f"first {self.num_betas} SMPL-X shape components (betas)"),
-            "expression": CoefficientSpace("expression", self.num_expression, ClippedNormal(self.num_expression, k=4.0),
-                                           description=f"first {self.num_expression} SMPL-X expression components"),
-        }
+        return shape_expression_spaces(self.num_betas, self.num_expression, "SMPL-X")
 
     @property
     def options(self) -> dict[str, Any]:
