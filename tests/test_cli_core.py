@@ -91,3 +91,12 @@ def test_descriptors_shows_a_preset_and_marks_the_papers_choice():
     result = run_cli("descriptors", "flame-shape")
     assert result.returncode == 0
     assert "long neck  *" in result.stdout and "fat / thin" in result.stdout
+
+
+def test_plugins_json_lists_the_installed_tutorial_plugin():
+    pytest.importorskip("semantify_example", reason="the tutorial plugin is installed by scripts/setup")
+    result = run_cli("plugins", "--json")
+    assert result.returncode == 0, result.stderr
+    rows = json.loads(result.stdout)["plugins"]
+    blob = [r for r in rows if r["kind"] == "model" and r["name"] == "blob"]
+    assert blob and blob[0]["plugin"] == "example" and blob[0]["distribution"] == "semantify-example"
