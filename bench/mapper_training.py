@@ -9,8 +9,8 @@ from __future__ import annotations
 import tempfile
 import time
 
-from semantify.commands.fit import FIT_BATCH_SIZE, FIT_EPOCHS, FIT_LR, evaluate
 from semantify.dataset import generate
+from semantify.fitting import FIT_BATCH_SIZE, FIT_EPOCHS, FIT_LR, evaluate
 from semantify.mapper import train_mapper
 
 SETTINGS = {"paper (50, 1500, 1e-4)": (50, 1500, 1e-4), f"fit-model ({FIT_EPOCHS}, {FIT_BATCH_SIZE}, {FIT_LR:g})": (FIT_EPOCHS, FIT_BATCH_SIZE, FIT_LR)}

@@ -11,15 +11,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from semantify.commands.fit import (
+from semantify.dataset import Dataset, generate, open_dataset
+from semantify.errors import DatasetError, InputError, SelectionError
+from semantify.fitting import (
     check_vocabulary,
     default_descriptor_set,
     resolve_descriptors,
     run_selection,
     run_training,
 )
-from semantify.dataset import Dataset, generate, open_dataset
-from semantify.errors import DatasetError, InputError, SelectionError
 from semantify.mapper import load_bundle
 
 

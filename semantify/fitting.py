@@ -1,0 +1,292 @@
+"""fit-model as a library: the candidate descriptors for a dataset, selection, training and
+evaluation, and the bundle. No printing; the CLI (``semantify.commands.fit``) shows progress.
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from semantify.errors import DescriptorSetError, InputError
+
+if TYPE_CHECKING:  # pragma: no cover
+    from semantify.dataset import Dataset
+    from semantify.interfaces import DescriptorSet
+    from semantify.selection import SelectionResult
+
+#: fit-model's training defaults: the paper's 50 epochs at batch 1500 and lr 1e-4 take only ~100
+#: optimiser steps on a few thousand samples and underfit; these converge (see docs/selection.md)
+FIT_EPOCHS, FIT_BATCH_SIZE, FIT_LR = 150, 256, 1e-3
+PAPER_EPOCHS, PAPER_BATCH_SIZE, PAPER_LR = 50, 1500, 1e-4
+
+
+# --------------------------------------------------------------------------------------------
+# Library: descriptors for a dataset
+# --------------------------------------------------------------------------------------------
+def read_selection_report(path: Path) -> list[str] | None:
+    """The ``selected`` list of a ``selection.json``, or None if ``path`` is not such a report."""
+    if path.suffix.lower() != ".json" or not path.is_file():
+        return None
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError):
+        return None
+    if isinstance(data, dict) and data.get("format") == "semantify-selection":
+        return [str(w) for w in data.get("selected", [])]
+    return None
+
+
+def default_descriptor_set(dataset: Dataset) -> DescriptorSet:
+    """A closed-vocabulary scorer's vocabulary, else the registered set that fits the dataset's
+    model, space and variant best (``smplx`` + ``gender=male`` -> ``smplx-male``)."""
+    from semantify.interfaces import DescriptorSet
+    from semantify.plugins import registry
+
+    if dataset.vocabulary is not None:
+        return DescriptorSet(name=f"{dataset.manifest['scorer']['name']} vocabulary", descriptors=tuple(dataset.vocabulary))
+    model = dataset.manifest["model"]
+    name, options, space = model["name"], dict(model.get("options") or {}), dataset.space
+    best, best_rank = None, None
+    for entry in registry("descriptor_set"):
+        try:
+            ds = entry.factory()
+        except Exception:  # noqa: BLE001 - a broken preset must not hide the others
+            continue
+        if not isinstance(ds, DescriptorSet) or name not in ds.models:
+            continue
+        if ds.spaces and space not in ds.spaces:
+            continue
+        if any(str(options.get(k)) != str(v) for k, v in ds.variant.items()):
+            continue
+        rank = (len(ds.variant), bool(ds.spaces), entry.name == name)
+        if best_rank is None or rank > best_rank:
+            best, best_rank = ds, rank
+    if best is None:
+        raise DescriptorSetError(
+            f"no descriptor set is registered for model {name!r} (space {space!r}); "
+            "give --descriptors SET, a text file, or a comma-separated list"
+        )
+    return best
+
+
+def resolve_descriptors(dataset: Dataset, spec: str | None) -> DescriptorSet:
+    """``--descriptors``: a preset, a file, ``a,b,c``, a ``selection.json``, or None for the default."""
+    from semantify.descriptors import parse_descriptor_list
+    from semantify.interfaces import DescriptorSet
+
+    if spec is None:
+        return default_descriptor_set(dataset)
+    selected = read_selection_report(Path(spec).expanduser())
+    if selected is not None:
+        if not selected:
+            raise DescriptorSetError(f"selection report {spec!r} selected no descriptors")
+        return DescriptorSet(name=f"selection {spec}", descriptors=tuple(selected))
+    return parse_descriptor_list(spec)
+
+
+def check_vocabulary(dataset: Dataset, words: Sequence[str]) -> list[str]:
+    """For a closed-vocabulary scorer: the words as it names them; a missing one is an InputError."""
+    vocab = dataset.vocabulary
+    if vocab is None:
+        return list(words)
+
+    def key(w: str) -> str:
+        return " ".join(w.strip().lower().replace("_", " ").replace("-", " ").split())
+
+    by_key = {key(v): v for v in vocab}
+    out = []
+    for w in words:
+        if key(w) not in by_key:
+            scorer = dataset.manifest["scorer"]["name"]
+            raise InputError(
+                f"descriptor {w!r} cannot be scored: the {scorer!r} scorer of this dataset knows only "
+                f"{', '.join(vocab)}; pick from those or generate with --scorer clip"
+            )
+        out.append(by_key[key(w)])
+    return out
+
+
+def dataset_scores(dataset: Dataset, words: Sequence[str], templates: Sequence[str] = ()) -> Any:
+    """``(N, K)`` scores, checked: NaN/inf is a one-line error naming the descriptor."""
+    import numpy as np
+
+    scores = dataset.scores(list(words), list(templates) or None)
+    bad = ~np.isfinite(scores)
+    if bad.any():
+        col = int(np.nonzero(bad.any(0))[0][0])
+        raise InputError(
+            f"scores of {words[col]!r} contain {int(bad[:, col].sum())} NaN/inf values; "
+            "the dataset or scorer is broken, regenerate it"
+        )
+    return scores
+
+
+def check_dataset(dataset: Dataset) -> None:
+    from semantify.errors import DatasetError
+
+    if dataset.num_samples == 0:
+        raise DatasetError(f"dataset {dataset.path} has no samples yet; finish it with `semantify generate`")
+
+
+# --------------------------------------------------------------------------------------------
+# Library: select, train, evaluate
+# --------------------------------------------------------------------------------------------
+def run_selection(
+    dataset: Dataset,
+    descriptor_set: DescriptorSet,
+    *,
+    num_descriptors: int | None = None,
+    include: Sequence[str] = (),
+    threshold: float | str = "median",
+    k_range: str | tuple[int, int] = "2..10",
+    seed: int = 0,
+    use_wordnet: bool = True,
+    progress: Callable[[str], None] | None = None,
+) -> SelectionResult:
+    """Descriptor selection on a dataset (scores averaged over views, embeddings of every view).
+
+    ``include`` words that are not candidates are added to them (when the scorer can score them).
+    A closed-vocabulary scorer (measurements in mixed units) votes on z-scores and ranks by
+    relative variance; CLIP votes on raw scores and ranks by variance, as the paper.
+    """
+    from semantify.selection import select_descriptors
+
+    check_dataset(dataset)
+    words = check_vocabulary(dataset, descriptor_set.descriptors)
+    include = check_vocabulary(dataset, include)
+    words += [w for w in include if w not in words]
+    scores = dataset_scores(dataset, words, descriptor_set.templates)
+    closed = dataset.vocabulary is not None
+    result = select_descriptors(
+        scores, words, dataset.embeddings,
+        num_descriptors=num_descriptors, include=include, threshold=threshold, k_range=k_range,
+        synonyms=descriptor_set.synonyms, antonyms=descriptor_set.antonyms, use_wordnet=use_wordnet,
+        standardise_votes=closed, rank_by="relative" if closed else "variance", seed=seed, progress=progress,
+    )
+    result.report["dataset"] = str(dataset.path)
+    result.report["descriptor_set"] = descriptor_set.name
+    result.report["templates"] = list(descriptor_set.templates)
+    return result
+
+
+def evaluate(dataset: Dataset, train_result: Any, scores: Any, model: Any = None) -> dict[str, float]:
+    """Validation errors: coefficient RMSE and mean per-vertex distance (mm), and the same for
+    always predicting the training mean (the "mean shape" baseline)."""
+    import numpy as np
+
+    from semantify.mapper import vertex_error_mm
+
+    model = model if model is not None else dataset.model()
+    c = dataset.coefficients
+    val, tr = train_result.val_indices, train_result.train_indices
+    if len(val) == 0:
+        return {}
+    pred = train_result.mapper.predict(scores[val])
+    mean = np.repeat(c[tr].mean(0, keepdims=True), len(val), 0)
+    return {
+        "val_samples": int(len(val)),
+        "coefficient_rmse": float(train_result.val_rmse),
+        "coefficient_rmse_mean_baseline": float(train_result.baseline_val_rmse),
+        "vertex_error_mm": vertex_error_mm(model, dataset.space, pred, c[val]),
+        "vertex_error_mm_mean_baseline": vertex_error_mm(model, dataset.space, mean, c[val]),
+    }
+
+
+def run_training(
+    dataset: Dataset,
+    descriptors: Sequence[str],
+    out: str | Path,
+    *,
+    templates: Sequence[str] = (),
+    epochs: int = PAPER_EPOCHS,
+    batch_size: int = PAPER_BATCH_SIZE,
+    lr: float = PAPER_LR,
+    hidden: Sequence[int] = (800, 500),
+    seed: int = 0,
+    selection: SelectionResult | str | Path | None = None,
+    overwrite: bool = False,
+    model_path: str | None = None,
+    progress: Callable[[int, int, dict[str, float]], None] | None = None,
+) -> tuple[Path, dict[str, Any]]:
+    """Train the mapper on a dataset's scores of ``descriptors`` and write a bundle to ``out``.
+
+    ``selection`` (a result, or the path of a ``selection.json``) is stored in the bundle with
+    its plots. Returns the bundle path and the evaluation (see :func:`evaluate`).
+    """
+    from semantify.errors import BundleError
+    from semantify.mapper import save_bundle, train_mapper
+
+    check_dataset(dataset)
+    words = check_vocabulary(dataset, list(dict.fromkeys(descriptors)))
+    if not words:
+        raise InputError("no descriptors to train on; give --descriptors")
+    out = Path(out).expanduser()
+    if out.exists() and not overwrite:  # fail before training, not after
+        raise BundleError(f"{str(out)!r} already exists; choose another --out or pass --overwrite to replace it")
+    scores = dataset_scores(dataset, words, templates)
+    model = dataset.model(model_path)
+    t0 = time.perf_counter()
+    result = train_mapper(
+        scores, dataset.coefficients, hidden=hidden, epochs=epochs, batch_size=batch_size, lr=lr,
+        seed=seed, progress=progress,
+    )
+    seconds = time.perf_counter() - t0
+    metrics = evaluate(dataset, result, scores, model)
+    plots: dict[str, Path] = {}
+    report = None
+    with tempfile.TemporaryDirectory() as tmp:
+        if isinstance(selection, (str, Path)):  # a selection.json written by `semantify select`
+            report_path = Path(selection)
+            report = json.loads(report_path.read_text(encoding="utf-8"))
+            plots = {p.name: p for p in report_path.parent.glob("*.png") if p.name in ("correlation.png", "clusters.png")}
+        elif selection is not None:
+            files = selection.write(tmp)
+            report = selection.report
+            plots = {name: p for name, p in files.items() if name.endswith(".png")}
+        plots["training.png"] = plot_training(result.history, Path(tmp) / "training.png")
+        path = save_bundle(
+            out, mapper=result, descriptors=words, scores=scores, model_reference=dataset.manifest["model"],
+            space=dataset.space, scorer_reference=dataset.manifest["scorer"], templates=templates,
+            selection=report, plots=plots, overwrite=overwrite,
+            extra={"evaluation": metrics, "dataset": dataset_facts(dataset), "training_seconds": round(seconds, 2)},
+        )
+    return path, metrics
+
+
+def dataset_facts(dataset: Dataset) -> dict[str, Any]:
+    """What a bundle keeps of its dataset, so apps can render and score as it did without it."""
+    m = dataset.manifest
+    return {
+        "path": str(dataset.path),
+        "samples": dataset.num_samples,
+        "seed": m.get("seed"),
+        "views": m.get("views"),
+        "size": m.get("size"),
+        "renderer": m.get("renderer"),
+        "camera": m.get("camera"),
+        "sampler": m.get("sampler"),
+    }
+
+
+def plot_training(history: Sequence[dict[str, float]], path: Path) -> Path:
+    """Train and validation loss per epoch (log scale)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ep = [h["epoch"] for h in history]
+    ax.plot(ep, [h["train_loss"] for h in history], label="train")
+    ax.plot(ep, [h["val_loss"] for h in history], label="validation")
+    ax.set_yscale("log")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("MSE (standardised coefficients)")
+    ax.legend()
+    fig.savefig(path, dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    return path
