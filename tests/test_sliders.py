@@ -258,3 +258,10 @@ def test_pose_dropdown_poses_every_bundle_and_keeps_the_shape(fresh_plugins, tmp
         np.testing.assert_allclose(read_mesh_vertices(path), leaning, atol=1e-6)  # saved as shown, posed
     finally:
         app.stop()
+
+
+def test_port_outside_the_tcp_range_is_a_clear_error():
+    from semantify.apps.sliders import check_port_free
+
+    with pytest.raises(InputError, match="not a TCP port; pick one from 1 to 65535"):
+        check_port_free("127.0.0.1", 99999)

@@ -240,6 +240,8 @@ class SliderSession:
 # --------------------------------------------------------------------------------------------
 def check_port_free(host: str, port: int) -> None:
     """Raise :class:`InputError` (one line, with the fix) when ``host:port`` cannot be bound."""
+    if not 0 <= int(port) <= 65535:
+        raise InputError(f"port {port} is not a TCP port; pick one from 1 to 65535 with --port")
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     with socket.socket(family, socket.SOCK_STREAM) as s:
         try:

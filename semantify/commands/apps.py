@@ -24,7 +24,7 @@ def sliders_command(
     bundles: Annotated[list[Path], typer.Argument(help="One or more bundle folders (same model: side by side).",
                                                   show_default=False)],
     host: Annotated[str, typer.Option(help="Address to listen on (0.0.0.0 for every interface).")] = "127.0.0.1",
-    port: Annotated[int, typer.Option(help="Port to listen on; a port in use is an error.")] = 8080,
+    port: Annotated[int, typer.Option(min=1, max=65535, help="Port to listen on; a port in use is an error.")] = 8080,
     model_path: ModelPathOpt = None,
     pose: Annotated[str | None, typer.Option(help="Start in a named pose of the model (e.g. a-pose).")] = None,
     save_dir: Annotated[Path, typer.Option("--save-dir", help="Where the save button writes meshes.")] = Path(
