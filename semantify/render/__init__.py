@@ -83,6 +83,22 @@ def framing_margin(
     return round(distance * math.sin(yfov / 2) / max(radius, 1e-12), 4)
 
 
+def vertex_batch(vertices):
+    """``(B, V, 3)`` float32 CPU torch tensor from vertices given as numpy or torch, ``(V, 3)`` or
+    ``(B, V, 3)``; anything else is a :class:`RendererError`."""
+    import torch
+
+    from semantify.errors import RendererError
+
+    v = vertices if torch.is_tensor(vertices) else torch.as_tensor(np.asarray(vertices))
+    v = v.detach().to("cpu", torch.float32)
+    if v.ndim == 2:
+        v = v[None]
+    if v.ndim != 3 or v.shape[-1] != 3:
+        raise RendererError(f"vertices must be (B, V, 3), got {tuple(v.shape)}")
+    return v
+
+
 def parse_views(views: Sequence[View | str] | str) -> list[View]:
     """``"front,side"``, ``["front", "30:10"]`` or View objects, as a list of :class:`View`."""
     if isinstance(views, str):

@@ -22,7 +22,7 @@ import numpy as np
 
 from semantify.errors import RendererError
 from semantify.interfaces import Camera, Renderer
-from semantify.render import AMBIENT, DEFAULT_BACKGROUND, DEFAULT_COLOR, FILL_LIGHT, KEY_LIGHT
+from semantify.render import AMBIENT, DEFAULT_BACKGROUND, DEFAULT_COLOR, FILL_LIGHT, KEY_LIGHT, vertex_batch
 
 PLATFORMS = ("egl", "osmesa")
 _PROBE = (
@@ -169,12 +169,7 @@ class PyrenderRenderer(Renderer):
         from semantify.render.soft import vertex_normals
 
         pyrender = self._ensure(int(size))
-        v = torch.as_tensor(np.asarray(vertices) if not torch.is_tensor(vertices) else vertices)
-        v = v.detach().to("cpu", torch.float32)
-        if v.ndim == 2:
-            v = v[None]
-        if v.ndim != 3 or v.shape[-1] != 3:
-            raise RendererError(f"vertices must be (B, V, 3), got {tuple(v.shape)}")
+        v = vertex_batch(vertices)
         f = np.asarray(faces, np.int64)
         normals = vertex_normals(v, torch.as_tensor(f)).numpy()
         verts = v.numpy()

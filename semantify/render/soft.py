@@ -16,7 +16,7 @@ import numpy as np
 
 from semantify.errors import RendererError
 from semantify.interfaces import Camera, Renderer
-from semantify.render import AMBIENT, DEFAULT_BACKGROUND, DEFAULT_COLOR, FILL_LIGHT, KEY_LIGHT
+from semantify.render import AMBIENT, DEFAULT_BACKGROUND, DEFAULT_COLOR, FILL_LIGHT, KEY_LIGHT, vertex_batch
 
 _FACE_BITS = 32
 _DEPTH_LEVELS = 2**30
@@ -206,12 +206,7 @@ class SoftRenderer(Renderer):
         import torch
 
         with torch.no_grad():
-            v = torch.as_tensor(np.asarray(vertices) if not torch.is_tensor(vertices) else vertices)
-            v = v.detach().to("cpu", torch.float32)
-            if v.ndim == 2:
-                v = v[None]
-            if v.ndim != 3 or v.shape[-1] != 3:
-                raise RendererError(f"vertices must be (B, V, 3), got {tuple(v.shape)}")
+            v = vertex_batch(vertices)
             f = torch.as_tensor(np.asarray(faces, np.int64))
             b, nv = v.shape[0], v.shape[1]
             s = int(size) * self.antialias
