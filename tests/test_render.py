@@ -131,3 +131,35 @@ def test_renderers_are_registered_lazily(fresh_plugins):
 
     assert {"soft", "pyrender"} <= set(semantify.list_renderers())
     assert semantify.get_renderer("soft", antialias=1).options()["antialias"] == 1
+
+
+OSMESA_THEN_CLIP = """
+import numpy as np
+from semantify.default_plugins.toy import ToyModel
+from semantify.render import model_cameras
+from semantify.render.gl import PyrenderRenderer
+
+model = ToyModel(rings=16, segments=12)
+renderer = PyrenderRenderer()
+images = renderer.render(model.vertices().numpy(), model.faces, model_cameras(model, "front"), size=48)
+import open_clip  # imports torchvision -> torch._dynamo -> triton, after Mesa is loaded
+print("OSMESA_OK", renderer.platform, int((images < 250).any(-1).sum()))
+"""
+
+
+def test_osmesa_fallback_renders_and_survives_importing_clip_afterwards():
+    """Machines without EGL fall back to OSMesa; a CLIP import after it must not crash the process."""
+    import ctypes.util
+    import os
+    import subprocess
+    import sys
+
+    if ctypes.util.find_library("OSMesa") is None:
+        pytest.skip("libOSMesa is not installed (Debian: libosmesa6)")
+    env = {**os.environ, "PYOPENGL_PLATFORM": "osmesa"}
+    result = subprocess.run([sys.executable, "-c", OSMESA_THEN_CLIP], capture_output=True, text=True,
+                            env=env, timeout=180)
+    assert result.returncode == 0, result.stderr[-2000:]
+    line = [ln for ln in result.stdout.splitlines() if ln.startswith("OSMESA_OK")][0]
+    _, platform, pixels = line.split()
+    assert platform == "osmesa" and int(pixels) > 50  # the figure is drawn

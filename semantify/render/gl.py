@@ -75,7 +75,7 @@ def choose_platform() -> str:
 
 
 def preload_triton() -> None:
-    """Import Triton (if installed) before the GL context starts.
+    """Import Triton (if installed) before PyOpenGL loads Mesa.
 
     Mesa's software GL (llvmpipe) and Triton each carry an LLVM; importing Triton after Mesa
     has loaded its LLVM crashes the process (a segmentation fault when open_clip imports
@@ -130,12 +130,13 @@ class PyrenderRenderer(Renderer):
 
     # -- GL state ----------------------------------------------------------------------------
     def _ensure(self, size: int):
+        # before pyrender: with OSMesa, importing PyOpenGL already loads Mesa (and its LLVM)
+        preload_triton()
         try:
             import pyrender
         except Exception as exc:  # noqa: BLE001 - ImportError, or PyOpenGL failing to load a platform
             raise RendererError(f"pyrender cannot start ({exc}); install EGL/OSMesa or use --renderer soft") from None
         if self._renderer is None:
-            preload_triton()
             try:
                 self._renderer = pyrender.OffscreenRenderer(size, size)
             except Exception as exc:  # noqa: BLE001
