@@ -42,6 +42,7 @@ from semantify.fitting import (
     PAPER_BATCH_SIZE,
     PAPER_EPOCHS,
     PAPER_LR,
+    check_vocabulary,
     read_selection_report,
     resolve_descriptors,
     run_selection,
@@ -209,6 +210,7 @@ def train_command(
     templates = dset.templates
     if selection is not None:
         templates = tuple(json.loads(report.read_text(encoding="utf-8")).get("templates", ()))
+    check_vocabulary(ds, dset.descriptors)  # a word the scorer cannot score fails before the bar starts
     bar, progress = _train_progress(epochs)
     with bar:
         path, metrics = run_training(ds, dset.descriptors, out, templates=templates, epochs=epochs,
