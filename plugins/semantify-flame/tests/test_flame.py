@@ -12,11 +12,7 @@ import semantify
 from semantify.errors import ModelFileError, ModelFilesNotFoundError
 from tests.fixtures.modelfiles import reference_vertices, write_flame, write_smpl
 
-
-@pytest.fixture(autouse=True)
-def _no_user_models(tmp_path, monkeypatch):
-    monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "xdg"))
-    monkeypatch.delenv("SEMANTIFY_MODEL_DIR", raising=False)
+pytestmark = pytest.mark.usefixtures("no_user_models")
 
 
 @pytest.mark.parametrize("protocol", [0, 2])
