@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from semantify.errors import DatasetError, InputError
-from semantify.interfaces import MorphableModel, Renderer, Scorer, View
+from semantify.interfaces import DEFAULT_MARGIN, MorphableModel, Renderer, Scorer, View
 
 FORMAT = "semantify-dataset"
 FORMAT_VERSION = 1
@@ -234,7 +234,7 @@ class Dataset:
         """The fixed cameras the samples were rendered with (from the model's neutral mesh)."""
         from semantify.render import model_cameras
 
-        margin = float((self.manifest.get("camera") or {}).get("margin", 1.25))
+        margin = float((self.manifest.get("camera") or {}).get("margin", DEFAULT_MARGIN))
         return model_cameras(model or self.model(), self.views, margin=margin)
 
     def scorer(self, **overrides: Any) -> Scorer:
@@ -344,7 +344,7 @@ def build_manifest(
     shard_size: int,
     shard: tuple[int, int] | None,
     embedding_dim: int | None = None,
-    margin: float = 1.25,
+    margin: float = DEFAULT_MARGIN,
 ) -> dict[str, Any]:
     """The manifest of a run: every setting that changes what the shards hold."""
     from semantify import __version__

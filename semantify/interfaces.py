@@ -255,13 +255,17 @@ class Camera:
         )
 
 
+#: how much larger than the neutral mesh's bounding sphere the cameras frame, by default
+DEFAULT_MARGIN = 1.25
+
+
 def frame_cameras(
     neutral_vertices: np.ndarray,
     views: Sequence[View],
     up: Sequence[float] = (0.0, 1.0, 0.0),
     front: Sequence[float] = (0.0, 0.0, 1.0),
     yfov: float = math.radians(30.0),
-    margin: float = 1.25,
+    margin: float = DEFAULT_MARGIN,
 ) -> list[Camera]:
     """Cameras framed once from a model's neutral mesh, to be kept fixed for every sample.
 

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from semantify.interfaces import Camera, MorphableModel, View, frame_cameras
+from semantify.interfaces import DEFAULT_MARGIN, Camera, MorphableModel, View, frame_cameras
 
 #: default mesh colour (linear RGB in 0..1): a light, neutral clay
 DEFAULT_COLOR = (0.78, 0.74, 0.70)
@@ -30,7 +30,7 @@ AMBIENT = 0.22
 
 
 def model_cameras(
-    model: MorphableModel, views: Sequence[View | str] | str, margin: float = 1.25
+    model: MorphableModel, views: Sequence[View | str] | str, margin: float = DEFAULT_MARGIN
 ) -> list[Camera]:
     """Cameras for ``views`` framed once from ``model``'s neutral mesh (kept fixed for all samples)."""
     return frame_cameras(model.neutral_vertices(), parse_views(views), up=model.up, front=model.front, margin=margin)
