@@ -20,9 +20,9 @@ from typing import Any
 import numpy as np
 
 from semantify.errors import InputError
+from semantify.interfaces import DEFAULT_MARGIN
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp", ".tif", ".tiff")
-DEFAULT_MARGIN = 1.25  # frame_cameras' default, for bundles that record no camera
 
 
 # --------------------------------------------------------------------------------------------
@@ -140,22 +140,22 @@ def dataset_facts(bundle: Any) -> dict[str, Any]:
     return facts
 
 
-def bundle_views(bundle: Any) -> list:
-    """The views the bundle's dataset was rendered from, when it records them; else front."""
-    return _view_list(dataset_facts(bundle).get("views") or ["front"])
+def facts_views(facts: dict[str, Any]) -> list:
+    """The views the dataset was rendered from, when recorded; else front."""
+    return _view_list(facts.get("views") or ["front"])
 
 
-def bundle_margin(bundle: Any) -> float:
-    """The camera framing margin the bundle's dataset used (see ``semantify.render.framing_margin``)."""
-    camera = dataset_facts(bundle).get("camera")
+def facts_margin(facts: dict[str, Any]) -> float:
+    """The camera framing margin the dataset used (see ``semantify.render.framing_margin``)."""
+    camera = facts.get("camera")
     return float(camera.get("margin", DEFAULT_MARGIN)) if isinstance(camera, dict) else DEFAULT_MARGIN
 
 
-def bundle_renderer(bundle: Any) -> Any:
-    """The renderer the bundle's dataset used (name and options), when recorded; else ``soft``."""
+def facts_renderer(facts: dict[str, Any]) -> Any:
+    """The renderer the dataset used (name and options), when recorded; else ``soft``."""
     import semantify
 
-    ref = dataset_facts(bundle).get("renderer")
+    ref = facts.get("renderer")
     if isinstance(ref, dict) and ref.get("name"):
         return semantify.get_renderer(ref["name"], **dict(ref.get("options") or {}))
     return semantify.get_renderer("soft")
@@ -302,10 +302,11 @@ def fit_renders(
     """Render ``(B, V, 3)`` meshes as the bundle's dataset was rendered (its views, size and
     renderer when the bundle records them) and fit them back (render-and-recover)."""
     scorer = image_scorer(bundle, scorer)
-    views = _view_list(views) if views is not None else bundle_views(bundle)
-    size = size or int(dataset_facts(bundle).get("size") or scorer_size(scorer))
-    renderer = renderer if renderer is not None else bundle_renderer(bundle)
-    images = render_meshes(bundle.model, vertices, views, size, renderer, margin=bundle_margin(bundle))
+    facts = dataset_facts(bundle)  # read once: it may open the dataset's manifest
+    views = _view_list(views) if views is not None else facts_views(facts)
+    size = size or int(facts.get("size") or scorer_size(scorer))
+    renderer = renderer if renderer is not None else facts_renderer(facts)
+    images = render_meshes(bundle.model, vertices, views, size, renderer, margin=facts_margin(facts))
     return fit_scores(bundle, score_images(bundle, scorer, images), clamp=True), [v.name for v in views]
 
 
