@@ -8,8 +8,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 from semantify.hookspecs import hookimpl
-
-__version__ = "0.1.0"
+from semantify.version import __version__
 
 __all__ = [
     "__version__",

@@ -221,14 +221,14 @@ class Dataset:
 
     # -- rebuilding what made it ---------------------------------------------------------------
     def model(self, model_path: str | None = None) -> MorphableModel:
-        """The model, rebuilt with ``semantify.get_model(name, **options)`` (``model_path`` if given)."""
-        import semantify
+        """The model, rebuilt with ``build("model", name, **options)`` (``model_path`` if given)."""
+        from semantify.plugins import build
 
         ref = self.manifest["model"]
         options = dict(ref.get("options") or {})
         if model_path is not None:
             options["model_path"] = model_path
-        return semantify.get_model(ref["name"], **options)
+        return build("model", ref["name"], **options)
 
     def cameras(self, model: MorphableModel | None = None) -> list:
         """The fixed cameras the samples were rendered with (from the model's neutral mesh)."""
@@ -239,10 +239,10 @@ class Dataset:
 
     def scorer(self, **overrides: Any) -> Scorer:
         """The scorer, rebuilt from the manifest (``overrides`` such as ``device="cuda"``)."""
-        import semantify
+        from semantify.plugins import build
 
         ref = self.manifest["scorer"]
-        scorer = semantify.get_scorer(ref["name"], **{**dict(ref.get("options") or {}), **overrides})
+        scorer = build("scorer", ref["name"], **{**dict(ref.get("options") or {}), **overrides})
         if type(scorer).bind is not Scorer.bind:
             scorer.bind(self.model())
         return scorer
@@ -347,7 +347,7 @@ def build_manifest(
     margin: float = DEFAULT_MARGIN,
 ) -> dict[str, Any]:
     """The manifest of a run: every setting that changes what the shards hold."""
-    from semantify import __version__
+    from semantify.version import __version__
 
     sampler = model.spaces[space].sampler
     return {
@@ -424,7 +424,7 @@ def generate_dataset(
     :param progress: ``progress(done, total)`` in samples, after each batch
     :returns: the dataset (the samples of this run's shards)
     """
-    import semantify
+    from semantify.plugins import build
     from semantify.render import parse_views
 
     samples, size, batch_size, shard_size = int(samples), int(size), int(batch_size), int(shard_size)
@@ -439,19 +439,19 @@ def generate_dataset(
     if space not in model.spaces:
         raise InputError(f"model {model.name!r} has no space {space!r}; its spaces: {', '.join(model.spaces)}")
     if isinstance(scorer, str):
-        scorer = semantify.get_scorer(scorer)
+        scorer = build("scorer", scorer)
     view_list = parse_views(views)
     scorer.bind(model)
 
     own_renderer = isinstance(renderer, str)
     if isinstance(renderer, str):
-        renderer = semantify.get_renderer(renderer)
+        renderer = build("renderer", renderer)
     if renderer is None and scorer.needs_images:
         raise InputError(f"scorer {scorer.name!r} scores images: give a renderer (e.g. 'soft' or 'pyrender')")
     picture_renderer = renderer
     own_picture = False
     if picture_renderer is None:  # image-free scorer: still draw what was scored
-        picture_renderer, own_picture = semantify.get_renderer("soft"), True
+        picture_renderer, own_picture = build("renderer", "soft"), True
 
     out = Path(out).expanduser()
     margin = camera_margin(model, space, samples, seed, view_list)
@@ -477,13 +477,10 @@ def camera_margin(
 ) -> float:
     """The framing margin of a run: fixed cameras centred on the neutral mesh, at the distance
     where the neutral mesh and the run's first ``probe`` samples fill the views."""
-    import torch
-
     from semantify.render import framing_margin, parse_views
 
     coeffs = model.spaces[space].sampler.sample(np.arange(min(probe, samples)), seed)
-    with torch.no_grad():
-        verts = model.vertices(**{space: coeffs}).detach().cpu().numpy()
+    verts = model.vertices_array(**{space: coeffs})
     view_list = parse_views(views) if views else parse_views("front,side")
     return framing_margin(model.neutral_vertices(), verts, view_list, up=model.up, front=model.front)
 
@@ -513,9 +510,7 @@ def _run(out, model, space, views, renderer, picture_renderer, scorer, manifest,
     sheet_images: dict[int, np.ndarray] = {}
     need_sheet = bool(sheet_indices) and not sheet_path.exists()
     if need_sheet and first not in todo:  # resumed after the sheet's shard was done: draw it again
-        coeffs = sampler.sample(np.asarray(sheet_indices), seed)
-        with torch.no_grad():
-            verts = model.vertices(**{space: coeffs})
+        verts = model.vertices_array(**{space: sampler.sample(np.asarray(sheet_indices), seed)})
         imgs = picture_renderer.render(verts, faces, cameras, manifest["size"], colors)
         _write_sheet(sheet_path, imgs, sheet_indices, contact_sheet, save_png)
         need_sheet = False
@@ -653,24 +648,24 @@ def build_scorer(
     quick_gelu: bool | None = None,
 ) -> Scorer:
     """A registered scorer by name; the ``clip_*`` options go to ``clip`` only (given ones only)."""
-    import semantify
+    from semantify.plugins import build
 
     options: dict[str, Any] = {}
     if name == "clip":
         for key, value in (("model", clip_model), ("weights", clip_weights), ("device", device), ("quick_gelu", quick_gelu)):
             if value is not None:
                 options[key] = value
-    return semantify.get_scorer(name, **options)
+    return build("scorer", name, **options)
 
 
 def build_model(plugin: str, *, model_path: str | None = None, **model_options: Any) -> MorphableModel:
-    """``semantify.get_model(plugin, ...)`` with only the options that were given (not None)."""
-    import semantify
+    """``build("model", plugin, ...)`` with only the options that were given (not None)."""
+    from semantify.plugins import build
 
     options = {k: v for k, v in model_options.items() if v is not None}
     if model_path is not None:
         options["model_path"] = model_path
-    return semantify.get_model(plugin, **options)
+    return build("model", plugin, **options)
 
 
 def generate(

@@ -132,18 +132,15 @@ def descriptor_displacements(bundle: Any, pose: Any = None) -> np.ndarray:
         high.append({**bundle.defaults, name: float(hi)})
     scores = np.array([[vals[d] for d in bundle.descriptors] for vals in low + high], np.float32)
     coefficients = np.asarray(bundle.predict_batch(scores), np.float32)
-    vertices = batch_vertices(bundle.model, bundle.space, coefficients, pose)
+    vertices = bundle.model.vertices_array(pose=pose, **{bundle.space: coefficients})
     k = len(bundle.descriptors)
     return normalised_displacement(vertices[:k], vertices[k:])
 
 
 def batch_vertices(model: Any, space: str, coefficients: np.ndarray, pose: Any = None) -> np.ndarray:
-    """``(B, V, 3)`` float32 vertices for ``(B, D)`` coefficients of ``space``."""
-    import torch
-
-    with torch.inference_mode():
-        v = model.vertices(pose=pose, **{space: torch.as_tensor(np.asarray(coefficients, np.float32))})
-    return v.detach().cpu().numpy().astype(np.float32, copy=False)
+    """``(B, V, 3)`` float32 vertices for ``(B, D)`` coefficients of ``space``
+    (kept for older callers: :meth:`MorphableModel.vertices_array` does it)."""
+    return model.vertices_array(pose=pose, **{space: np.asarray(coefficients, np.float32)})
 
 
 # --------------------------------------------------------------------------------------------
@@ -363,7 +360,7 @@ def evaluate_bundle(
     )
     if targets > 0:
         coefficients = held_out_coefficients(model, bundle.space, targets, seed)
-        target_vertices = batch_vertices(model, bundle.space, coefficients, pose)
+        target_vertices = model.vertices_array(pose=pose, **{bundle.space: coefficients})
         options = {"steps": steps, "lr": lr}
         sem = fit_descriptors(bundle, target_vertices, pose, progress=tick("expressiveness: descriptors"), **options)
         raw = fit_raw_coefficients(model, bundle.space, target_vertices, pose, progress=tick("expressiveness: raw"), **options)
@@ -408,10 +405,10 @@ def render_and_recover(
 ) -> dict[str, Any]:
     """Render ``(N, D)`` shapes (as the bundle's dataset was, when it records how; else soft,
     front, the scorer's size), run image-to-shape on the renders, compare meshes (mm)."""
-    from semantify.apps.image_to_shape import fit_renders
+    from semantify.recover import fit_renders
 
     model = bundle.model
-    target_vertices = batch_vertices(model, bundle.space, coefficients, pose)
+    target_vertices = model.vertices_array(pose=pose, **{bundle.space: coefficients})
     fits, used_views = fit_renders(bundle, target_vertices, renderer=renderer, scorer=scorer, views=views, size=size)
     recovered = np.stack([f.vertices for f in fits])
     error = mean_vertex_error_mm(recovered, target_vertices)
@@ -453,13 +450,13 @@ def write_heatmap(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    import semantify
-    from semantify.apps.image_to_shape import render_meshes
+    from semantify.plugins import build
+    from semantify.recover import render_meshes
 
     if renderer == "soft":  # no supersampling: the colours are smooth already, and it is 4x faster
-        renderer = semantify.get_renderer("soft", antialias=1)
+        renderer = build("renderer", "soft", antialias=1)
     elif isinstance(renderer, str):
-        renderer = semantify.get_renderer(renderer)
+        renderer = build("renderer", renderer)
     neutral = model.neutral_vertices()
     images = np.stack(
         [render_meshes(model, neutral[None], views=views, size=size, renderer=renderer, colors=heatmap_colors(d))[0]
@@ -491,7 +488,7 @@ def write_heatmap(
 
 def write_report(report: EvaluationReport, out: str | Path, model: Any = None, renderer: Any = "soft") -> EvaluationReport:
     """Write ``evaluation.json`` and ``coverage.png`` into ``out`` (replacing earlier ones)."""
-    from semantify.apps.export import write_json
+    from semantify.atomic import write_json
     from semantify.errors import SemantifyError
 
     out = Path(out).expanduser()

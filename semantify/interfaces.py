@@ -160,9 +160,21 @@ class MorphableModel(ABC):
             tensors[name] = t.expand(batch, -1).contiguous()
         return self._vertices(tensors, pose)
 
+    def vertices_array(self, pose: Any = None, **spaces: Any) -> np.ndarray:
+        """:meth:`vertices` as a ``(B, V, 3)`` float32 numpy array, computed without gradients.
+
+        The one way from coefficients to numpy vertices (datasets, exports, evaluations, bundles):
+        ``model.vertices_array(shape=coefficients)`` for ``(B, dim)`` coefficients of ``shape``.
+        """
+        import torch
+
+        with torch.no_grad():
+            v = self.vertices(pose=pose, **spaces)
+        return v.detach().cpu().numpy().astype(np.float32, copy=False)
+
     def neutral_vertices(self) -> np.ndarray:
         """``(V, 3)`` float32 vertices with every space neutral."""
-        return self.vertices()[0].detach().cpu().numpy()
+        return self.vertices_array()[0]
 
 
 # --------------------------------------------------------------------------------------------

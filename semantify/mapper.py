@@ -381,7 +381,7 @@ def save_bundle(
     """
     from safetensors.torch import save_file
 
-    from semantify import __version__
+    from semantify.version import __version__
 
     train = mapper if isinstance(mapper, TrainResult) else None
     m = train.mapper if train is not None else mapper
@@ -476,13 +476,13 @@ class Bundle:
     @cached_property
     def model(self) -> MorphableModel:
         """The model the bundle was trained for; warns when its files' hash differs."""
-        import semantify
+        from semantify.plugins import build
 
         ref = self.model_reference
         options = dict(ref.get("options") or {})
         if self.model_path is not None:
             options["model_path"] = self.model_path
-        model = semantify.get_model(ref["name"], **options)
+        model = build("model", ref["name"], **options)
         want, have = ref.get("file_hash"), model.file_hash
         if want and have and want != have:
             msg = (
@@ -502,12 +502,12 @@ class Bundle:
 
     def scorer(self, **overrides: Any) -> Scorer:
         """The scorer the bundle's scores came from, rebuilt (options can be overridden, e.g. device)."""
-        import semantify
+        from semantify.plugins import build
 
         if not self.scorer_reference:
             raise BundleError(f"bundle {str(self.path)!r} records no scorer")
         options = {**dict(self.scorer_reference.get("options") or {}), **overrides}
-        scorer = semantify.get_scorer(self.scorer_reference["name"], **options)
+        scorer = build("scorer", self.scorer_reference["name"], **options)
         bind = getattr(scorer, "bind", None)
         if callable(bind):
             bind(self.model)
@@ -544,12 +544,7 @@ class Bundle:
 
     def vertices(self, values: Mapping[str, float] | None = None, pose: Any = None) -> np.ndarray:
         """``(V, 3)`` float32 vertices of the mesh for descriptor values; other spaces neutral."""
-        import torch
-
-        coeffs = self.predict(values)
-        with torch.no_grad():
-            v = self.model.vertices(pose=pose, **{self.space: coeffs[None]})
-        return v[0].detach().cpu().numpy().astype(np.float32)
+        return self.model.vertices_array(pose=pose, **{self.space: self.predict(values)[None]})[0]
 
 
 def load_bundle(path: str | Path, model_path: str | Path | None = None) -> Bundle:

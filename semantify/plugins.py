@@ -18,7 +18,7 @@ from typing import Any
 
 import pluggy
 
-from semantify import hookspecs
+import semantify.hookspecs as hookspecs
 from semantify.errors import DuplicateNameError, PluginLoadError
 from semantify.registry import Registry
 
@@ -63,7 +63,7 @@ def strict() -> bool:
 
 
 def _semantify_version() -> str:
-    from semantify import __version__
+    from semantify.version import __version__
 
     return __version__
 
@@ -210,3 +210,11 @@ def reset_plugins(plugins: Plugins | None = None) -> Plugins | None:
 
 def registry(kind: str) -> Registry:
     return get_plugins().registry(kind)
+
+
+def build(kind: str, name: str, /, **options: Any) -> Any:
+    """Build the ``kind`` (``"model"``, ``"renderer"``, ``"scorer"``...) registered as ``name``.
+
+    What ``semantify.get_model`` and its siblings do, for library modules, which do not import
+    the package's public API."""
+    return registry(kind).create(name, **options)

@@ -73,3 +73,12 @@ def test_public_api_builds_the_toy_by_name(fresh_plugins):
     model = semantify.get_model("toy", rings=24, segments=16)
     assert model.options == {"rings": 24, "segments": 16}
     assert model.reference()["file_hash"].startswith("sha256:")
+
+
+def test_vertices_array_is_the_batched_numpy_mesh(toy_model):
+    coefficients = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.5, 0.0]], np.float32)
+    arrays = toy_model.vertices_array(shape=coefficients)
+    assert isinstance(arrays, np.ndarray) and arrays.dtype == np.float32 and arrays.shape == (2, toy_model.num_vertices, 3)
+    np.testing.assert_array_equal(arrays, toy_model.vertices(shape=coefficients).numpy())
+    # the height coefficient makes the first figure taller than the neutral one
+    assert np.ptp(arrays[0, :, 1]) > np.ptp(toy_model.neutral_vertices()[:, 1]) + 0.01

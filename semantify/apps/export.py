@@ -14,9 +14,6 @@ half-written is left behind; an existing file is only replaced when ``overwrite`
 from __future__ import annotations
 
 import datetime
-import json
-import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +21,8 @@ from typing import Any
 
 import numpy as np
 
+from semantify.atomic import write_bytes
+from semantify.atomic import write_json as _write_json
 from semantify.errors import InputError
 
 MESH_FORMATS = ("obj", "ply", "glb")
@@ -115,11 +114,7 @@ def resolve_coefficients(
 
 def vertices_for(model: Any, space: str, coefficients: np.ndarray, pose: Any = None) -> np.ndarray:
     """``(V, 3)`` float32 vertices of ``model`` for one coefficient vector of ``space``."""
-    import torch
-
-    with torch.inference_mode():
-        v = model.vertices(pose=pose, **{space: torch.as_tensor(np.asarray(coefficients, np.float32))[None]})
-    return v[0].detach().cpu().numpy().astype(np.float32, copy=False)
+    return model.vertices_array(pose=pose, **{space: np.asarray(coefficients, np.float32)[None]})[0]
 
 
 # --------------------------------------------------------------------------------------------
@@ -130,22 +125,6 @@ def mesh_format(path: str | Path) -> str:
     if fmt not in MESH_FORMATS:
         raise InputError(f"cannot write {str(path)!r}: use a .obj, .ply or .glb file name")
     return fmt
-
-
-def _atomic_write(path: Path, data: bytes, overwrite: bool) -> Path:
-    path = Path(path).expanduser()
-    if path.exists() and not overwrite:
-        raise InputError(f"{str(path)!r} already exists; choose another name or pass --force to replace it")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
 
 
 def mesh_bytes(vertices: np.ndarray, faces: np.ndarray, fmt: str, colors: np.ndarray | None = None) -> bytes:
@@ -176,13 +155,12 @@ def write_mesh(
 ) -> Path:
     """Write a mesh (format from the suffix: .obj, .ply, .glb) atomically."""
     fmt = mesh_format(path)
-    return _atomic_write(Path(path), mesh_bytes(vertices, faces, fmt, colors), overwrite)
+    return write_bytes(Path(path), mesh_bytes(vertices, faces, fmt, colors), overwrite)
 
 
 def write_json(path: str | Path, document: Mapping[str, Any], overwrite: bool = False) -> Path:
-    """Write a JSON document atomically."""
-    text = json.dumps(document, indent=2, ensure_ascii=False) + "\n"
-    return _atomic_write(Path(path), text.encode("utf-8"), overwrite)
+    """Write a JSON document atomically (an existing file only with ``overwrite``)."""
+    return _write_json(path, document, overwrite)
 
 
 def read_mesh_vertices(path: str | Path) -> np.ndarray:
@@ -202,7 +180,7 @@ def parameters_document(
     extra: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """What was set, and what it gave: enough to rebuild the mesh with any 3DMM toolkit."""
-    from semantify import __version__
+    from semantify.version import __version__
 
     names = coefficient_names(bundle)
     doc: dict[str, Any] = {
@@ -256,7 +234,7 @@ def export_mesh(
             raise InputError(f"{str(p)!r} already exists; choose another name or pass --force to replace it")
     full, coefficients = resolve_coefficients(bundle, values, raw)
     model = bundle.model
-    vertices = vertices_for(model, bundle.space, coefficients, pose)
+    vertices = model.vertices_array(pose=pose, **{bundle.space: coefficients[None]})[0]
     write_mesh(out, vertices, model.faces, model.vertex_colors, overwrite=overwrite)
     write_json(params_path, parameters_document(bundle, full, coefficients, raw, pose), overwrite=overwrite)
     return ExportResult(out, params_path, full, coefficients, vertices)

@@ -1,13 +1,9 @@
-"""Zero-shot image to shape: score a photo against the bundle's descriptors, run the mapper.
+"""Zero-shot image to shape, the app: read photos, fit them, write the results.
 
-The photo is padded to a square (with its own border colour, so nothing is cropped away),
-resized, and embedded by the bundle's scorer exactly as the dataset's renders were; its
-scores for the bundle's descriptors (with the bundle's prompt templates) go through the
-mapper. Scores outside a slider's range are clamped to it by default (``clamp=False`` feeds
-them as they are); both are kept.
-
-Only bundles whose scores come from images (``clip``) can do this: a ``measure`` bundle's
-scores are measured on the mesh and a photo has none, which raises :class:`InputError`.
+The fitting itself (scoring images, the mapper, rendering as the dataset did) is library code
+in :mod:`semantify.recover`; this module reads the photos and writes, per photo, the scores
+and coefficients (JSON), the mesh and a photo | render PNG. The names it used to define are
+re-exported from :mod:`semantify.recover` so older imports keep working.
 """
 
 from __future__ import annotations
@@ -20,7 +16,24 @@ from typing import Any
 import numpy as np
 
 from semantify.errors import InputError
-from semantify.interfaces import DEFAULT_MARGIN
+from semantify.recover import (  # noqa: F401 - re-exported: they lived here before semantify.recover
+    ShapeFit,
+    clamp_to_ranges,
+    dataset_facts,
+    facts_margin,
+    facts_renderer,
+    facts_views,
+    fit_images,
+    fit_renders,
+    fit_scores,
+    get_renderer,
+    image_scorer,
+    render_meshes,
+    require_image_bundle,
+    score_images,
+    scorer_size,
+    square_image,
+)
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp", ".tif", ".tiff")
 
@@ -55,22 +68,6 @@ def load_image(source: str | Path | bytes, name: str | None = None) -> np.ndarra
     return array
 
 
-def square_image(image: np.ndarray, size: int = 224) -> np.ndarray:
-    """Pad to a square with the median border colour, then resize to ``size`` x ``size``."""
-    from PIL import Image
-
-    img = np.asarray(image, np.uint8)
-    h, w = img.shape[:2]
-    border = np.concatenate([img[0], img[-1], img[:, 0], img[:, -1]])
-    fill = np.median(border, axis=0).astype(np.uint8)
-    side = max(h, w)
-    canvas = np.empty((side, side, 3), np.uint8)
-    canvas[:] = fill
-    top, left = (side - h) // 2, (side - w) // 2
-    canvas[top : top + h, left : left + w] = img
-    return np.asarray(Image.fromarray(canvas).resize((size, size), Image.Resampling.BICUBIC), np.uint8)
-
-
 def side_by_side(left: np.ndarray, right: np.ndarray, gap: int = 8) -> np.ndarray:
     """Two images next to each other at the same height (white gap)."""
     from PIL import Image
@@ -94,220 +91,11 @@ def save_png(path: str | Path, image: np.ndarray, overwrite: bool = False) -> Pa
 
     from PIL import Image
 
-    from semantify.apps.export import _atomic_write
+    from semantify.atomic import write_bytes
 
     buf = io.BytesIO()
     Image.fromarray(np.asarray(image, np.uint8)).save(buf, format="PNG")
-    return _atomic_write(Path(path), buf.getvalue(), overwrite)
-
-
-# --------------------------------------------------------------------------------------------
-# Rendering (the bundle's model, cameras framed once from its neutral mesh)
-# --------------------------------------------------------------------------------------------
-def _view_list(views: Sequence[Any]) -> list:
-    from semantify.interfaces import View
-
-    out = []
-    for v in views:
-        if isinstance(v, View):
-            out.append(v)
-        elif isinstance(v, dict):
-            out.append(View(str(v.get("name", "view")), float(v.get("azimuth", 0.0)), float(v.get("elevation", 0.0))))
-        else:
-            out.append(View.parse(str(v)))
-    return out
-
-
-def dataset_facts(bundle: Any) -> dict[str, Any]:
-    """What the bundle records of its dataset (``views``, ``size``, ``renderer``, ``camera``), if anything:
-    ``mapper.json`` under ``"dataset"`` (or at its top level), else the manifest of the dataset
-    at ``mapper.json``'s ``dataset.path`` when it is still there."""
-    import json
-
-    meta = getattr(bundle, "meta", {}) or {}
-    facts: dict[str, Any] = {}
-    dataset = meta.get("dataset") if isinstance(meta.get("dataset"), dict) else {}
-    manifest_path = Path(str(dataset.get("path", ""))) / "manifest.json" if dataset.get("path") else None
-    sources: list[Any] = [meta, dataset]
-    if manifest_path is not None and manifest_path.is_file():  # the dataset is still where it was made
-        try:
-            sources.insert(1, json.loads(manifest_path.read_text(encoding="utf-8")))
-        except (OSError, ValueError):
-            pass
-    for source in sources:
-        if isinstance(source, dict):
-            facts.update({k: source[k] for k in ("views", "size", "renderer", "camera") if source.get(k)})
-    return facts
-
-
-def facts_views(facts: dict[str, Any]) -> list:
-    """The views the dataset was rendered from, when recorded; else front."""
-    return _view_list(facts.get("views") or ["front"])
-
-
-def facts_margin(facts: dict[str, Any]) -> float:
-    """The camera framing margin the dataset used (see ``semantify.render.framing_margin``)."""
-    camera = facts.get("camera")
-    return float(camera.get("margin", DEFAULT_MARGIN)) if isinstance(camera, dict) else DEFAULT_MARGIN
-
-
-def facts_renderer(facts: dict[str, Any]) -> Any:
-    """The renderer the dataset used (name and options), when recorded; else ``soft``."""
-    import semantify
-
-    ref = facts.get("renderer")
-    if isinstance(ref, dict) and ref.get("name"):
-        return semantify.get_renderer(ref["name"], **dict(ref.get("options") or {}))
-    return semantify.get_renderer("soft")
-
-
-def scorer_size(scorer: Any, default: int = 224) -> int:
-    """The scorer's input size (CLIP's image size), so images take its exact path."""
-    size = getattr(scorer, "image_size", None)
-    if isinstance(size, (tuple, list)) and size:
-        return int(size[0])
-    return int(size) if isinstance(size, int) else default
-
-
-def get_renderer(renderer: Any = "soft"):
-    import semantify
-
-    return semantify.get_renderer(renderer) if isinstance(renderer, str) else renderer
-
-
-def render_meshes(
-    model: Any,
-    vertices: np.ndarray,
-    views: Sequence[Any] = ("front",),
-    size: int = 224,
-    renderer: Any = "soft",
-    colors: np.ndarray | None = None,
-    margin: float | None = None,
-) -> np.ndarray:
-    """``(B, n_views, size, size, 3)`` uint8 renders of ``(B, V, 3)`` vertices of ``model``,
-    from cameras framed on its neutral mesh with ``margin`` (a dataset's, to render as it did)."""
-    from semantify.render import model_cameras
-
-    cameras = model_cameras(model, _view_list(views), margin=DEFAULT_MARGIN if margin is None else margin)
-    r = get_renderer(renderer)
-    if colors is None:
-        colors = model.vertex_colors
-    return r.render(np.asarray(vertices, np.float32), model.faces, cameras, size=size, colors=colors)
-
-
-# --------------------------------------------------------------------------------------------
-# Scoring and fitting
-# --------------------------------------------------------------------------------------------
-def require_image_bundle(bundle: Any, scorer: Any = None) -> None:
-    """InputError unless the bundle's scores come from images (a ``measure`` bundle's do not)."""
-    ref = bundle.scorer_reference or {}
-    if ref.get("name") == "measure" or (scorer is not None and not getattr(scorer, "needs_images", True)):
-        raise InputError(
-            f"bundle {str(bundle.path)!r} was trained on {ref.get('name', 'mesh')!r} scores, which are measured on "
-            "the mesh and cannot be read from a photo; image-to-shape needs a bundle trained on CLIP scores "
-            "(semantify generate --scorer clip)"
-        )
-
-
-def image_scorer(bundle: Any, scorer: Any = None) -> Any:
-    """The bundle's scorer, checked to read images (a ``measure`` bundle raises InputError)."""
-    ref = bundle.scorer_reference or {}
-    require_image_bundle(bundle, scorer)
-    if scorer is None:
-        scorer = bundle.scorer()
-        if not getattr(scorer, "needs_images", True):
-            raise InputError(
-                f"bundle {str(bundle.path)!r} was trained on {ref.get('name')!r} scores, which do not come from "
-                "images; image-to-shape needs a bundle trained on CLIP scores (semantify generate --scorer clip)"
-            )
-    return scorer
-
-
-def score_images(bundle: Any, scorer: Any, images: np.ndarray) -> np.ndarray:
-    """``(B, K)`` scores of ``(B, H, W, 3)`` or ``(B, n_views, H, W, 3)`` uint8 images for the
-    bundle's descriptors, computed as the dataset's were (averaged over views)."""
-    images = np.asarray(images, np.uint8)
-    if images.ndim == 4:
-        images = images[:, None]
-    embeddings = scorer.embed_samples(images=images)
-    return np.asarray(scorer.scores(embeddings, bundle.descriptors, list(bundle.templates) or None), np.float32)
-
-
-def clamp_to_ranges(bundle: Any, scores: np.ndarray) -> np.ndarray:
-    lo = np.array([bundle.ranges[d][0] for d in bundle.descriptors], np.float64)
-    hi = np.array([bundle.ranges[d][1] for d in bundle.descriptors], np.float64)
-    return np.clip(np.asarray(scores, np.float64), lo, hi)
-
-
-@dataclass
-class ShapeFit:
-    """One zero-shot fit: the photo's scores, the values fed to the mapper, and its result."""
-
-    scores: dict[str, float]
-    values: dict[str, float]
-    coefficients: np.ndarray
-    vertices: np.ndarray
-
-    def to_json(self) -> dict[str, Any]:
-        return {
-            "scores": self.scores,
-            "values": self.values,
-            "coefficients": [float(c) for c in self.coefficients],
-        }
-
-
-def fit_scores(bundle: Any, scores: np.ndarray, clamp: bool = True, pose: Any = None) -> list[ShapeFit]:
-    """Mapper + model for ``(B, K)`` scores."""
-    from semantify.evaluation import batch_vertices
-
-    scores = np.asarray(scores, np.float64)
-    used = clamp_to_ranges(bundle, scores) if clamp else scores
-    coefficients = np.asarray(bundle.predict_batch(used.astype(np.float32)), np.float32)
-    vertices = batch_vertices(bundle.model, bundle.space, coefficients, pose)
-    return [
-        ShapeFit(
-            scores={d: float(scores[i, k]) for k, d in enumerate(bundle.descriptors)},
-            values={d: float(used[i, k]) for k, d in enumerate(bundle.descriptors)},
-            coefficients=coefficients[i],
-            vertices=vertices[i],
-        )
-        for i in range(len(scores))
-    ]
-
-
-def fit_images(
-    bundle: Any,
-    images: Sequence[np.ndarray],
-    scorer: Any = None,
-    size: int | None = None,
-    clamp: bool = True,
-    pose: Any = None,
-) -> list[ShapeFit]:
-    """Zero-shot fits of ``(H, W, 3)`` uint8 photos (any size; padded to square and resized to
-    ``size``, by default the scorer's input size)."""
-    scorer = image_scorer(bundle, scorer)
-    size = size or scorer_size(scorer)
-    batch = np.stack([square_image(img, size) for img in images])
-    return fit_scores(bundle, score_images(bundle, scorer, batch), clamp=clamp, pose=pose)
-
-
-def fit_renders(
-    bundle: Any,
-    vertices: np.ndarray,
-    renderer: Any = None,
-    scorer: Any = None,
-    views: Sequence[Any] | None = None,
-    size: int | None = None,
-) -> tuple[list[ShapeFit], list[str]]:
-    """Render ``(B, V, 3)`` meshes as the bundle's dataset was rendered (its views, size and
-    renderer when the bundle records them) and fit them back (render-and-recover)."""
-    scorer = image_scorer(bundle, scorer)
-    facts = dataset_facts(bundle)  # read once: it may open the dataset's manifest
-    views = _view_list(views) if views is not None else facts_views(facts)
-    size = size or int(facts.get("size") or scorer_size(scorer))
-    renderer = renderer if renderer is not None else facts_renderer(facts)
-    images = render_meshes(bundle.model, vertices, views, size, renderer, margin=facts_margin(facts))
-    return fit_scores(bundle, score_images(bundle, scorer, images), clamp=True), [v.name for v in views]
+    return write_bytes(Path(path), buf.getvalue(), overwrite)
 
 
 # --------------------------------------------------------------------------------------------

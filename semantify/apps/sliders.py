@@ -198,7 +198,8 @@ class SliderSession:
     ) -> dict[str, float]:
         """Start from a photo's zero-shot fit (CLIP bundles); returns the photo's raw scores.
         ``name`` labels file bytes in error messages."""
-        from semantify.apps.image_to_shape import fit_images, image_scorer, load_image
+        from semantify.apps.image_to_shape import load_image
+        from semantify.recover import fit_images, image_scorer
 
         photo = image if isinstance(image, np.ndarray) else load_image(image, name=name)
         if scorer is None:  # built once (CLIP weights take seconds to load), kept for the next photo

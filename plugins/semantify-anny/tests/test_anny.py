@@ -52,6 +52,14 @@ def test_a_batch_equals_its_samples_one_by_one(anny_model):
     torch.testing.assert_close(batch, single, atol=1e-5, rtol=0)
 
 
+def test_vertices_array_gives_the_same_bodies_as_numpy(anny_model):
+    x = np.full((2, 6), 0.5, np.float32)
+    x[0, 4], x[1, 4] = 0.1, 0.9
+    arrays = anny_model.vertices_array(phenotype=x)
+    assert arrays.dtype == np.float32 and arrays.shape == (2, anny_model.num_vertices, 3)
+    np.testing.assert_allclose(arrays, anny_model.vertices(phenotype=x).detach().numpy(), atol=1e-6)
+
+
 def test_anny_refuses_a_pose(anny_model):
     with pytest.raises(InputError, match="pose"):
         anny_model.vertices(pose=np.zeros(3))
