@@ -36,6 +36,8 @@ import numpy as np
 
 from semantify.errors import DatasetError, InputError
 from semantify.interfaces import DEFAULT_MARGIN, MorphableModel, Renderer, Scorer, View
+from semantify.render import DEFAULT_RENDERER
+from semantify.scoring import DEFAULT_SCORER
 
 FORMAT = "semantify-dataset"
 FORMAT_VERSION = 1
@@ -51,7 +53,9 @@ SHARD_RE = re.compile(r"^shard-(\d{5})\.npz$")
 #: manifest keys that may differ between runs that can be mixed (they are filled in later)
 _UNCHECKED = ("embedding_dim",)
 #: manifest keys that follow from others (reported only when nothing they follow from differs)
-_DERIVED = ("coefficient_names", "embedding_views", "vocabulary", "camera")
+_DERIVED = ("coefficient_names", "embedding_views", "vocabulary", "camera", "capabilities")
+#: manifest keys newer than format 1: a manifest written before them resumes and merges as before
+_ADDED_LATER = ("capabilities",)
 
 Progress = Callable[[int, int], None]
 
@@ -210,6 +214,14 @@ class Dataset:
         return tuple(vocab) if vocab is not None else None
 
     @property
+    def capabilities(self) -> dict[str, Any]:
+        """What the scorer and renderer that made it can do (``{"scorer": {"needs_images": ...},
+        "renderer": {...} or None}``), as recorded, or inferred for a manifest written before."""
+        from semantify.capabilities import of_manifest
+
+        return of_manifest(self.manifest)
+
+    @property
     def complete(self) -> bool:
         expected = {shard_name(k) for k in range(len(shard_plan(int(self.manifest["samples"]), int(self.manifest["shard_size"]))))}
         return expected <= {f.name for f in self.shard_files}
@@ -321,7 +333,7 @@ def _settings_differ(old: dict[str, Any], new: dict[str, Any], ignore: Iterable[
     keys = list(new) + [k for k in old if k not in new]
     keys = [k for k in keys if k not in _DERIVED] + [k for k in keys if k in _DERIVED]  # causes first
     for key in keys:
-        if key in skip:
+        if key in skip or (key in _ADDED_LATER and (key not in old or key not in new)):
             continue
         if old.get(key) != new.get(key):
             a, b = json.dumps(old.get(key)), json.dumps(new.get(key))
@@ -347,6 +359,7 @@ def build_manifest(
     margin: float = DEFAULT_MARGIN,
 ) -> dict[str, Any]:
     """The manifest of a run: every setting that changes what the shards hold."""
+    from semantify import capabilities
     from semantify.version import __version__
 
     sampler = model.spaces[space].sampler
@@ -358,6 +371,10 @@ def build_manifest(
         "coefficient_names": model.spaces[space].coefficient_names(),
         "sampler": sampler.describe(),
         "renderer": None if renderer is None else {"name": renderer.name, "options": renderer.options()},
+        "capabilities": {
+            "scorer": capabilities.of_object("scorer", scorer),
+            "renderer": None if renderer is None else capabilities.of_object("renderer", renderer),
+        },
         "views": [{"name": v.name, "azimuth": v.azimuth, "elevation": v.elevation} for v in views],
         "embedding_views": [v.name for v in views] if scorer.needs_images else ["mesh"],
         "camera": {"framing": "centred on the neutral mesh; distance = its bounding sphere x margin, "
@@ -405,7 +422,7 @@ def generate_dataset(
     space: str | None = None,
     samples: int = 3000,
     views: Sequence[str | View] | str = ("front", "side"),
-    renderer: str | Renderer | None = "soft",
+    renderer: str | Renderer | None = DEFAULT_RENDERER,
     scorer: Scorer | str,
     size: int = 224,
     seed: int = 0,
@@ -451,7 +468,7 @@ def generate_dataset(
     picture_renderer = renderer
     own_picture = False
     if picture_renderer is None:  # image-free scorer: still draw what was scored
-        picture_renderer, own_picture = build("renderer", "soft"), True
+        picture_renderer, own_picture = build("renderer", DEFAULT_RENDERER), True
 
     out = Path(out).expanduser()
     margin = camera_margin(model, space, samples, seed, view_list)
@@ -647,14 +664,13 @@ def build_scorer(
     device: str | None = None,
     quick_gelu: bool | None = None,
 ) -> Scorer:
-    """A registered scorer by name; the ``clip_*`` options go to ``clip`` only (given ones only)."""
-    from semantify.plugins import build
+    """A registered scorer by name; the ``clip_*`` options (given ones only) go to a scorer that
+    takes them (what its plugin registered, see :func:`semantify.plugins.accepted_options`)."""
+    from semantify.plugins import accepted_options, build
 
-    options: dict[str, Any] = {}
-    if name == "clip":
-        for key, value in (("model", clip_model), ("weights", clip_weights), ("device", device), ("quick_gelu", quick_gelu)):
-            if value is not None:
-                options[key] = value
+    takes = accepted_options("scorer", name) or []
+    given = (("model", clip_model), ("weights", clip_weights), ("device", device), ("quick_gelu", quick_gelu))
+    options = {key: value for key, value in given if value is not None and key in takes}
     return build("scorer", name, **options)
 
 
@@ -678,7 +694,7 @@ def generate(
     samples: int = 3000,
     views: str | Sequence[str] = "front,side",
     renderer: str | None = None,
-    scorer: str = "clip",
+    scorer: str = DEFAULT_SCORER,
     clip_model: str | None = None,
     clip_weights: str | None = None,
     device: str | None = None,
@@ -692,13 +708,14 @@ def generate(
 ) -> Dataset:
     """:func:`generate_dataset` from names, as ``semantify generate`` takes them.
 
-    ``renderer=None`` means ``soft`` for image scorers; for an image-free scorer (``measure``)
-    it means none (the contact sheet is drawn with ``soft``), a given name draws the pictures.
+    ``renderer=None`` means the default renderer for image scorers; for an image-free scorer
+    (``needs_images`` false) it means none (the contact sheet is drawn with the default), a
+    given name draws the pictures.
     """
     model = build_model(plugin, model_path=model_path, **(model_options or {}))
     scorer_obj = build_scorer(scorer, clip_model=clip_model, clip_weights=clip_weights, device=device, quick_gelu=quick_gelu)
     if renderer is None and scorer_obj.needs_images:
-        renderer = "soft"
+        renderer = DEFAULT_RENDERER
     shard_value = parse_shard(shard) if isinstance(shard, str) else shard
     return generate_dataset(
         out, model, space=space, samples=samples, views=views, renderer=renderer, scorer=scorer_obj,

@@ -310,17 +310,11 @@ class EvaluationReport:
 
 
 def is_image_bundle(bundle: Any) -> bool:
-    """Whether the bundle's scores come from images (CLIP), so photos can be scored."""
-    scorer_name = (bundle.scorer_reference or {}).get("name")
-    if scorer_name == "measure":
-        return False
-    try:
-        from semantify.plugins import registry
+    """Whether the bundle's scores come from images, so photos can be scored (its scorer's
+    recorded ``needs_images``; see :func:`semantify.recover.reads_images`)."""
+    from semantify.recover import reads_images
 
-        factory = registry("scorer").entry(scorer_name).factory
-        return bool(getattr(factory, "needs_images", True))
-    except Exception:  # noqa: BLE001 - unknown scorer: assume images, image_to_shape says why it fails
-        return True
+    return reads_images(bundle)
 
 
 def evaluate_bundle(
@@ -390,7 +384,10 @@ def evaluate_bundle(
             renderer=renderer, pose=pose,
         )
     elif not recover:
-        report.notes.append("render-and-recover skipped: the bundle's scorer does not read images")
+        scorer_name = (bundle.scorer_reference or {}).get("name", "?")
+        why = (f"the bundle's scorer {scorer_name!r} scores meshes, not images" if not is_image_bundle(bundle)
+               else "--no-recover was given")
+        report.notes.append(f"render-and-recover skipped: {why}")
     return report
 
 
@@ -439,12 +436,13 @@ def write_heatmap(
     delta: np.ndarray,
     descriptors: Sequence[str],
     theta: float,
-    renderer: Any = "soft",
+    renderer: Any = None,
     views: Sequence[str] = ("front", "side"),
     size: int = 200,
 ) -> Path:
     """A PNG grid: one column per descriptor, one row per view, the neutral mesh coloured by
-    how much the descriptor moves each vertex."""
+    how much the descriptor moves each vertex. ``renderer``: a name, a Renderer, or ``None`` for
+    the preview renderer (:data:`semantify.render.PREVIEW_RENDERER`)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -452,9 +450,10 @@ def write_heatmap(
 
     from semantify.plugins import build
     from semantify.recover import render_meshes
+    from semantify.render import PREVIEW_RENDERER
 
-    if renderer == "soft":  # no supersampling: the colours are smooth already, and it is 4x faster
-        renderer = build("renderer", "soft", antialias=1)
+    if renderer is None:
+        renderer = build("renderer", PREVIEW_RENDERER["name"], **PREVIEW_RENDERER["options"])
     elif isinstance(renderer, str):
         renderer = build("renderer", renderer)
     neutral = model.neutral_vertices()
@@ -486,7 +485,7 @@ def write_heatmap(
     return path
 
 
-def write_report(report: EvaluationReport, out: str | Path, model: Any = None, renderer: Any = "soft") -> EvaluationReport:
+def write_report(report: EvaluationReport, out: str | Path, model: Any = None, renderer: Any = None) -> EvaluationReport:
     """Write ``evaluation.json`` and ``coverage.png`` into ``out`` (replacing earlier ones)."""
     from semantify.atomic import write_json
     from semantify.errors import SemantifyError

@@ -252,7 +252,8 @@ def run_training(
             out, mapper=result, descriptors=words, scores=scores, model_reference=dataset.manifest["model"],
             space=dataset.space, scorer_reference=dataset.manifest["scorer"], templates=templates,
             selection=report, plots=plots, overwrite=overwrite,
-            extra={"evaluation": metrics, "dataset": dataset_facts(dataset), "training_seconds": round(seconds, 2)},
+            extra={"evaluation": metrics, "dataset": dataset_facts(dataset), "capabilities": dataset.capabilities,
+                   "training_seconds": round(seconds, 2)},
         )
     return path, metrics
 

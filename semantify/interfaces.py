@@ -320,9 +320,13 @@ class Renderer(ABC):
 
     A renderer may hold a context (an OpenGL context, buffers) across calls; :meth:`close`
     releases it. Use it as a context manager in long runs.
+
+    Capabilities are attributes (see :mod:`semantify.capabilities`), never inferred from the
+    name: ``differentiable`` says whether gradients flow from the images back to the vertices.
     """
 
     name: str = "renderer"
+    differentiable: bool = False
 
     @abstractmethod
     def render(
@@ -362,7 +366,9 @@ class Scorer(ABC):
     vocabulary afterwards is a matrix product, with no image passes per descriptor.
 
     A scorer that measures the mesh itself sets ``needs_images = False`` and gets ``vertices``
-    (its embeddings then have one "view"). A scorer with a fixed vocabulary lists it in
+    (its embeddings then have one "view"); that capability decides whether datasets render,
+    whether photos can be fitted and whether render-and-recover runs, never the scorer's name
+    (see :mod:`semantify.capabilities`). A scorer with a fixed vocabulary lists it in
     :attr:`vocabulary`; ``None`` means any text can be scored.
     """
 

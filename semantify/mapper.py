@@ -474,6 +474,19 @@ class Bundle:
             raise BundleError(f"{p}: the selection report is damaged ({exc})") from None
 
     @cached_property
+    def capabilities(self) -> dict[str, Any]:
+        """What the scorer and renderer of its dataset can do (``capabilities["scorer"]["needs_images"]``),
+        as ``mapper.json`` records it, or inferred for a bundle written before it did."""
+        from semantify.capabilities import of_bundle_meta
+
+        return of_bundle_meta(self.meta)
+
+    @property
+    def reads_images(self) -> bool:
+        """Whether its scores come from images, so photos and renders can be fitted."""
+        return bool(self.capabilities["scorer"]["needs_images"])
+
+    @cached_property
     def model(self) -> MorphableModel:
         """The model the bundle was trained for; warns when its files' hash differs."""
         from semantify.plugins import build

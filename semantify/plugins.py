@@ -212,6 +212,24 @@ def registry(kind: str) -> Registry:
     return get_plugins().registry(kind)
 
 
+def accepted_options(kind: str, name: str) -> list[str] | None:
+    """The constructor options the ``kind`` registered as ``name`` takes: what its plugin
+    registered (``register(name, factory, options=(...))``), else the factory's signature (a
+    class's ``__init__``); ``None`` when that cannot be told (a factory taking ``**options``)."""
+    import inspect
+
+    entry = registry(kind).entry(name)
+    if "options" in entry.extra:
+        return [str(o) for o in entry.extra["options"]]
+    try:
+        params = inspect.signature(entry.factory).parameters.values()
+    except (TypeError, ValueError):
+        return None
+    if any(p.kind is p.VAR_KEYWORD for p in params):
+        return None
+    return [p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+
+
 def build(kind: str, name: str, /, **options: Any) -> Any:
     """Build the ``kind`` (``"model"``, ``"renderer"``, ``"scorer"``...) registered as ``name``.
 

@@ -26,6 +26,7 @@ import numpy as np
 
 from semantify.errors import InputError
 from semantify.interfaces import DEFAULT_MARGIN
+from semantify.render import DEFAULT_RENDERER
 
 
 # --------------------------------------------------------------------------------------------
@@ -98,13 +99,13 @@ def facts_margin(facts: dict[str, Any]) -> float:
 
 
 def facts_renderer(facts: dict[str, Any]) -> Any:
-    """The renderer the dataset used (name and options), when recorded; else ``soft``."""
+    """The renderer the dataset used (name and options), when recorded; else the default one."""
     from semantify.plugins import build
 
     ref = facts.get("renderer")
     if isinstance(ref, dict) and ref.get("name"):
         return build("renderer", ref["name"], **dict(ref.get("options") or {}))
-    return build("renderer", "soft")
+    return build("renderer", DEFAULT_RENDERER)
 
 
 def scorer_size(scorer: Any, default: int = 224) -> int:
@@ -115,7 +116,7 @@ def scorer_size(scorer: Any, default: int = 224) -> int:
     return int(size) if isinstance(size, int) else default
 
 
-def get_renderer(renderer: Any = "soft"):
+def get_renderer(renderer: Any = DEFAULT_RENDERER):
     """A renderer given by name (built) or as an object (as it is)."""
     from semantify.plugins import build
 
@@ -127,7 +128,7 @@ def render_meshes(
     vertices: np.ndarray,
     views: Sequence[Any] = ("front",),
     size: int = 224,
-    renderer: Any = "soft",
+    renderer: Any = DEFAULT_RENDERER,
     colors: np.ndarray | None = None,
     margin: float | None = None,
 ) -> np.ndarray:
@@ -145,10 +146,20 @@ def render_meshes(
 # --------------------------------------------------------------------------------------------
 # Scoring and fitting
 # --------------------------------------------------------------------------------------------
+def reads_images(bundle: Any) -> bool:
+    """Whether the bundle's scores come from images (its scorer's ``needs_images``, as the bundle
+    records it), so photos and renders can be scored."""
+    if hasattr(bundle, "reads_images"):
+        return bool(bundle.reads_images)
+    from semantify.capabilities import of_bundle_meta
+
+    return bool(of_bundle_meta(getattr(bundle, "meta", {}) or {})["scorer"]["needs_images"])
+
+
 def require_image_bundle(bundle: Any, scorer: Any = None) -> None:
-    """InputError unless the bundle's scores come from images (a ``measure`` bundle's do not)."""
+    """InputError unless the bundle's scores come from images (a mesh-measuring scorer's do not)."""
     ref = bundle.scorer_reference or {}
-    if ref.get("name") == "measure" or (scorer is not None and not getattr(scorer, "needs_images", True)):
+    if not reads_images(bundle) or (scorer is not None and not getattr(scorer, "needs_images", True)):
         raise InputError(
             f"bundle {str(bundle.path)!r} was trained on {ref.get('name', 'mesh')!r} scores, which are measured on "
             "the mesh and cannot be read from a photo; image-to-shape needs a bundle trained on CLIP scores "

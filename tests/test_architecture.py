@@ -116,3 +116,27 @@ def test_no_import_circle_between_library_modules():
 def test_the_circle_check_finds_a_circle():
     assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
     assert find_cycle({"a": {"b"}, "b": set()}) is None
+
+
+#: built-in scorer and renderer names; only their own plugin modules may mention them in code
+PART_NAMES = {"clip", "measure", "soft", "pyrender"}
+#: where those names belong (``sampling``'s ``method="clip"`` is a way of clipping, not the scorer)
+OWNERS = ("semantify.default_plugins", "semantify.render", "semantify.scoring", "semantify.sampling")
+
+
+def test_no_scorer_or_renderer_is_recognised_by_its_name():
+    """Capabilities are data (``needs_images``, ``differentiable``): code outside a part's own
+    plugin never compares a name with ``"measure"``, ``"clip"``, ``"soft"``..."""
+    offenders = []
+    for name, tree in modules().items():
+        if name.startswith(OWNERS):
+            continue
+        for node in ast.walk(tree):
+            if not isinstance(node, ast.Compare):
+                continue
+            operands = [node.left, *node.comparators]
+            consts = [c for o in operands for c in ([o] if isinstance(o, ast.Constant) else getattr(o, "elts", []))]
+            hit = [c.value for c in consts if isinstance(c, ast.Constant) and c.value in PART_NAMES]
+            if hit:
+                offenders.append(f"{name}:{node.lineno} compares with {hit[0]!r}")
+    assert not offenders, offenders

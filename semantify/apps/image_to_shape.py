@@ -34,6 +34,7 @@ from semantify.recover import (  # noqa: F401 - re-exported: they lived here bef
     scorer_size,
     square_image,
 )
+from semantify.render import DEFAULT_RENDERER
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp", ".tif", ".tiff")
 
@@ -113,7 +114,7 @@ def image_to_shape_files(
     images: Sequence[str | Path],
     out: str | Path,
     *,
-    renderer: Any = "soft",
+    renderer: Any = DEFAULT_RENDERER,
     size: int | None = None,
     clamp: bool = True,
     mesh_format: str = "obj",

@@ -13,6 +13,8 @@ from typing import Annotated, Any
 
 import typer
 
+from semantify.scoring import DEFAULT_SCORER
+
 PANEL_MODEL = "Model"
 PANEL_DATA = "Dataset"
 PANEL_SCORER = "Scorer"
@@ -47,7 +49,7 @@ DEFAULTS: dict[str, Any] = {
     "shard": None,
     "batch_size": 32,
     "save_images": False,
-    "scorer": "clip",
+    "scorer": DEFAULT_SCORER,
     "clip_model": None,
     "clip_weights": None,
     "quick_gelu": None,

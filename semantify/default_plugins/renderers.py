@@ -24,5 +24,6 @@ def pyrender(**options):
 
 @hookimpl
 def register_renderers(register):
-    register("soft", soft, summary="pure torch z-buffer rasteriser (no OpenGL needed)")
-    register("pyrender", pyrender, summary="offscreen OpenGL via pyrender (EGL, else OSMesa)")
+    register("soft", soft, summary="pure torch z-buffer rasteriser (no OpenGL needed)",
+             differentiable=False, options=("antialias", "color", "background", "max_fragments"))
+    register("pyrender", pyrender, summary="offscreen OpenGL via pyrender (EGL, else OSMesa)", differentiable=False)

@@ -24,5 +24,7 @@ def measure(**options):
 
 @hookimpl
 def register_scorers(register):
-    register("clip", clip, summary="open_clip: logit scale x cosine of render and text embeddings")
-    register("measure", measure, summary="mesh measurements in metres (height, girths, volume...); offline")
+    register("clip", clip, summary="open_clip: logit scale x cosine of render and text embeddings",
+             needs_images=True, options=("model", "weights", "device", "quick_gelu", "batch_size"))
+    register("measure", measure, summary="mesh measurements in metres (height, girths, volume...); offline",
+             needs_images=False, options=())

@@ -19,6 +19,11 @@ import numpy as np
 
 from semantify.interfaces import DEFAULT_MARGIN, Camera, MorphableModel, View, frame_cameras
 
+#: the renderer used when none is named (datasets, apps, render-and-recover of old bundles)
+DEFAULT_RENDERER = "soft"
+#: the renderer of previews whose colours are smooth already (coverage heatmaps): no supersampling, 4x faster
+PREVIEW_RENDERER = {"name": "soft", "options": {"antialias": 1}}
+
 #: default mesh colour (linear RGB in 0..1): a light, neutral clay
 DEFAULT_COLOR = (0.78, 0.74, 0.70)
 #: default background (RGB 0..1): white

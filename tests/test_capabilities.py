@@ -1,0 +1,133 @@
+"""Capabilities are data: a third-party scorer that measures meshes, registered as a plain
+function, works through generate, train and evaluate; files written before capabilities were
+recorded still say what their parts can do."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from tests.test_plugins import write_distribution
+
+#: a third-party plugin: a mesh-measuring scorer registered as a plain function (no class to inspect)
+EXTENT_PLUGIN = """
+    import numpy as np
+
+    import semantify
+    from semantify.interfaces import Scorer
+
+    class ExtentScorer(Scorer):
+        name = "extent"
+        needs_images = False
+        vocabulary = ("height", "width", "depth")
+
+        def embed_samples(self, images=None, vertices=None, faces=None):
+            v = vertices.detach().cpu().numpy() if hasattr(vertices, "detach") else np.asarray(vertices)
+            return np.ptp(v, axis=1)[:, [1, 0, 2]][:, None, :].astype(np.float32)
+
+        def embed_descriptors(self, descriptors, templates=None):
+            return np.eye(3, dtype=np.float32)[[self.vocabulary.index(d) for d in descriptors]]
+
+    def make_extent_scorer(**options):
+        return ExtentScorer()
+
+    @semantify.hookimpl
+    def register_scorers(register):
+        register("extent", make_extent_scorer, summary="bounding-box extent of the mesh", needs_images=False)
+"""
+
+
+@pytest.fixture(scope="module")
+def extent_env(tmp_path_factory):
+    site = tmp_path_factory.mktemp("site")
+    write_distribution(site, "semantify-extent", {"extent": "extent_plugin"}, {"extent_plugin": EXTENT_PLUGIN})
+    env = {k: v for k, v in os.environ.items() if k != "SEMANTIFY_STRICT_PLUGINS"}
+    env["PYTHONPATH"] = os.pathsep.join([str(site), os.environ.get("PYTHONPATH", "")])
+    return env
+
+
+def run_cli(env, *args):
+    return subprocess.run([sys.executable, "-m", "semantify", *args], capture_output=True, text=True, env=env,
+                          timeout=300)
+
+
+@pytest.fixture(scope="module")
+def extent_run(extent_env, tmp_path_factory):
+    root = tmp_path_factory.mktemp("extent")
+    gen = run_cli(extent_env, "generate", "--plugin", "toy", "--scorer", "extent", "--samples", "300",
+                  "--out", str(root / "dataset"))
+    assert gen.returncode == 0, gen.stderr
+    train = run_cli(extent_env, "train", str(root / "dataset"), "--descriptors", "height,width",
+                    "--epochs", "30", "--batch-size", "64", "--lr", "0.003", "--out", str(root / "bundle"))
+    assert train.returncode == 0, train.stderr
+    return root
+
+
+def test_an_image_free_third_party_scorer_is_recorded_as_such(extent_run):
+    manifest = json.loads((extent_run / "dataset" / "manifest.json").read_text())
+    assert manifest["capabilities"]["scorer"] == {"needs_images": False}
+    assert manifest["renderer"] is None and manifest["embedding_views"] == ["mesh"]
+    meta = json.loads((extent_run / "bundle" / "mapper.json").read_text())
+    assert meta["capabilities"]["scorer"] == {"needs_images": False}
+
+
+def test_evaluate_skips_render_and_recover_for_it_and_says_why(extent_run, extent_env):
+    out = extent_run / "evaluation"
+    result = run_cli(extent_env, "evaluate", str(extent_run / "bundle"), "--targets", "2", "--steps", "60",
+                     "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    reason = "render-and-recover skipped: the bundle's scorer 'extent' scores meshes, not images"
+    assert reason in " ".join(result.stdout.split())  # the console may wrap the line
+    doc = json.loads((out / "evaluation.json").read_text())
+    assert reason in doc["notes"]
+    assert doc["render_and_recover"] is None and doc["expressiveness"]["targets"] == 2
+    assert doc["coverage"]["descriptors"] == ["height", "width"]
+
+
+def test_image_to_shape_refuses_it_in_one_line(extent_run, extent_env, tmp_path):
+    from PIL import Image
+
+    photo = tmp_path / "photo.png"
+    Image.new("RGB", (32, 32), (200, 180, 160)).save(photo)
+    result = run_cli(extent_env, "image-to-shape", str(extent_run / "bundle"), str(photo), "--out", str(tmp_path / "o"))
+    assert result.returncode == 2
+    assert result.stderr.startswith("error: ") and "cannot be read from a photo" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+
+
+def test_a_bundle_written_before_capabilities_falls_back_to_what_it_records(extent_run, tmp_path):
+    import shutil
+
+    from semantify.mapper import load_bundle
+
+    old = tmp_path / "old-bundle"
+    shutil.copytree(extent_run / "bundle", old)
+    meta = json.loads((old / "mapper.json").read_text())
+    del meta["capabilities"]  # as written before: the dataset facts say it was never rendered
+    (old / "mapper.json").write_text(json.dumps(meta))
+    assert meta["dataset"]["renderer"] is None
+    assert load_bundle(old).reads_images is False
+    del meta["dataset"]  # nothing recorded: the built-in measure scorer's registration says it
+    meta["scorer"] = {"name": "measure", "options": {}}
+    (old / "mapper.json").write_text(json.dumps(meta))
+    assert load_bundle(old).reads_images is False
+    meta["scorer"] = {"name": "clip", "options": {}}
+    (old / "mapper.json").write_text(json.dumps(meta))
+    assert load_bundle(old).reads_images is True
+
+
+def test_a_dataset_written_before_capabilities_resumes_and_reports_them(tmp_path):
+    from semantify.dataset import generate, open_dataset
+
+    first = generate(tmp_path / "ds", plugin="toy", scorer="measure", samples=40, views="front")
+    manifest = dict(first.manifest)
+    assert manifest["capabilities"] == {"scorer": {"needs_images": False}, "renderer": None}
+    del manifest["capabilities"]
+    (tmp_path / "ds" / "manifest.json").write_text(json.dumps(manifest))
+    assert open_dataset(tmp_path / "ds").capabilities["scorer"] == {"needs_images": False}
+    again = generate(tmp_path / "ds", plugin="toy", scorer="measure", samples=40, views="front")  # resumes
+    assert again.num_samples == 40
