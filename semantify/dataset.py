@@ -233,14 +233,10 @@ class Dataset:
 
     # -- rebuilding what made it ---------------------------------------------------------------
     def model(self, model_path: str | None = None) -> MorphableModel:
-        """The model, rebuilt with ``build("model", name, **options)`` (``model_path`` if given)."""
-        from semantify.plugins import build
+        """The model, rebuilt from the manifest's reference (``model_path`` if given)."""
+        from semantify.plugins import rebuild
 
-        ref = self.manifest["model"]
-        options = dict(ref.get("options") or {})
-        if model_path is not None:
-            options["model_path"] = model_path
-        return build("model", ref["name"], **options)
+        return rebuild("model", self.manifest["model"], model_path=model_path)
 
     def cameras(self, model: MorphableModel | None = None) -> list:
         """The fixed cameras the samples were rendered with (from the model's neutral mesh)."""
@@ -250,14 +246,11 @@ class Dataset:
         return model_cameras(model or self.model(), self.views, margin=margin)
 
     def scorer(self, **overrides: Any) -> Scorer:
-        """The scorer, rebuilt from the manifest (``overrides`` such as ``device="cuda"``)."""
-        from semantify.plugins import build
+        """The scorer, rebuilt from the manifest (``overrides`` such as ``device="cuda"``) and
+        bound to the dataset's model when it needs it."""
+        from semantify.plugins import rebuild
 
-        ref = self.manifest["scorer"]
-        scorer = build("scorer", ref["name"], **{**dict(ref.get("options") or {}), **overrides})
-        if type(scorer).bind is not Scorer.bind:
-            scorer.bind(self.model())
-        return scorer
+        return rebuild("scorer", self.manifest["scorer"], model=self.model, **overrides)
 
     def scores(
         self,
@@ -370,7 +363,7 @@ def build_manifest(
         "space": space,
         "coefficient_names": model.spaces[space].coefficient_names(),
         "sampler": sampler.describe(),
-        "renderer": None if renderer is None else {"name": renderer.name, "options": renderer.options()},
+        "renderer": None if renderer is None else renderer.reference(),
         "capabilities": {
             "scorer": capabilities.of_object("scorer", scorer),
             "renderer": None if renderer is None else capabilities.of_object("renderer", renderer),

@@ -448,14 +448,12 @@ def write_heatmap(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from semantify.plugins import build
+    from semantify.plugins import rebuild
     from semantify.recover import render_meshes
     from semantify.render import PREVIEW_RENDERER
 
-    if renderer is None:
-        renderer = build("renderer", PREVIEW_RENDERER["name"], **PREVIEW_RENDERER["options"])
-    elif isinstance(renderer, str):
-        renderer = build("renderer", renderer)
+    if renderer is None or isinstance(renderer, str):
+        renderer = rebuild("renderer", PREVIEW_RENDERER if renderer is None else {"name": renderer})
     neutral = model.neutral_vertices()
     images = np.stack(
         [render_meshes(model, neutral[None], views=views, size=size, renderer=renderer, colors=heatmap_colors(d))[0]

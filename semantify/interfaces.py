@@ -23,6 +23,13 @@ if TYPE_CHECKING:  # pragma: no cover
     import torch
 
 
+def options_of(part: Any) -> dict[str, Any]:
+    """``part.options`` as a dict: a property on models, renderers and scorers (a part written
+    when renderers and scorers had an ``options()`` method still works)."""
+    options = part.options
+    return dict(options() if callable(options) else options)
+
+
 # --------------------------------------------------------------------------------------------
 # Models
 # --------------------------------------------------------------------------------------------
@@ -116,7 +123,7 @@ class MorphableModel(ABC):
 
     def reference(self) -> dict[str, Any]:
         """What a dataset or bundle stores to find this model again."""
-        return {"name": self.name, "options": self.options, "file_hash": self.file_hash}
+        return {"name": self.name, "options": options_of(self), "file_hash": self.file_hash}
 
     def vertices(self, pose: Any = None, **spaces: Any) -> torch.Tensor:
         """Vertices ``(B, V, 3)`` for coefficients given per space as ``(B, dim)`` or ``(dim,)``.
@@ -342,9 +349,14 @@ class Renderer(ABC):
         :param colors: optional ``(V, 3)`` uint8 vertex colours
         """
 
+    @property
     def options(self) -> dict[str, Any]:
-        """JSON-able settings that affect the images (stored in the dataset manifest)."""
+        """JSON-able constructor options that affect the images (stored in the dataset manifest)."""
         return {}
+
+    def reference(self) -> dict[str, Any]:
+        """What a dataset stores to build this renderer again (:func:`semantify.plugins.rebuild`)."""
+        return {"name": self.name, "options": options_of(self)}
 
     def close(self) -> None:  # noqa: B027 - optional hook, a no-op by default
         """Release resources (GL context); the renderer is not used afterwards."""
@@ -407,6 +419,7 @@ class Scorer(ABC):
         emb = self.embed_descriptors(list(descriptors), templates)
         return self.similarity(sample_embeddings, emb).mean(axis=1)
 
+    @property
     def options(self) -> dict[str, Any]:
         """JSON-able constructor options that rebuild this scorer (model, weights id...)."""
         return {}
@@ -416,7 +429,8 @@ class Scorer(ABC):
         its faces). Called by dataset generation before scoring; the default does nothing."""
 
     def reference(self) -> dict[str, Any]:
-        return {"name": self.name, "options": self.options()}
+        """What a dataset or bundle stores to build this scorer again (:func:`semantify.plugins.rebuild`)."""
+        return {"name": self.name, "options": options_of(self)}
 
 
 # --------------------------------------------------------------------------------------------

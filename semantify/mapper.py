@@ -489,13 +489,11 @@ class Bundle:
     @cached_property
     def model(self) -> MorphableModel:
         """The model the bundle was trained for; warns when its files' hash differs."""
-        from semantify.plugins import build
+        from semantify.plugins import rebuild
 
         ref = self.model_reference
         options = dict(ref.get("options") or {})
-        if self.model_path is not None:
-            options["model_path"] = self.model_path
-        model = build("model", ref["name"], **options)
+        model = rebuild("model", ref, model_path=self.model_path)
         want, have = ref.get("file_hash"), model.file_hash
         if want and have and want != have:
             msg = (
@@ -515,16 +513,11 @@ class Bundle:
 
     def scorer(self, **overrides: Any) -> Scorer:
         """The scorer the bundle's scores came from, rebuilt (options can be overridden, e.g. device)."""
-        from semantify.plugins import build
+        from semantify.plugins import rebuild
 
         if not self.scorer_reference:
             raise BundleError(f"bundle {str(self.path)!r} records no scorer")
-        options = {**dict(self.scorer_reference.get("options") or {}), **overrides}
-        scorer = build("scorer", self.scorer_reference["name"], **options)
-        bind = getattr(scorer, "bind", None)
-        if callable(bind):
-            bind(self.model)
-        return scorer
+        return rebuild("scorer", self.scorer_reference, model=lambda: self.model, **overrides)
 
     def values_vector(self, values: Mapping[str, float] | None = None) -> np.ndarray:
         """``(K,)`` scores in the bundle's order; missing descriptors take their default."""

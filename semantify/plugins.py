@@ -13,6 +13,7 @@ import importlib.metadata
 import os
 import pkgutil
 import traceback
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -228,6 +229,28 @@ def accepted_options(kind: str, name: str) -> list[str] | None:
     if any(p.kind is p.VAR_KEYWORD for p in params):
         return None
     return [p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+
+
+def rebuild(kind: str, reference: Mapping[str, Any], /, *, model: Any = None, **overrides: Any) -> Any:
+    """Build a part again from the ``{"name", "options"}`` reference a dataset or bundle stores
+    (``model.reference()``, ``renderer.reference()``, ``scorer.reference()``).
+
+    ``overrides`` replace stored options (``None`` values are ignored, e.g. no ``model_path``);
+    for a scorer, ``model`` (a model, or a function that builds it, called only when needed) is
+    given to a scorer that overrides :meth:`~semantify.interfaces.Scorer.bind`.
+    """
+    options = {**dict(reference.get("options") or {}), **{k: v for k, v in overrides.items() if v is not None}}
+    part = build(kind, str(reference["name"]), **options)
+    if model is not None and _binds(part):
+        part.bind(model() if callable(model) else model)
+    return part
+
+
+def _binds(part: Any) -> bool:
+    from semantify.interfaces import Scorer
+
+    bind = getattr(type(part), "bind", None)
+    return bind is not None and bind is not Scorer.bind
 
 
 def build(kind: str, name: str, /, **options: Any) -> Any:

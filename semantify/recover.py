@@ -100,12 +100,10 @@ def facts_margin(facts: dict[str, Any]) -> float:
 
 def facts_renderer(facts: dict[str, Any]) -> Any:
     """The renderer the dataset used (name and options), when recorded; else the default one."""
-    from semantify.plugins import build
+    from semantify.plugins import rebuild
 
     ref = facts.get("renderer")
-    if isinstance(ref, dict) and ref.get("name"):
-        return build("renderer", ref["name"], **dict(ref.get("options") or {}))
-    return build("renderer", DEFAULT_RENDERER)
+    return rebuild("renderer", ref if isinstance(ref, dict) and ref.get("name") else {"name": DEFAULT_RENDERER})
 
 
 def scorer_size(scorer: Any, default: int = 224) -> int:

@@ -141,3 +141,28 @@ def test_plugin_hooks_may_take_fewer_arguments_than_the_spec(fresh_plugins):
     fresh_plugins.register(NoArgs(), "noargs")
     fresh_plugins.register_commands(app=None)
     assert NoArgs.called
+
+
+def test_every_part_is_rebuilt_from_its_reference_by_one_helper(fresh_plugins):
+    import numpy as np
+
+    import semantify
+    from semantify.interfaces import options_of
+    from semantify.plugins import rebuild
+
+    model = semantify.get_model("toy", rings=24, segments=16)
+    again = rebuild("model", model.reference())
+    assert again.options == model.options == {"rings": 24, "segments": 16}
+    assert rebuild("model", model.reference(), rings=12, model_path=None).options["rings"] == 12
+    renderer = semantify.get_renderer("soft", antialias=1)
+    assert renderer.reference() == {"name": "soft", "options": renderer.options}
+    assert rebuild("renderer", renderer.reference()).options == renderer.options
+    scorer = rebuild("scorer", semantify.get_scorer("measure").reference(), model=lambda: model)
+    embeddings = scorer.embed_samples(vertices=model.vertices_array())  # bound: it knows the faces
+    assert embeddings.shape[:2] == (1, 1) and np.isfinite(embeddings).all()
+
+    class OldStyle:  # a part written when options was a method
+        def options(self):
+            return {"size": 3}
+
+    assert options_of(OldStyle()) == {"size": 3}

@@ -130,7 +130,7 @@ def test_renderers_are_registered_lazily(fresh_plugins):
     import semantify
 
     assert {"soft", "pyrender"} <= set(semantify.list_renderers())
-    assert semantify.get_renderer("soft", antialias=1).options()["antialias"] == 1
+    assert semantify.get_renderer("soft", antialias=1).options["antialias"] == 1
 
 
 OSMESA_THEN_CLIP = """

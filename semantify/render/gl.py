@@ -125,6 +125,7 @@ class PyrenderRenderer(Renderer):
         self._camera_node = None
         self._size = None
 
+    @property
     def options(self) -> dict[str, Any]:
         return {"color": list(self.color), "background": list(self.background)}
 

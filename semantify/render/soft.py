@@ -199,6 +199,7 @@ class SoftRenderer(Renderer):
         self.background = tuple(float(c) for c in background)
         self.max_fragments = int(max_fragments)
 
+    @property
     def options(self) -> dict[str, Any]:
         return {"antialias": self.antialias, "color": list(self.color), "background": list(self.background)}
 

@@ -278,8 +278,9 @@ class ClipScorer(Scorer):
         e = self.encode_texts(texts).reshape(len(words), len(templates), -1).mean(1)
         return (e / np.linalg.norm(e, axis=-1, keepdims=True)).astype(np.float32)
 
+    @property
     def options(self) -> dict[str, Any]:
         return {"model": self.model_arg, "weights": self.weights_arg, "quick_gelu": self.quick_gelu}
 
     def reference(self) -> dict[str, Any]:
-        return {"name": self.name, "options": self.options(), "weights_id": self.weights_id}
+        return {"name": self.name, "options": self.options, "weights_id": self.weights_id}

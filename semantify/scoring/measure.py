@@ -224,5 +224,6 @@ class MeasureScorer(Scorer):
             rows[k, index[key]] = 1.0
         return rows
 
+    @property
     def options(self) -> dict[str, Any]:
         return {}
