@@ -146,10 +146,13 @@ class Dataset:
     shard the manifest calls for is there.
     """
 
-    def __init__(self, path: str | Path, manifest: dict[str, Any], shard_files: Sequence[Path]):
+    def __init__(self, path: str | Path, manifest: dict[str, Any], shard_files: Sequence[Path],
+                 model_path: str | Path | None = None):
         self.path = Path(path)
         self.manifest = manifest
         self.shard_files = sorted(shard_files)
+        #: where the model's files are (licensed models), for rebuilding it and binding the scorer
+        self.model_path = model_path
         self._scorer: Scorer | None = None
 
     def __repr__(self) -> str:
@@ -232,11 +235,11 @@ class Dataset:
         return p if p.exists() else None
 
     # -- rebuilding what made it ---------------------------------------------------------------
-    def model(self, model_path: str | None = None) -> MorphableModel:
-        """The model, rebuilt from the manifest's reference (``model_path`` if given)."""
+    def model(self, model_path: str | Path | None = None) -> MorphableModel:
+        """The model, rebuilt from the manifest's reference (with ``model_path``, else the dataset's)."""
         from semantify.plugins import rebuild
 
-        return rebuild("model", self.manifest["model"], model_path=model_path)
+        return rebuild("model", self.manifest["model"], model_path=model_path or self.model_path)
 
     def cameras(self, model: MorphableModel | None = None) -> list:
         """The fixed cameras the samples were rendered with (from the model's neutral mesh)."""
@@ -310,11 +313,12 @@ def _shard_files(folder: Path) -> list[Path]:
     return sorted(p for p in folder.iterdir() if SHARD_RE.match(p.name))
 
 
-def open_dataset(path: str | Path) -> Dataset:
-    """Open a dataset folder written by :func:`generate_dataset` or :func:`merge_datasets`."""
+def open_dataset(path: str | Path, model_path: str | Path | None = None) -> Dataset:
+    """Open a dataset folder written by :func:`generate_dataset` or :func:`merge_datasets`
+    (``model_path``: where its model's files are, for a licensed model)."""
     folder = Path(path).expanduser()
     manifest = _read_manifest(folder)
-    return Dataset(folder, manifest, _shard_files(folder))
+    return Dataset(folder, manifest, _shard_files(folder), model_path)
 
 
 # --------------------------------------------------------------------------------------------
@@ -710,8 +714,10 @@ def generate(
     if renderer is None and scorer_obj.needs_images:
         renderer = DEFAULT_RENDERER
     shard_value = parse_shard(shard) if isinstance(shard, str) else shard
-    return generate_dataset(
+    dataset = generate_dataset(
         out, model, space=space, samples=samples, views=views, renderer=renderer, scorer=scorer_obj,
         size=size, seed=seed, shard=shard_value, batch_size=batch_size, save_images=save_images,
         progress=progress,
     )
+    dataset.model_path = model_path
+    return dataset

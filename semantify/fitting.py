@@ -7,11 +7,13 @@ from __future__ import annotations
 import json
 import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from semantify.errors import DescriptorSetError, InputError
+from semantify.errors import BundleError, DescriptorSetError, InputError
+from semantify.selection import DEFAULT_K_RANGE, DEFAULT_THRESHOLD
 
 if TYPE_CHECKING:  # pragma: no cover
     from semantify.dataset import Dataset
@@ -22,6 +24,12 @@ if TYPE_CHECKING:  # pragma: no cover
 #: optimiser steps on a few thousand samples and underfit; these converge (see docs/selection.md)
 FIT_EPOCHS, FIT_BATCH_SIZE, FIT_LR = 150, 256, 1e-3
 PAPER_EPOCHS, PAPER_BATCH_SIZE, PAPER_LR = 50, 1500, 1e-4
+#: selection's defaults, for the library and for ``semantify select`` and ``fit-model`` alike
+SELECTION_DEFAULTS: dict[str, Any] = {
+    "threshold": DEFAULT_THRESHOLD,
+    "k_range": f"{DEFAULT_K_RANGE[0]}..{DEFAULT_K_RANGE[1]}",
+    "use_wordnet": True,
+}
 
 
 # --------------------------------------------------------------------------------------------
@@ -141,10 +149,10 @@ def run_selection(
     *,
     num_descriptors: int | None = None,
     include: Sequence[str] = (),
-    threshold: float | str = "median",
-    k_range: str | tuple[int, int] = "2..10",
+    threshold: float | str = SELECTION_DEFAULTS["threshold"],
+    k_range: str | tuple[int, int] = SELECTION_DEFAULTS["k_range"],
     seed: int = 0,
-    use_wordnet: bool = True,
+    use_wordnet: bool = SELECTION_DEFAULTS["use_wordnet"],
     progress: Callable[[str], None] | None = None,
 ) -> SelectionResult:
     """Descriptor selection on a dataset (scores averaged over views, embeddings of every view).
@@ -217,7 +225,6 @@ def run_training(
     ``selection`` (a result, or the path of a ``selection.json``) is stored in the bundle with
     its plots. Returns the bundle path and the evaluation (see :func:`evaluate`).
     """
-    from semantify.errors import BundleError
     from semantify.mapper import save_bundle, train_mapper
 
     check_dataset(dataset)
@@ -256,6 +263,94 @@ def run_training(
                    "training_seconds": round(seconds, 2)},
         )
     return path, metrics
+
+
+# --------------------------------------------------------------------------------------------
+# Library: the whole fit-model (generate -> select -> train)
+# --------------------------------------------------------------------------------------------
+class FitProgress:
+    """What :func:`fit_model` reports while it works; every method is optional (no-ops here).
+    The CLI subclasses it to show a progress bar per stage."""
+
+    def generating(self, done: int, total: int) -> None:
+        """Samples of the dataset done so far (also when they were already on disk)."""
+
+    def selecting(self, message: str) -> None:
+        """A step of the descriptor selection has started."""
+
+    def selected(self, result: SelectionResult) -> None:
+        """The selection is done (before training starts)."""
+
+    def training(self, epoch: int, epochs: int, record: dict[str, float]) -> None:
+        """An epoch of training is done."""
+
+
+@dataclass
+class FitModelResult:
+    """What :func:`fit_model` made: the dataset, the selection, the bundle and its validation."""
+
+    dataset: Dataset
+    descriptor_set: DescriptorSet
+    selection: SelectionResult
+    bundle: Path
+    metrics: dict[str, Any]
+    dataset_seconds: float
+    seconds: float
+
+
+def fit_model(
+    out: str | Path,
+    generate_options: Mapping[str, Any],
+    *,
+    descriptors: str | None = None,
+    num_descriptors: int | None = None,
+    include: Sequence[str] = (),
+    threshold: float | str = SELECTION_DEFAULTS["threshold"],
+    k_range: str | tuple[int, int] = SELECTION_DEFAULTS["k_range"],
+    use_wordnet: bool = SELECTION_DEFAULTS["use_wordnet"],
+    epochs: int = FIT_EPOCHS,
+    batch_size: int = FIT_BATCH_SIZE,
+    lr: float = FIT_LR,
+    hidden: Sequence[int] = (800, 500),
+    paper_defaults: bool = False,
+    overwrite: bool = False,
+    progress: FitProgress | None = None,
+) -> FitModelResult:
+    """Generate ``out/dataset`` (or reuse it), select descriptors, train ``out/bundle``.
+
+    :param generate_options: keyword arguments of :func:`semantify.dataset.generate` (``plugin``,
+        ``model_options``, ``model_path``, ``samples``, ``scorer``...); the seed is also selection's
+        and training's
+    :param descriptors: the candidates (see :func:`resolve_descriptors`); default: the dataset's
+    :param paper_defaults: train with the paper's 50 epochs, batch 1500, lr 1e-4 instead
+    :param overwrite: replace ``out/bundle``; the dataset is always reused when its settings match
+    """
+    from semantify.dataset import generate
+
+    progress = progress or FitProgress()
+    out = Path(out).expanduser()
+    bundle_dir = out / "bundle"
+    if bundle_dir.exists() and not overwrite:  # fail before hours of generation, not after
+        raise BundleError(f"{bundle_dir} already exists; pass --overwrite to replace it (the dataset is reused)")
+    seed = int(generate_options.get("seed", 0))
+    t0 = time.perf_counter()
+    dataset = generate(out / "dataset", **{**generate_options, "progress": progress.generating})
+    dataset_seconds = time.perf_counter() - t0
+    descriptor_set = resolve_descriptors(dataset, descriptors)
+    selection = run_selection(
+        dataset, descriptor_set, num_descriptors=num_descriptors, include=include, threshold=threshold,
+        k_range=k_range, seed=seed, use_wordnet=use_wordnet, progress=progress.selecting,
+    )
+    progress.selected(selection)
+    if paper_defaults:
+        epochs, batch_size, lr = PAPER_EPOCHS, PAPER_BATCH_SIZE, PAPER_LR
+    path, metrics = run_training(
+        dataset, selection.selected, bundle_dir, templates=descriptor_set.templates, epochs=epochs,
+        batch_size=batch_size, lr=lr, hidden=hidden, seed=seed, selection=selection, overwrite=overwrite,
+        model_path=generate_options.get("model_path"), progress=progress.training,
+    )
+    return FitModelResult(dataset, descriptor_set, selection, path, metrics, dataset_seconds,
+                          time.perf_counter() - t0)
 
 
 def dataset_facts(dataset: Dataset) -> dict[str, Any]:

@@ -20,7 +20,7 @@ from typing import Any
 import pluggy
 
 import semantify.hookspecs as hookspecs
-from semantify.errors import DuplicateNameError, PluginLoadError
+from semantify.errors import DuplicateNameError, InputError, PluginLoadError
 from semantify.registry import Registry
 
 ENTRY_POINT_GROUP = "semantify"
@@ -215,20 +215,90 @@ def registry(kind: str) -> Registry:
 
 def accepted_options(kind: str, name: str) -> list[str] | None:
     """The constructor options the ``kind`` registered as ``name`` takes: what its plugin
-    registered (``register(name, factory, options=(...))``), else the factory's signature (a
-    class's ``__init__``); ``None`` when that cannot be told (a factory taking ``**options``)."""
+    registered (``register(name, factory, options=(...))``), else the named parameters of the
+    factory's signature (a class's ``__init__``); ``None`` when that cannot be told (a factory
+    that takes only ``**options``)."""
+    params = _parameters(kind, name)
+    return None if params is None else list(params)
+
+
+def _parameters(kind: str, name: str) -> dict[str, Any] | None:
     import inspect
 
     entry = registry(kind).entry(name)
     if "options" in entry.extra:
-        return [str(o) for o in entry.extra["options"]]
-    try:
-        params = inspect.signature(entry.factory).parameters.values()
-    except (TypeError, ValueError):
+        return {str(o): None for o in entry.extra["options"]}
+    for eval_str in (True, False):  # annotations as types when they can be evaluated, else as text
+        try:
+            params = inspect.signature(entry.factory, eval_str=eval_str).parameters.values()
+            break
+        except (TypeError, ValueError, NameError, SyntaxError):
+            continue
+    else:
         return None
-    if any(p.kind is p.VAR_KEYWORD for p in params):
+    named = {p.name: p for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
+    return named or None
+
+
+def coerce_options(kind: str, name: str, raw: Mapping[str, str], option: str = "--model-option") -> dict[str, Any]:
+    """Constructor options given as text (``{"num_betas": "20"}``) converted to the types the
+    factory's parameters are annotated with, or of their defaults (``int``, ``float``, ``bool``,
+    ``str``; ``none`` for an optional one). An option the factory does not take is an
+    :class:`InputError` listing those it takes; when they cannot be told, the text is passed on."""
+    params = _parameters(kind, name)
+    if params is None:
+        return dict(raw)
+    takes = [p for p in params if p != "model_path"]
+    out: dict[str, Any] = {}
+    for key, text in raw.items():
+        if key not in params or key == "model_path":
+            hint = "; give files with --model-path" if key == "model_path" else ""
+            raise InputError(
+                f"{option} {key}: {kind} {name!r} has no option {key!r}; its options: {', '.join(takes) or 'none'}{hint}"
+            )
+        out[key] = _coerce(text, params[key], f"{option} {key}={text}")
+    return out
+
+
+def _coerce(text: str, param: Any, where: str) -> Any:
+    import inspect
+    import types
+    import typing
+
+    target, optional = str, False
+    if param is not None:
+        ann, default = param.annotation, param.default
+        if isinstance(ann, str):  # not evaluable: read the names in it
+            names = [a.strip() for a in ann.split("|")]
+            optional = "None" in names
+            lookup = {"int": int, "float": float, "bool": bool, "str": str}
+            target = next((lookup[n] for n in names if n in lookup), str)
+        elif ann is not inspect.Parameter.empty:
+            args = typing.get_args(ann) if isinstance(ann, types.UnionType) or typing.get_origin(ann) is typing.Union else ()
+            optional = type(None) in args
+            choices = [a for a in args if a is not type(None)] or [ann]
+            target = next((a for a in choices if a in (bool, int, float, str)), str)
+        elif default is not inspect.Parameter.empty and default is not None:
+            target = type(default) if type(default) in (bool, int, float, str) else str
+        else:
+            optional = default is None
+    value = str(text).strip()
+    if optional and value.lower() in ("none", "null"):
         return None
-    return [p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+    if target is bool:
+        lowered = value.lower()
+        if lowered in ("1", "true", "yes", "on"):
+            return True
+        if lowered in ("0", "false", "no", "off"):
+            return False
+        raise InputError(f"{where}: give true or false")
+    if target in (int, float):
+        try:
+            return target(value)
+        except ValueError:
+            kind = "a whole number" if target is int else "a number"
+            raise InputError(f"{where}: give {kind}") from None
+    return value
 
 
 def rebuild(kind: str, reference: Mapping[str, Any], /, *, model: Any = None, **overrides: Any) -> Any:

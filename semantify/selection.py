@@ -1,6 +1,7 @@
 """Descriptor selection: a few descriptors that cover the shape space and are least entangled.
 
-The paper's algorithm (PAPER_NOTES.md, "Method" 4), one small function per step:
+The paper's descriptor selection (``docs/selection.md`` walks through it), one small
+function per step:
 
 1. :func:`cluster_features` + :func:`choose_clusters`: K-means on the sample embeddings
    (averaged over views), K chosen by silhouette score over ``k_range`` (default 2..10), seeded.
@@ -38,6 +39,8 @@ import numpy as np
 from semantify.errors import SelectionError
 
 DEFAULT_K_RANGE = (2, 10)
+#: the correlation threshold rule: the median of all pairwise |r| (at least MIN_THRESHOLD)
+DEFAULT_THRESHOLD = "median"
 TOP_VOTES = 5
 FLAT_RATIO = 0.01
 MIN_THRESHOLD = 0.3
@@ -400,7 +403,7 @@ def select_descriptors(
     *,
     num_descriptors: int | None = None,
     include: Sequence[str] = (),
-    threshold: float | str = "median",
+    threshold: float | str = DEFAULT_THRESHOLD,
     min_threshold: float = MIN_THRESHOLD,
     k_range: tuple[int, int] | str = DEFAULT_K_RANGE,
     top: int = TOP_VOTES,

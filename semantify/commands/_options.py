@@ -23,6 +23,7 @@ PluginOpt = Annotated[str, typer.Option("--plugin", "-p", help="Model name (see 
 SpaceOpt = Annotated[str | None, typer.Option("--space", help="Coefficient space to sample (default: the model's default, usually shape).", rich_help_panel=PANEL_MODEL)]
 GenderOpt = Annotated[str | None, typer.Option("--gender", help="Model variant, for models that have one (female, male, neutral).", rich_help_panel=PANEL_MODEL)]
 ModelPathOpt = Annotated[str | None, typer.Option("--model-path", help="Folder or file with the model's official files.", rich_help_panel=PANEL_MODEL)]
+ModelOptionOpt = Annotated[list[str] | None, typer.Option("--model-option", help="A constructor option of the model, KEY=VALUE (repeatable), e.g. family=dog or num_betas=20.", rich_help_panel=PANEL_MODEL)]
 
 SamplesOpt = Annotated[int, typer.Option("--samples", "-n", min=1, help="How many coefficient samples to draw.", rich_help_panel=PANEL_DATA)]
 ViewsOpt = Annotated[str, typer.Option("--views", help="Comma-separated views: front, side, back, three-quarter, left, top, or AZ:EL degrees.", rich_help_panel=PANEL_DATA)]
@@ -57,13 +58,34 @@ DEFAULTS: dict[str, Any] = {
 }
 
 
+def model_options(plugin: str, items: list[str] | None = None, gender: str | None = None) -> dict[str, Any]:
+    """``--model-option KEY=VALUE`` items (and the ``--gender`` shortcut) as the model's
+    constructor options, converted to the types its constructor takes; an option it does not
+    take is a one-line error listing those it does."""
+    from semantify.errors import InputError
+    from semantify.plugins import coerce_options
+
+    raw: dict[str, str] = {}
+    for item in items or []:
+        key, sep, value = str(item).partition("=")
+        if not sep or not key.strip():
+            raise InputError(f"--model-option {item!r} is not KEY=VALUE; write e.g. --model-option num_betas=20")
+        raw[key.strip()] = value.strip()
+    if gender is not None:
+        if "gender" in raw and raw["gender"] != gender:
+            raise InputError(f"--gender {gender} and --model-option gender={raw['gender']} disagree; give one")
+        raw["gender"] = gender
+    return coerce_options("model", plugin, raw) if raw else {}
+
+
 def generate_kwargs(
-    *, plugin: str, space: str | None = None, gender: str | None = None, model_path: str | None = None, **rest: Any
+    *, plugin: str, space: str | None = None, gender: str | None = None, model_path: str | None = None,
+    model_option: list[str] | None = None, **rest: Any
 ) -> dict[str, Any]:
     """Keyword arguments for :func:`semantify.dataset.generate` from the CLI's values
     (model options such as ``gender`` are passed to the model only when given)."""
-    model_options = {"gender": gender} if gender is not None else {}
-    return {"plugin": plugin, "space": space, "model_path": model_path, "model_options": model_options, **rest}
+    options = model_options(plugin, model_option, gender)
+    return {"plugin": plugin, "space": space, "model_path": model_path, "model_options": options, **rest}
 
 
 @contextmanager

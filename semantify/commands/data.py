@@ -14,6 +14,7 @@ from semantify.commands._options import (
     ClipWeightsOpt,
     DeviceOpt,
     GenderOpt,
+    ModelOptionOpt,
     ModelPathOpt,
     PluginOpt,
     QuickGeluOpt,
@@ -38,6 +39,7 @@ def generate_command(
     out: OutOpt,
     space: SpaceOpt = None,
     gender: GenderOpt = None,
+    model_option: ModelOptionOpt = None,
     model_path: ModelPathOpt = None,
     samples: SamplesOpt = DEFAULTS["samples"],
     views: ViewsOpt = DEFAULTS["views"],
@@ -60,7 +62,8 @@ def generate_command(
     from semantify.dataset import generate, parse_shard
 
     kwargs = generate_kwargs(
-        plugin=plugin, space=space, gender=gender, model_path=model_path, samples=samples, views=views,
+        plugin=plugin, space=space, gender=gender, model_option=model_option, model_path=model_path,
+        samples=samples, views=views,
         renderer=renderer, scorer=scorer, clip_model=clip_model, clip_weights=clip_weights,
         quick_gelu=quick_gelu, device=device, size=size, seed=seed, shard=parse_shard(shard),
         batch_size=batch_size, save_images=save_images,

@@ -7,7 +7,7 @@ show progress and print what happened.
 from __future__ import annotations
 
 import json
-import time
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -20,6 +20,7 @@ from semantify.commands._options import (
     ClipWeightsOpt,
     DeviceOpt,
     GenderOpt,
+    ModelOptionOpt,
     ModelPathOpt,
     PluginOpt,
     QuickGeluOpt,
@@ -42,7 +43,10 @@ from semantify.fitting import (
     PAPER_BATCH_SIZE,
     PAPER_EPOCHS,
     PAPER_LR,
+    SELECTION_DEFAULTS,
+    FitProgress,
     check_vocabulary,
+    fit_model,
     read_selection_report,
     resolve_descriptors,
     run_selection,
@@ -159,25 +163,22 @@ def _print_metrics(path: Path, metrics: dict[str, Any]) -> None:
     typer.echo(f"bundle: {path}")
 
 
-def _train_settings(epochs: int, batch_size: int, lr: float, paper: bool) -> tuple[int, int, float]:
-    return (PAPER_EPOCHS, PAPER_BATCH_SIZE, PAPER_LR) if paper else (epochs, batch_size, lr)
-
-
 def select_command(
     dataset: DatasetArg,
     descriptors: DescriptorsOpt = None,
     num_descriptors: NumOpt = None,
     include: IncludeOpt = None,
-    threshold: ThresholdOpt = "median",
-    k_range: KRangeOpt = "2..10",
-    wordnet: WordnetOpt = True,
+    threshold: ThresholdOpt = SELECTION_DEFAULTS["threshold"],
+    k_range: KRangeOpt = SELECTION_DEFAULTS["k_range"],
+    wordnet: WordnetOpt = SELECTION_DEFAULTS["use_wordnet"],
     seed: Annotated[int, typer.Option("--seed", help="Seed of K-means.")] = 0,
     out: Annotated[Path | None, typer.Option("--out", "-o", help="Folder for selection.json and the plots (default: DATASET/selection).")] = None,
+    model_path: ModelPathOpt = None,
 ) -> None:
     """Choose a few descriptors that cover the dataset's shapes and are least entangled (the paper's algorithm)."""
     from semantify.dataset import open_dataset
 
-    ds = open_dataset(dataset)
+    ds = open_dataset(dataset, model_path=model_path)
     dset = resolve_descriptors(ds, descriptors)
     with _selection_spinner() as status:
         result = run_selection(ds, dset, num_descriptors=num_descriptors, include=include or (),
@@ -203,7 +204,7 @@ def train_command(
     """Train the mapper (descriptor scores -> coefficients) and write a bundle. Paper defaults."""
     from semantify.dataset import open_dataset
 
-    ds = open_dataset(dataset)
+    ds = open_dataset(dataset, model_path=model_path)
     dset = resolve_descriptors(ds, descriptors)
     report = Path(descriptors).expanduser()
     selection = report if read_selection_report(report) is not None else None
@@ -220,11 +221,52 @@ def train_command(
     _print_metrics(path, metrics)
 
 
+class _FitBars(FitProgress):
+    """One progress display per stage of fit-model; a new stage closes the previous one."""
+
+    def __init__(self):
+        self._stack = ExitStack()
+        self._stage: str | None = None
+        self._update: Any = None
+
+    def _enter(self, stage: str, display) -> Any:
+        if self._stage != stage:
+            self.close()
+            self._update = self._stack.enter_context(display)
+            self._stage = stage
+        return self._update
+
+    def generating(self, done: int, total: int) -> None:
+        self._enter("generating", sample_progress("generating"))(done, total)
+
+    def selecting(self, message: str) -> None:
+        self._enter("selecting", _selection_spinner()).update(message)
+
+    def selected(self, result: SelectionResult) -> None:
+        self.close()
+        _print_selection(result)
+
+    def training(self, epoch: int, epochs: int, record: dict[str, float]) -> None:
+        self._enter("training", _train_bar(epochs))(epoch, epochs, record)
+
+    def close(self) -> None:
+        self._stack.close()
+        self._stack, self._stage = ExitStack(), None
+
+
+@contextmanager
+def _train_bar(epochs: int):
+    bar, progress = _train_progress(epochs)
+    with bar:
+        yield progress
+
+
 def fit_model_command(
     plugin: PluginOpt,
     out: Annotated[Path, typer.Option("--out", "-o", help="Run folder: DIR/dataset (reused when it exists) and DIR/bundle.")],
     space: SpaceOpt = None,
     gender: GenderOpt = None,
+    model_option: ModelOptionOpt = None,
     model_path: ModelPathOpt = None,
     samples: SamplesOpt = DEFAULTS["samples"],
     views: ViewsOpt = DEFAULTS["views"],
@@ -241,9 +283,9 @@ def fit_model_command(
     descriptors: DescriptorsOpt = None,
     num_descriptors: NumOpt = None,
     include: IncludeOpt = None,
-    threshold: ThresholdOpt = "median",
-    k_range: KRangeOpt = "2..10",
-    wordnet: WordnetOpt = True,
+    threshold: ThresholdOpt = SELECTION_DEFAULTS["threshold"],
+    k_range: KRangeOpt = SELECTION_DEFAULTS["k_range"],
+    wordnet: WordnetOpt = SELECTION_DEFAULTS["use_wordnet"],
     epochs: EpochsOpt = FIT_EPOCHS,
     train_batch_size: TrainBatchOpt = FIT_BATCH_SIZE,
     lr: LrOpt = FIT_LR,
@@ -257,39 +299,25 @@ def fit_model_command(
     dataset without rendering again. Training defaults here converge (150 epochs, batch 256,
     lr 1e-3); --paper-defaults uses the paper's 50 epochs, batch 1500, lr 1e-4.
     """
-    from semantify.dataset import generate
-    from semantify.errors import BundleError
-
-    out = Path(out).expanduser()
-    bundle_dir = out / "bundle"
-    if bundle_dir.exists() and not overwrite:
-        raise BundleError(f"{bundle_dir} already exists; pass --overwrite to replace it (the dataset is reused)")
-    kwargs = generate_kwargs(
-        plugin=plugin, space=space, gender=gender, model_path=model_path, samples=samples, views=views,
-        renderer=renderer, scorer=scorer, clip_model=clip_model, clip_weights=clip_weights,
-        quick_gelu=quick_gelu, device=device, size=size, seed=seed, shard=None, batch_size=batch_size,
-        save_images=save_images,
+    generate_options = generate_kwargs(
+        plugin=plugin, space=space, gender=gender, model_option=model_option, model_path=model_path,
+        samples=samples, views=views, renderer=renderer, scorer=scorer, clip_model=clip_model,
+        clip_weights=clip_weights, quick_gelu=quick_gelu, device=device, size=size, seed=seed, shard=None,
+        batch_size=batch_size, save_images=save_images,
     )
-    t0 = time.perf_counter()
-    with sample_progress("generating") as progress:
-        ds = generate(out / "dataset", progress=progress, **kwargs)
-    t_data = time.perf_counter() - t0
-    dset = resolve_descriptors(ds, descriptors)
-    with _selection_spinner() as status:
-        result = run_selection(ds, dset, num_descriptors=num_descriptors, include=include or (),
-                               threshold=parse_threshold(threshold), k_range=k_range, seed=seed,
-                               use_wordnet=wordnet, progress=lambda m: status.update(m))
-    _print_selection(result)
-    ep, bs, rate = _train_settings(epochs, train_batch_size, lr, paper_defaults)
-    bar, train_progress = _train_progress(ep)
-    with bar:
-        path, metrics = run_training(ds, result.selected, bundle_dir, templates=dset.templates, epochs=ep,
-                                     batch_size=bs, lr=rate, hidden=parse_hidden(hidden), seed=seed,
-                                     selection=result, overwrite=overwrite, model_path=model_path,
-                                     progress=train_progress)
-    _print_metrics(path, metrics)
-    total = time.perf_counter() - t0
-    typer.echo(f"done in {total:.0f} s (dataset {t_data:.0f} s); try: semantify sliders {path}")
+    bars = _FitBars()
+    try:
+        result = fit_model(
+            out, generate_options, descriptors=descriptors, num_descriptors=num_descriptors, include=include or (),
+            threshold=parse_threshold(threshold), k_range=k_range, use_wordnet=wordnet, epochs=epochs,
+            batch_size=train_batch_size, lr=lr, hidden=parse_hidden(hidden), paper_defaults=paper_defaults,
+            overwrite=overwrite, progress=bars,
+        )
+    finally:
+        bars.close()
+    _print_metrics(result.bundle, result.metrics)
+    typer.echo(f"done in {result.seconds:.0f} s (dataset {result.dataset_seconds:.0f} s); "
+               f"try: semantify sliders {result.bundle}")
 
 
 def register(app: typer.Typer) -> None:

@@ -73,3 +73,47 @@ def test_an_option_smal_does_not_take_is_named(tmp_path):
     write_smal(tmp_path)
     with pytest.raises(InputError, match="has no option 'gender'; its options: num_betas"):
         SMAL(model_path=tmp_path, gender="male")
+
+
+def _run_cli(*args):
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "semantify", *map(str, args)], capture_output=True, text=True,
+                          timeout=600)
+
+
+def test_fit_model_reaches_smal_constructor_options_from_the_cli(tmp_path):
+    write_smal(tmp_path / "files")
+    out = tmp_path / "run"
+    r = _run_cli("fit-model", "--plugin", "smal", "--model-path", tmp_path / "files", "--model-option", "family=dog",
+                 "--model-option", "num_betas=20", "--scorer", "measure", "--samples", "120", "--views", "front",
+                 "--descriptors", "height,volume,chest girth", "--epochs", "3", "--out", out)
+    assert r.returncode == 0, r.stderr
+    manifest = json.loads((out / "dataset" / "manifest.json").read_text())
+    assert manifest["model"]["options"] == {"num_betas": 20, "sampler": "normal", "family": "dog"}
+    assert len(manifest["coefficient_names"]) == 20
+    meta = json.loads((out / "bundle" / "mapper.json").read_text())
+    assert meta["coefficient_dim"] == 20 and meta["model"]["options"]["family"] == "dog"
+
+
+@pytest.mark.parametrize(("option", "message"), [
+    ("gender=male", "--model-option gender: model 'smal' has no option 'gender'; its options: num_betas, sampler, family"),
+    ("num_betas=lots", "--model-option num_betas=lots: give a whole number"),
+    ("family", "--model-option 'family' is not KEY=VALUE"),
+])
+def test_a_model_option_smal_does_not_take_is_one_line_listing_those_it_does(tmp_path, option, message):
+    r = _run_cli("generate", "--plugin", "smal", "--model-option", option, "--scorer", "measure", "--out", tmp_path / "d")
+    assert r.returncode == 2
+    assert r.stderr.strip() == f"error: {message}" or r.stderr.startswith(f"error: {message}")
+    assert len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "d").exists()
+
+
+def test_model_options_are_converted_to_the_constructor_types():
+    from semantify.commands._options import model_options
+
+    assert model_options("smal", ["num_betas=20", "family=none"]) == {"num_betas": 20, "family": None}
+    assert model_options("flame", ["num_betas=20", "num_expression=5"], gender="female") == {
+        "num_betas": 20, "num_expression": 5, "gender": "female"}
+    assert model_options("smplx", ["num_expression=7"]) == {"num_expression": 7}
