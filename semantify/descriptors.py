@@ -1,7 +1,8 @@
 """Descriptor lists: preset names from the registry, or a user's file.
 
 A text file has one descriptor a line; ``#`` starts a comment; blank lines are skipped. A
-``.json`` file holds a :class:`~semantify.interfaces.DescriptorSet` (see docs/file-formats.md).
+``.json`` file holds a :class:`~semantify.interfaces.DescriptorSet`, as its ``to_json()`` writes
+it (see "Descriptor files" in ``docs/selection.md``).
 Wherever a preset name is accepted, a path to such a file works too.
 """
 

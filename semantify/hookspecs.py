@@ -1,7 +1,9 @@
 """Hook specifications. A plugin implements any of these with ``@semantify.hookimpl``.
 
-Each ``register`` callback takes ``(name, factory, **extra)``: ``factory`` is a class or a
-callable that builds the object on demand, so nothing heavy loads at start-up.
+Each ``register`` callback takes ``(name, factory, summary="", **extra)``: ``factory`` is a
+class or a callable that builds the object on demand, so nothing heavy loads at start-up;
+``extra`` fields are kept in the registry (capabilities such as ``needs_images=False``, the
+``options=(...)`` a factory taking ``**options`` accepts).
 """
 
 from pluggy import HookimplMarker, HookspecMarker
@@ -14,7 +16,7 @@ hookimpl = HookimplMarker("semantify")
 def register_models(register):
     """Register 3D morphable models: ``register("smal", SMAL)``; ``SMAL(**options)`` is a MorphableModel.
 
-    :param register: callback ``register(name, factory, summary="")``
+    :param register: callback ``register(name, factory, summary="", **extra)``
     """
 
 
@@ -22,7 +24,7 @@ def register_models(register):
 def register_renderers(register):
     """Register renderers: ``register("soft", SoftRenderer)``; the factory returns a Renderer.
 
-    :param register: callback ``register(name, factory, summary="")``
+    :param register: callback ``register(name, factory, summary="", **extra)``
     """
 
 
@@ -30,7 +32,7 @@ def register_renderers(register):
 def register_scorers(register):
     """Register scorers: ``register("clip", ClipScorer)``; the factory returns a Scorer.
 
-    :param register: callback ``register(name, factory, summary="")``
+    :param register: callback ``register(name, factory, summary="", **extra)``
     """
 
 
@@ -38,7 +40,7 @@ def register_scorers(register):
 def register_descriptor_sets(register):
     """Register descriptor lists: ``register("smal", loader)``; ``loader()`` returns a DescriptorSet.
 
-    :param register: callback ``register(name, factory, summary="")``
+    :param register: callback ``register(name, factory, summary="", **extra)``
     """
 
 
