@@ -23,9 +23,7 @@ from __future__ import annotations
 import io
 import json
 import math
-import os
 import re
-import shutil
 import zipfile
 from collections.abc import Callable, Iterable, Sequence
 from functools import cached_property
@@ -34,6 +32,8 @@ from typing import Any
 
 import numpy as np
 
+from semantify.atomic import atomic_path, remove_stale_temps, write_json
+from semantify.atomic import copy_file as _copy_atomic
 from semantify.errors import DatasetError, InputError
 from semantify.interfaces import DEFAULT_MARGIN, MorphableModel, Renderer, Scorer, View
 from semantify.render import DEFAULT_RENDERER
@@ -67,43 +67,27 @@ def shard_name(k: int) -> str:
     return f"shard-{k:05d}.npz"
 
 
-def _tmp_name(path: Path) -> Path:
-    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
-
-
 def write_json_atomic(path: Path, data: Any) -> None:
-    tmp = _tmp_name(path)
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=False) + "\n", encoding="utf-8")
-    tmp.replace(path)
+    """The manifest's JSON (ASCII, indented), written atomically."""
+    write_json(path, data, ensure_ascii=True)
 
 
 def write_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
     """A deterministic ``.npz`` (fixed timestamps, stored), written to a temp name and renamed,
     so the same arrays always give the same bytes (resumed and merged runs match exactly)."""
-    tmp = _tmp_name(path)
-    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as zf:
+    with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as zf:
         for key, value in arrays.items():
             buf = io.BytesIO()
             np.lib.format.write_array(buf, np.ascontiguousarray(value), allow_pickle=False)
             info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
             info.external_attr = 0o644 << 16
             zf.writestr(info, buf.getvalue())
-    tmp.replace(path)
-
-
-def _copy_atomic(src: Path, dst: Path) -> None:
-    tmp = _tmp_name(dst)
-    shutil.copyfile(src, tmp)
-    tmp.replace(dst)
 
 
 def _remove_stale_temps(folder: Path) -> None:
-    for p in folder.glob(".*.tmp-*"):
-        p.unlink(missing_ok=True)
-    images = folder / IMAGES
-    if images.is_dir():
-        for p in images.glob(".*.tmp-*"):
-            p.unlink(missing_ok=True)
+    """What a killed run left half-written (shards, manifest, contact sheet, images)."""
+    remove_stale_temps(folder)
+    remove_stale_temps(folder / IMAGES)
 
 
 def shard_plan(samples: int, shard_size: int, shard: tuple[int, int] | None = None) -> list[range]:

@@ -474,12 +474,14 @@ def write_heatmap(
                 ax.set_ylabel(views[j], fontsize=9)
     fig.suptitle(f"vertex displacement per descriptor (covered: > {theta})", fontsize=10)
     fig.tight_layout()
+    from semantify.atomic import atomic_path
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    tmp.replace(path)
+    try:
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=100, format="png")
+    finally:
+        plt.close(fig)
     return path
 
 

@@ -22,9 +22,7 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import shutil
-import tempfile
 import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -34,6 +32,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from semantify.atomic import atomic_dir, replace_dir  # noqa: F401 - replace_dir: re-exported, it lived here
 from semantify.errors import BundleError, InputError
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -342,19 +341,6 @@ def _jsonable(obj: Any) -> Any:
     return obj
 
 
-def replace_dir(tmp: Path, final: Path) -> None:
-    """Move the finished folder ``tmp`` to ``final``, replacing an old one only at the last step."""
-    old = None
-    if final.exists():
-        old = final.with_name(f".{final.name}.old-{os.getpid()}")
-        if old.exists():
-            shutil.rmtree(old)
-        os.replace(final, old)
-    os.replace(tmp, final)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
-
-
 def save_bundle(
     path: str | Path,
     *,
@@ -421,19 +407,13 @@ def save_bundle(
         meta["training"] = _jsonable(train.summary())
     if extra:
         meta.update(_jsonable(dict(extra)))
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.tmp-", dir=final.parent))
-    try:
+    with atomic_dir(final) as tmp:
         save_file(m.state_dict(), str(tmp / WEIGHTS_FILE), metadata={"format": FORMAT, "format_version": str(FORMAT_VERSION)})
         (tmp / META_FILE).write_text(json.dumps(meta, indent=2, allow_nan=False) + "\n", encoding="utf-8")
         if selection is not None:
             (tmp / SELECTION_FILE).write_text(json.dumps(_jsonable(dict(selection)), indent=2) + "\n", encoding="utf-8")
         for name, src in (plots or {}).items():
             shutil.copyfile(src, tmp / Path(name).name)
-        replace_dir(tmp, final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return final
 
 

@@ -571,23 +571,21 @@ def select_descriptors(
 # Files and plots
 # --------------------------------------------------------------------------------------------
 def _write_json(path: Path, data: Mapping[str, Any]) -> None:
-    import json
-    import os
+    from semantify.atomic import write_json
 
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
+    write_json(path, data, ensure_ascii=True)
 
 
 def _save_figure(fig: Any, path: Path) -> Path:
-    import os
-
     import matplotlib.pyplot as plt
 
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.png")
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    os.replace(tmp, path)
+    from semantify.atomic import atomic_path
+
+    try:
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png")
+    finally:
+        plt.close(fig)
     return path
 
 

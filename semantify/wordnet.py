@@ -20,7 +20,6 @@ pairs its descriptor set declares and says so in its report.
 from __future__ import annotations
 
 import os
-import shutil
 import warnings
 from collections.abc import Iterable
 from functools import lru_cache
@@ -73,6 +72,8 @@ def shadow_dir(source: Path, cache: Path | None = None) -> Path:
     """
     if (source / "lexnames").is_file():
         return source
+    from semantify.atomic import copy_file, write_text
+
     if cache is None:
         from platformdirs import user_cache_dir
 
@@ -88,15 +89,10 @@ def shadow_dir(source: Path, cache: Path | None = None) -> Path:
             d = dest.stat()
             if d.st_size == st.st_size and d.st_nlink == 1 and d.st_mtime >= st.st_mtime:
                 continue
-        tmp = target / f".{entry.name}.{os.getpid()}"
-        tmp.unlink(missing_ok=True)
-        shutil.copyfile(entry, tmp)
-        os.replace(tmp, dest)
+        copy_file(entry, dest)
     lex = target / "lexnames"
     if not lex.is_file() or lex.read_text() != lexnames_text():
-        tmp = target / f".lexnames.{os.getpid()}"
-        tmp.write_text(lexnames_text())
-        os.replace(tmp, lex)
+        write_text(lex, lexnames_text())
     return target
 
 

@@ -131,10 +131,11 @@ def save_png(path: str | Path, image: np.ndarray) -> Path:
     """Write an ``(H, W, 3)`` uint8 image atomically (temp name, then rename)."""
     from PIL import Image
 
+    from semantify.atomic import atomic_path
+
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    Image.fromarray(np.ascontiguousarray(image)).save(tmp, format="PNG")
-    tmp.replace(path)
+    with atomic_path(path) as tmp:
+        Image.fromarray(np.ascontiguousarray(image)).save(tmp, format="PNG")
     return path
 
 
