@@ -166,3 +166,48 @@ def test_every_part_is_rebuilt_from_its_reference_by_one_helper(fresh_plugins):
             return {"size": 3}
 
     assert options_of(OldStyle()) == {"size": 3}
+
+
+def test_a_file_free_third_party_model_is_reported_as_needing_no_files(fresh_plugins):
+    import numpy as np
+
+    import semantify
+    from semantify.commands.models import model_rows
+    from semantify.interfaces import CoefficientSpace, MorphableModel
+    from semantify.sampling import ClippedNormal
+
+    class Triangle(MorphableModel):
+        name = "triangle"
+        faces = np.array([[0, 1, 2]])
+        spaces = {"shape": CoefficientSpace("shape", 1, ClippedNormal(1))}
+
+        def _vertices(self, coefficients, pose=None):
+            import torch
+
+            base = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+            return base[None] * (1 + coefficients["shape"][:, :, None])
+
+    class Plugin:
+        @semantify.hookimpl
+        def register_models(self, register):
+            register("triangle", Triangle)
+            register("lazy-triangle", lambda **options: Triangle())
+
+    fresh_plugins.register(Plugin(), "triangle-plugin")
+    rows = {r["model"]: r for r in model_rows()}
+    assert rows["triangle"]["status"] == "no files needed" and rows["triangle"]["files"] == []
+    assert rows["toy"]["status"] == "no files needed"
+    assert rows["lazy-triangle"]["status"] == "not reported"  # a plain function says nothing
+
+
+def test_camera_geometry_lives_with_rendering_and_plugins_still_import_it_from_interfaces():
+    import numpy as np
+
+    from semantify import interfaces
+    from semantify.render import camera
+
+    for name in ("Camera", "View", "frame_cameras", "DEFAULT_MARGIN"):
+        assert getattr(interfaces, name) is getattr(camera, name)
+    views = interfaces.View.parse_list("front,side")
+    cams = interfaces.frame_cameras(np.array([[0, 0, 0], [0, 1.7, 0], [0.3, 0.8, 0.2]]), views)
+    assert [c.view.name for c in cams] == ["front", "side"] and cams[0].eye[2] > cams[0].target[2]

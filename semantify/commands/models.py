@@ -1,9 +1,10 @@
 """``semantify models``: for each registered model, whether its files were found and where.
 
-A model class reports on its files through two optional class methods (no file is read):
-``variants()`` (the option sets worth reporting, e.g. one per gender) and
-``file_status(model_path=None, **options)`` (a list of objects with ``label``, ``path`` (or
-None), ``found`` and ``message()``). Models without them need no files or do not say.
+A model class reports on its files through two class methods of
+:class:`~semantify.interfaces.MorphableModel` (no file is read): ``variants()`` (the option
+sets worth reporting, e.g. one per gender) and ``file_status(model_path=None, **options)`` (a
+list of objects with ``label``, ``path`` (or None), ``found`` and ``message()``; empty, the
+default, when it needs no files). A factory that is a plain function says nothing: "not reported".
 """
 
 from __future__ import annotations
@@ -23,12 +24,10 @@ def model_rows(model_path: str | None = None) -> list[dict[str, Any]]:
     for entry in registry("model"):
         factory = entry.factory
         status_of = getattr(factory, "file_status", None)
-        if status_of is None:
-            rows.append({"model": entry.name, "variant": {}, "status": "no files needed" if getattr(
-                factory, "homepage", "") == "built in" else "not reported", "files": [], "missing": []})
+        if status_of is None:  # not a MorphableModel class: it does not say
+            rows.append({"model": entry.name, "variant": {}, "status": "not reported", "files": [], "missing": []})
             continue
-        variants = factory.variants() if hasattr(factory, "variants") else [{}]
-        for options in variants:
+        for options in factory.variants() if hasattr(factory, "variants") else [{}]:
             try:
                 statuses = status_of(model_path, **options)
             except SemantifyError as exc:
@@ -39,7 +38,7 @@ def model_rows(model_path: str | None = None) -> list[dict[str, Any]]:
             rows.append({
                 "model": entry.name,
                 "variant": dict(options),
-                "status": "found" if not missing else "missing",
+                "status": "no files needed" if not statuses else "found" if not missing else "missing",
                 "files": [{"label": s.label, "path": str(s.path) if s.path else None,
                            "looked_for": list(getattr(s, "names", ())), "homepage": s.homepage} for s in statuses],
                 "missing": missing,

@@ -5,7 +5,7 @@
 
 Both draw the same look: a light clay-coloured mesh (or its vertex colours) lit by a key light
 from the camera's upper left plus a fill and ambient light, on a plain white background, which
-suits CLIP. Cameras come from :func:`semantify.interfaces.frame_cameras`, framed once from the
+suits CLIP. Cameras come from :func:`semantify.render.camera.frame_cameras`, framed once from the
 model's neutral mesh and never moved, so size differences between samples stay visible.
 """
 
@@ -14,10 +14,14 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from semantify.interfaces import DEFAULT_MARGIN, Camera, MorphableModel, View, frame_cameras
+from semantify.render.camera import DEFAULT_MARGIN, Camera, View, frame_cameras
+
+if TYPE_CHECKING:  # pragma: no cover
+    from semantify.interfaces import MorphableModel
 
 #: the renderer used when none is named (datasets, apps, render-and-recover of old bundles)
 DEFAULT_RENDERER = "soft"
