@@ -73,8 +73,8 @@ def get_descriptor_set(name_or_path: str) -> DescriptorSet:
 
 
 def load_bundle(path: str, **options: Any):
-    """Load a trained mapper bundle (see :mod:`semantify.mapper`)."""
-    from semantify.mapper import load_bundle as _load
+    """Load a trained mapper bundle (see :mod:`semantify.bundle`)."""
+    from semantify.bundle import load_bundle as _load
 
     return _load(path, **options)
 

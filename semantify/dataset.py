@@ -16,6 +16,9 @@ same arguments skips them. A folder made with other settings is refused.
 
 Scoring a vocabulary afterwards needs no rendering and no image encoding:
 ``open_dataset(path).scores(["tall", "fat"])`` is one text pass and a matrix product.
+
+This module reads and merges dataset folders; :mod:`semantify.generation` makes them (its
+names, such as ``generate_dataset`` and ``generate``, are re-exported here).
 """
 
 from __future__ import annotations
@@ -35,9 +38,7 @@ import numpy as np
 from semantify.atomic import atomic_path, remove_stale_temps, write_json
 from semantify.atomic import copy_file as _copy_atomic
 from semantify.errors import DatasetError, InputError
-from semantify.interfaces import DEFAULT_MARGIN, MorphableModel, Renderer, Scorer, View
-from semantify.render import DEFAULT_RENDERER
-from semantify.scoring import DEFAULT_SCORER
+from semantify.interfaces import DEFAULT_MARGIN, MorphableModel, Scorer, View
 
 FORMAT = "semantify-dataset"
 FORMAT_VERSION = 1
@@ -46,9 +47,6 @@ CONTACT_SHEET = "contact_sheet.png"
 IMAGES = "images"
 DEFAULT_SHARD_SIZE = 250
 DEFAULT_BATCH_SIZE = 32
-CONTACT_SAMPLES = 16
-#: samples whose meshes the fixed cameras are framed to contain (with the neutral mesh)
-FRAMING_PROBE = 64
 SHARD_RE = re.compile(r"^shard-(\d{5})\.npz$")
 #: manifest keys that may differ between runs that can be mixed (they are filled in later)
 _UNCHECKED = ("embedding_dim",)
@@ -306,7 +304,7 @@ def open_dataset(path: str | Path, model_path: str | Path | None = None) -> Data
 
 
 # --------------------------------------------------------------------------------------------
-# Generation
+# Folders: same settings, or a new folder
 # --------------------------------------------------------------------------------------------
 def _settings_differ(old: dict[str, Any], new: dict[str, Any], ignore: Iterable[str] = ()) -> str | None:
     """The first setting that differs, as ``"key: old vs new"``, or ``None``."""
@@ -322,55 +320,6 @@ def _settings_differ(old: dict[str, Any], new: dict[str, Any], ignore: Iterable[
                 return f"{key} differs"
             return f"{key}: {a} there, {b} now"
     return None
-
-
-def build_manifest(
-    model: MorphableModel,
-    space: str,
-    views: Sequence[View],
-    renderer: Renderer | None,
-    scorer: Scorer,
-    *,
-    samples: int,
-    size: int,
-    seed: int,
-    shard_size: int,
-    shard: tuple[int, int] | None,
-    embedding_dim: int | None = None,
-    margin: float = DEFAULT_MARGIN,
-) -> dict[str, Any]:
-    """The manifest of a run: every setting that changes what the shards hold."""
-    from semantify import capabilities
-    from semantify.version import __version__
-
-    sampler = model.spaces[space].sampler
-    return {
-        "format": FORMAT,
-        "format_version": FORMAT_VERSION,
-        "model": model.reference(),
-        "space": space,
-        "coefficient_names": model.spaces[space].coefficient_names(),
-        "sampler": sampler.describe(),
-        "renderer": None if renderer is None else renderer.reference(),
-        "capabilities": {
-            "scorer": capabilities.of_object("scorer", scorer),
-            "renderer": None if renderer is None else capabilities.of_object("renderer", renderer),
-        },
-        "views": [{"name": v.name, "azimuth": v.azimuth, "elevation": v.elevation} for v in views],
-        "embedding_views": [v.name for v in views] if scorer.needs_images else ["mesh"],
-        "camera": {"framing": "centred on the neutral mesh; distance = its bounding sphere x margin, "
-                   "fitted so the neutral and the first samples fill 90% of every view",
-                   "margin": float(margin), "yfov_degrees": 30.0},
-        "size": int(size),
-        "scorer": scorer.reference(),
-        "vocabulary": list(scorer.vocabulary) if scorer.vocabulary is not None else None,
-        "seed": int(seed),
-        "samples": int(samples),
-        "shard_size": int(shard_size),
-        "shard": list(shard) if shard is not None else None,
-        "embedding_dim": embedding_dim,
-        "semantify_version": __version__,
-    }
 
 
 def _prepare_folder(out: Path, manifest: dict[str, Any]) -> dict[str, Any]:
@@ -394,176 +343,6 @@ def _prepare_folder(out: Path, manifest: dict[str, Any]) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / MANIFEST, manifest)
     return manifest
-
-
-def generate_dataset(
-    out: str | Path,
-    model: MorphableModel,
-    *,
-    space: str | None = None,
-    samples: int = 3000,
-    views: Sequence[str | View] | str = ("front", "side"),
-    renderer: str | Renderer | None = DEFAULT_RENDERER,
-    scorer: Scorer | str,
-    size: int = 224,
-    seed: int = 0,
-    shard: tuple[int, int] | None = None,
-    batch_size: int = DEFAULT_BATCH_SIZE,
-    save_images: bool = False,
-    progress: Progress | None = None,
-    shard_size: int = DEFAULT_SHARD_SIZE,
-) -> Dataset:
-    """Sample ``samples`` coefficient vectors of ``space``, render them, embed them; write ``out``.
-
-    :param renderer: a registered name (``"soft"``, ``"pyrender"``), a Renderer, or ``None`` when
-        the scorer needs no images (the contact sheet is then drawn with ``soft``)
-    :param scorer: a Scorer (or a registered name); ``scorer.bind(model)`` is called first
-    :param shard: ``(i, n)``: make only shard files ``k`` with ``k % n == i`` (merge them later)
-    :param progress: ``progress(done, total)`` in samples, after each batch
-    :returns: the dataset (the samples of this run's shards)
-    """
-    from semantify.plugins import build
-    from semantify.render import parse_views
-
-    samples, size, batch_size, shard_size = int(samples), int(size), int(batch_size), int(shard_size)
-    if samples < 1:
-        raise InputError("--samples must be at least 1")
-    if size < 16:
-        raise InputError("--size must be at least 16 pixels")
-    if batch_size < 1 or shard_size < 1:
-        raise InputError("--batch-size must be at least 1")
-    shard = _check_shard(shard)
-    space = space or model.default_space
-    if space not in model.spaces:
-        raise InputError(f"model {model.name!r} has no space {space!r}; its spaces: {', '.join(model.spaces)}")
-    if isinstance(scorer, str):
-        scorer = build("scorer", scorer)
-    view_list = parse_views(views)
-    scorer.bind(model)
-
-    own_renderer = isinstance(renderer, str)
-    if isinstance(renderer, str):
-        renderer = build("renderer", renderer)
-    if renderer is None and scorer.needs_images:
-        raise InputError(f"scorer {scorer.name!r} scores images: give a renderer (e.g. 'soft' or 'pyrender')")
-    picture_renderer = renderer
-    own_picture = False
-    if picture_renderer is None:  # image-free scorer: still draw what was scored
-        picture_renderer, own_picture = build("renderer", DEFAULT_RENDERER), True
-
-    out = Path(out).expanduser()
-    margin = camera_margin(model, space, samples, seed, view_list)
-    manifest = build_manifest(
-        model, space, view_list, renderer if scorer.needs_images else None, scorer,
-        samples=samples, size=size, seed=seed, shard_size=shard_size, shard=shard, margin=margin,
-    )
-    manifest = _prepare_folder(out, manifest)
-
-    try:
-        _run(out, model, space, view_list, renderer, picture_renderer, scorer, manifest,
-             batch_size=batch_size, save_images=save_images, progress=progress)
-    finally:
-        if own_renderer and renderer is not None:
-            renderer.close()
-        if own_picture:
-            picture_renderer.close()
-    return open_dataset(out)
-
-
-def camera_margin(
-    model: MorphableModel, space: str, samples: int, seed: int, views: Sequence[View] = (), probe: int = FRAMING_PROBE
-) -> float:
-    """The framing margin of a run: fixed cameras centred on the neutral mesh, at the distance
-    where the neutral mesh and the run's first ``probe`` samples fill the views."""
-    from semantify.render import framing_margin, parse_views
-
-    coeffs = model.spaces[space].sampler.sample(np.arange(min(probe, samples)), seed)
-    verts = model.vertices_array(**{space: coeffs})
-    view_list = parse_views(views) if views else parse_views("front,side")
-    return framing_margin(model.neutral_vertices(), verts, view_list, up=model.up, front=model.front)
-
-
-def _run(out, model, space, views, renderer, picture_renderer, scorer, manifest, *, batch_size,
-         save_images, progress) -> None:
-    import torch
-
-    from semantify.render import contact_sheet, model_cameras, save_png
-
-    plan = shard_plan(manifest["samples"], manifest["shard_size"], _check_shard(manifest["shard"]))
-    total = sum(len(r) for r in plan)
-    shard_size = manifest["shard_size"]
-    todo = [r for r in plan if not (out / shard_name(r.start // shard_size)).exists()]
-    done = total - sum(len(r) for r in todo)
-    if progress is not None:
-        progress(done, total)
-    sampler = model.spaces[space].sampler
-    faces = model.faces
-    colors = model.vertex_colors
-    cameras = model_cameras(model, views, margin=manifest["camera"]["margin"])
-    seed = manifest["seed"]
-
-    sheet_path = out / CONTACT_SHEET
-    first = plan[0] if plan else range(0)
-    sheet_indices = list(first[:CONTACT_SAMPLES])
-    sheet_images: dict[int, np.ndarray] = {}
-    need_sheet = bool(sheet_indices) and not sheet_path.exists()
-    if need_sheet and first not in todo:  # resumed after the sheet's shard was done: draw it again
-        verts = model.vertices_array(**{space: sampler.sample(np.asarray(sheet_indices), seed)})
-        imgs = picture_renderer.render(verts, faces, cameras, manifest["size"], colors)
-        _write_sheet(sheet_path, imgs, sheet_indices, contact_sheet, save_png)
-        need_sheet = False
-    if save_images:
-        (out / IMAGES).mkdir(exist_ok=True)
-
-    for r in todo:
-        indices = np.arange(r.start, r.stop, dtype=np.int64)
-        coeffs = sampler.sample(indices, seed).astype(np.float32)
-        embeddings = []
-        for b0 in range(0, len(indices), batch_size):
-            idx = indices[b0 : b0 + batch_size]
-            c = coeffs[b0 : b0 + batch_size]
-            with torch.no_grad():
-                verts = model.vertices(**{space: c})
-            wants_sheet = need_sheet and r is first and b0 < CONTACT_SAMPLES
-            images = None
-            if scorer.needs_images or save_images or wants_sheet:
-                images = picture_renderer.render(verts, faces, cameras, manifest["size"], colors)
-            if scorer.needs_images:
-                emb = scorer.embed_samples(images=images)
-            else:
-                emb = scorer.embed_samples(vertices=verts, faces=faces)
-            embeddings.append(np.asarray(emb, np.float32))
-            if save_images:
-                for j, index in enumerate(idx):
-                    for k, view in enumerate(views):
-                        save_png(out / IMAGES / f"{index:06d}-{_safe(view.name)}.png", images[j, k])
-            if wants_sheet:
-                for j, index in enumerate(idx):
-                    if int(index) in sheet_indices:
-                        sheet_images[int(index)] = images[j]
-            done += len(idx)
-            if progress is not None:
-                progress(done, total)
-        emb_all = np.concatenate(embeddings)
-        if manifest.get("embedding_dim") is None:
-            manifest["embedding_dim"] = int(emb_all.shape[-1])
-            write_json_atomic(out / MANIFEST, manifest)
-        if need_sheet and r is first:
-            imgs = np.stack([sheet_images[i] for i in sheet_indices])
-            _write_sheet(sheet_path, imgs, sheet_indices, contact_sheet, save_png)
-            need_sheet = False
-        write_npz_atomic(
-            out / shard_name(r.start // shard_size),
-            {"coefficients": coeffs, "embeddings": emb_all, "indices": indices},
-        )
-
-
-def _safe(name: str) -> str:
-    return re.sub(r"[^A-Za-z0-9._-]+", "_", name)
-
-
-def _write_sheet(path, images, indices, contact_sheet, save_png) -> None:
-    save_png(path, contact_sheet(images, [f"#{i}" for i in indices]))
 
 
 # --------------------------------------------------------------------------------------------
@@ -634,74 +413,14 @@ def _same_samples(a: Path, b: Path) -> bool:
     return np.array_equal(ia, ib) and np.array_equal(ca, cb) and np.allclose(ea, eb, atol=1e-5)
 
 
-# --------------------------------------------------------------------------------------------
-# By names (what the CLI and ``fit-model`` call)
-# --------------------------------------------------------------------------------------------
-def build_scorer(
-    name: str,
-    *,
-    clip_model: str | None = None,
-    clip_weights: str | None = None,
-    device: str | None = None,
-    quick_gelu: bool | None = None,
-) -> Scorer:
-    """A registered scorer by name; the ``clip_*`` options (given ones only) go to a scorer that
-    takes them (what its plugin registered, see :func:`semantify.plugins.accepted_options`)."""
-    from semantify.plugins import accepted_options, build
-
-    takes = accepted_options("scorer", name) or []
-    given = (("model", clip_model), ("weights", clip_weights), ("device", device), ("quick_gelu", quick_gelu))
-    options = {key: value for key, value in given if value is not None and key in takes}
-    return build("scorer", name, **options)
+#: names that live in :mod:`semantify.generation`, still importable from here
+_GENERATION = ("build_manifest", "generate_dataset", "camera_margin", "build_scorer", "build_model", "generate",
+               "CONTACT_SAMPLES", "FRAMING_PROBE")
 
 
-def build_model(plugin: str, *, model_path: str | None = None, **model_options: Any) -> MorphableModel:
-    """``build("model", plugin, ...)`` with only the options that were given (not None)."""
-    from semantify.plugins import build
+def __getattr__(name: str) -> Any:  # re-exports, loaded on first use (generation imports this module)
+    if name in _GENERATION:
+        from semantify import generation
 
-    options = {k: v for k, v in model_options.items() if v is not None}
-    if model_path is not None:
-        options["model_path"] = model_path
-    return build("model", plugin, **options)
-
-
-def generate(
-    out: str | Path,
-    *,
-    plugin: str,
-    space: str | None = None,
-    model_path: str | None = None,
-    model_options: dict[str, Any] | None = None,
-    samples: int = 3000,
-    views: str | Sequence[str] = "front,side",
-    renderer: str | None = None,
-    scorer: str = DEFAULT_SCORER,
-    clip_model: str | None = None,
-    clip_weights: str | None = None,
-    device: str | None = None,
-    quick_gelu: bool | None = None,
-    size: int = 224,
-    seed: int = 0,
-    shard: tuple[int, int] | str | None = None,
-    batch_size: int = DEFAULT_BATCH_SIZE,
-    save_images: bool = False,
-    progress: Progress | None = None,
-) -> Dataset:
-    """:func:`generate_dataset` from names, as ``semantify generate`` takes them.
-
-    ``renderer=None`` means the default renderer for image scorers; for an image-free scorer
-    (``needs_images`` false) it means none (the contact sheet is drawn with the default), a
-    given name draws the pictures.
-    """
-    model = build_model(plugin, model_path=model_path, **(model_options or {}))
-    scorer_obj = build_scorer(scorer, clip_model=clip_model, clip_weights=clip_weights, device=device, quick_gelu=quick_gelu)
-    if renderer is None and scorer_obj.needs_images:
-        renderer = DEFAULT_RENDERER
-    shard_value = parse_shard(shard) if isinstance(shard, str) else shard
-    dataset = generate_dataset(
-        out, model, space=space, samples=samples, views=views, renderer=renderer, scorer=scorer_obj,
-        size=size, seed=seed, shard=shard_value, batch_size=batch_size, save_images=save_images,
-        progress=progress,
-    )
-    dataset.model_path = model_path
-    return dataset
+        return getattr(generation, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -25,14 +25,15 @@ zero-shot image-to-shape, and the recovered mesh is compared with the rendered o
 error of the neutral mesh is given beside it, as the score to beat.
 
 The maths are small pure functions on arrays; :func:`evaluate_bundle` puts them together.
+The report's files (``evaluation.json``, the ``coverage.png`` heatmap) are written by
+:mod:`semantify.evaluation_files`.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -353,29 +354,7 @@ def evaluate_bundle(
         delta=delta,
     )
     if targets > 0:
-        coefficients = held_out_coefficients(model, bundle.space, targets, seed)
-        target_vertices = model.vertices_array(pose=pose, **{bundle.space: coefficients})
-        options = {"steps": steps, "lr": lr}
-        sem = fit_descriptors(bundle, target_vertices, pose, progress=tick("expressiveness: descriptors"), **options)
-        raw = fit_raw_coefficients(model, bundle.space, target_vertices, pose, progress=tick("expressiveness: raw"), **options)
-        neutral = mean_vertex_error_mm(model.neutral_vertices()[None], target_vertices)
-        report.expressiveness = {
-            "targets": int(targets),
-            "seed": int(seed),
-            "max_steps": int(steps),
-            "lr": float(lr),
-            "descriptors": {
-                **sem.summary(),
-                "count": len(bundle.descriptors),
-                "coefficient_error_mean": float(np.linalg.norm(sem.coefficients - coefficients, axis=1).mean()),
-            },
-            "raw_coefficients": {
-                **raw.summary(),
-                "count": int(coefficients.shape[1]),
-                "coefficient_error_mean": float(np.linalg.norm(raw.coefficients - coefficients, axis=1).mean()),
-            },
-            "neutral_error_mm_mean": float(neutral.mean()),
-        }
+        report.expressiveness = expressiveness(bundle, targets, steps=steps, lr=lr, seed=seed, pose=pose, tick=tick)
     if recover is None:
         recover = is_image_bundle(bundle)
     if recover and recover_targets > 0:
@@ -389,6 +368,39 @@ def evaluate_bundle(
                else "--no-recover was given")
         report.notes.append(f"render-and-recover skipped: {why}")
     return report
+
+
+def expressiveness(
+    bundle: Any, targets: int, *, steps: int = 1000, lr: float = 0.05, seed: int = 0, pose: Any = None,
+    tick: Callable[[str], Any] | None = None,
+) -> dict[str, Any]:
+    """Fit descriptor values, and the raw coefficients as the baseline, to ``targets`` held-out
+    shapes; the errors (mm), steps and coefficient errors of both, beside the neutral mesh's."""
+    tick = tick or (lambda stage: None)
+    model = bundle.model
+    coefficients = held_out_coefficients(model, bundle.space, targets, seed)
+    target_vertices = model.vertices_array(pose=pose, **{bundle.space: coefficients})
+    options = {"steps": steps, "lr": lr}
+    sem = fit_descriptors(bundle, target_vertices, pose, progress=tick("expressiveness: descriptors"), **options)
+    raw = fit_raw_coefficients(model, bundle.space, target_vertices, pose, progress=tick("expressiveness: raw"), **options)
+    neutral = mean_vertex_error_mm(model.neutral_vertices()[None], target_vertices)
+    return {
+        "targets": int(targets),
+        "seed": int(seed),
+        "max_steps": int(steps),
+        "lr": float(lr),
+        "descriptors": {
+            **sem.summary(),
+            "count": len(bundle.descriptors),
+            "coefficient_error_mean": float(np.linalg.norm(sem.coefficients - coefficients, axis=1).mean()),
+        },
+        "raw_coefficients": {
+            **raw.summary(),
+            "count": int(coefficients.shape[1]),
+            "coefficient_error_mean": float(np.linalg.norm(raw.coefficients - coefficients, axis=1).mean()),
+        },
+        "neutral_error_mm_mean": float(neutral.mean()),
+    }
 
 
 def render_and_recover(
@@ -419,98 +431,13 @@ def render_and_recover(
     }
 
 
-# --------------------------------------------------------------------------------------------
-# Output files
-# --------------------------------------------------------------------------------------------
-def heatmap_colors(delta: np.ndarray, cmap: str = "YlOrRd") -> np.ndarray:
-    """``(..., 3)`` uint8 colours of normalised displacements (darker red = moved more)."""
-    import matplotlib
-
-    colors = matplotlib.colormaps[cmap](np.clip(np.asarray(delta), 0, 1))[..., :3]
-    return (colors * 255).round().astype(np.uint8)
+#: names that live in :mod:`semantify.evaluation_files`, still importable from here
+_FILES = ("heatmap_colors", "write_heatmap", "write_report", "summary_rows")
 
 
-def write_heatmap(
-    path: str | Path,
-    model: Any,
-    delta: np.ndarray,
-    descriptors: Sequence[str],
-    theta: float,
-    renderer: Any = None,
-    views: Sequence[str] = ("front", "side"),
-    size: int = 200,
-) -> Path:
-    """A PNG grid: one column per descriptor, one row per view, the neutral mesh coloured by
-    how much the descriptor moves each vertex. ``renderer``: a name, a Renderer, or ``None`` for
-    the preview renderer (:data:`semantify.render.PREVIEW_RENDERER`)."""
-    import matplotlib
+def __getattr__(name: str) -> Any:  # re-exports, loaded on first use (evaluation_files imports this module)
+    if name in _FILES:
+        from semantify import evaluation_files
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from semantify.plugins import rebuild
-    from semantify.recover import render_meshes
-    from semantify.render import PREVIEW_RENDERER
-
-    if renderer is None or isinstance(renderer, str):
-        renderer = rebuild("renderer", PREVIEW_RENDERER if renderer is None else {"name": renderer})
-    neutral = model.neutral_vertices()
-    images = np.stack(
-        [render_meshes(model, neutral[None], views=views, size=size, renderer=renderer, colors=heatmap_colors(d))[0]
-         for d in delta]
-    )  # (K, n_views, H, W, 3)
-    k, nv = images.shape[:2]
-    fig, axes = plt.subplots(nv, k, figsize=(2.2 * k + 0.6, 2.4 * nv + 0.4), squeeze=False)
-    for i in range(k):
-        for j in range(nv):
-            ax = axes[j][i]
-            ax.imshow(images[i, j])
-            ax.set_xticks([])
-            ax.set_yticks([])
-            if j == 0:
-                covered = float((delta[i] > theta).mean())
-                ax.set_title(f"{descriptors[i]}\n{covered:.0%} covered", fontsize=9)
-            if i == 0:
-                ax.set_ylabel(views[j], fontsize=9)
-    fig.suptitle(f"vertex displacement per descriptor (covered: > {theta})", fontsize=10)
-    fig.tight_layout()
-    from semantify.atomic import atomic_path
-
-    path = Path(path)
-    try:
-        with atomic_path(path) as tmp:
-            fig.savefig(tmp, dpi=100, format="png")
-    finally:
-        plt.close(fig)
-    return path
-
-
-def write_report(report: EvaluationReport, out: str | Path, model: Any = None, renderer: Any = None) -> EvaluationReport:
-    """Write ``evaluation.json`` and ``coverage.png`` into ``out`` (replacing earlier ones)."""
-    from semantify.atomic import write_json
-    from semantify.errors import SemantifyError
-
-    out = Path(out).expanduser()
-    out.mkdir(parents=True, exist_ok=True)
-    delta = report.delta
-    if delta is not None and model is not None:
-        try:
-            png = write_heatmap(out / "coverage.png", model, delta, report.coverage.descriptors,
-                                report.coverage.theta, renderer=renderer)
-            report.files["heatmap"] = str(png)
-        except SemantifyError as exc:
-            report.notes.append(f"no heatmap: {exc}")
-    report.files["json"] = str(out / "evaluation.json")
-    write_json(out / "evaluation.json", report.to_json(), overwrite=True)
-    return report
-
-
-def summary_rows(report: EvaluationReport) -> list[Mapping[str, Any]]:
-    """Table rows (descriptor, covered, exclusive, mean IoU with others) plus an overall row."""
-    c = report.coverage
-    rows = [
-        {"descriptor": d, "covered": c.covered[i], "exclusive": c.exclusive[i], "iou": c.mean_iou_with_others[i]}
-        for i, d in enumerate(c.descriptors)
-    ]
-    rows.append({"descriptor": "all", "covered": c.coverage, "exclusive": None, "iou": c.overlap_iou})
-    return rows
+        return getattr(evaluation_files, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -225,7 +225,8 @@ def run_training(
     ``selection`` (a result, or the path of a ``selection.json``) is stored in the bundle with
     its plots. Returns the bundle path and the evaluation (see :func:`evaluate`).
     """
-    from semantify.mapper import save_bundle, train_mapper
+    from semantify.bundle import save_bundle
+    from semantify.mapper import train_mapper
 
     check_dataset(dataset)
     words = check_vocabulary(dataset, list(dict.fromkeys(descriptors)))
@@ -325,7 +326,7 @@ def fit_model(
     :param paper_defaults: train with the paper's 50 epochs, batch 1500, lr 1e-4 instead
     :param overwrite: replace ``out/bundle``; the dataset is always reused when its settings match
     """
-    from semantify.dataset import generate
+    from semantify.generation import generate
 
     progress = progress or FitProgress()
     out = Path(out).expanduser()

@@ -28,17 +28,23 @@ computed on scores averaged over views. See ``docs/selection.md``.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from semantify.clusters import (  # noqa: F401 - re-exported (they lived here)
+    DEFAULT_K_RANGE,
+    Clusters,
+    choose_clusters,
+    cluster_features,
+    parse_k_range,
+)
 from semantify.errors import SelectionError
+from semantify.relations import Relations, find_relations  # noqa: F401 - re-exported (they lived here)
 
-DEFAULT_K_RANGE = (2, 10)
 #: the correlation threshold rule: the median of all pairwise |r| (at least MIN_THRESHOLD)
 DEFAULT_THRESHOLD = "median"
 TOP_VOTES = 5
@@ -66,98 +72,6 @@ def check_scores(scores: np.ndarray, descriptors: Sequence[str]) -> np.ndarray:
             f"(first at sample row {row}); regenerate the dataset or drop those samples"
         )
     return s
-
-
-def parse_k_range(text: str | Sequence[int]) -> tuple[int, int]:
-    """``"2..10"``, ``"4"`` or ``(2, 10)`` -> ``(2, 10)``; both ends included."""
-    if isinstance(text, str):
-        parts = text.replace("-", "..").split("..") if ".." in text or "-" in text else [text, text]
-        try:
-            lo, hi = (int(p) for p in parts)
-        except ValueError:
-            raise SelectionError(f"k range {text!r} is not LOW..HIGH, e.g. 2..10") from None
-    else:
-        lo, hi = (int(v) for v in text)
-    if lo < 2 or hi < lo:
-        raise SelectionError(f"k range {lo}..{hi} is invalid; clusters need 2 <= low <= high, e.g. 2..10")
-    return lo, hi
-
-
-# --------------------------------------------------------------------------------------------
-# 1. Clusters
-# --------------------------------------------------------------------------------------------
-def cluster_features(embeddings: np.ndarray) -> np.ndarray:
-    """``(N, n_views, E)`` (or ``(N, E)``) embeddings -> ``(N, E)`` features for K-means.
-
-    Views are averaged. Embeddings that are unit vectors (CLIP) are averaged as unit vectors and
-    renormalised, so K-means works on cosine geometry; others (measurements in their own units)
-    are standardised per column so that no unit dominates.
-    """
-    e = np.asarray(embeddings, np.float64)
-    if e.ndim == 2:
-        e = e[:, None]
-    if e.ndim != 3:
-        raise SelectionError(f"embeddings must be (samples, views, dim), got shape {e.shape}")
-    if not np.isfinite(e).all():
-        raise SelectionError("embeddings contain NaN/inf values; regenerate the dataset")
-    norms = np.linalg.norm(e, axis=-1)
-    if np.allclose(norms, 1.0, atol=1e-3):
-        f = e.mean(1)
-        return f / np.maximum(np.linalg.norm(f, axis=1, keepdims=True), 1e-12)
-    f = e.mean(1)
-    std = f.std(0)
-    return (f - f.mean(0)) / np.where(std > 1e-12, std, 1.0)
-
-
-@dataclass
-class Clusters:
-    """K-means result: ``labels`` (N,), the chosen ``k`` and the silhouette score per k tried."""
-
-    k: int
-    labels: np.ndarray
-    silhouette: dict[int, float]
-
-    def sizes(self) -> list[int]:
-        return np.bincount(self.labels, minlength=self.k).tolist()
-
-
-def choose_clusters(
-    features: np.ndarray,
-    k_range: tuple[int, int] = DEFAULT_K_RANGE,
-    seed: int = 0,
-    silhouette_samples: int = 2000,
-) -> Clusters:
-    """K-means for each k in ``k_range`` (clipped to N-1); the k with the best silhouette wins.
-
-    Raises :class:`SelectionError` when there are fewer samples than the smallest k + 1.
-    """
-    from sklearn.cluster import KMeans
-    from sklearn.metrics import silhouette_score
-
-    x = np.asarray(features, np.float64)
-    lo, hi = parse_k_range(k_range)
-    n = len(x)
-    if n < lo + 1:
-        raise SelectionError(
-            f"{n} samples are too few for {lo} clusters (silhouette needs at least {lo + 1}); "
-            "generate more samples or lower --k-range"
-        )
-    hi = min(hi, n - 1)
-    best: Clusters | None = None
-    scores: dict[int, float] = {}
-    for k in range(lo, hi + 1):
-        labels = KMeans(n_clusters=k, n_init=4, random_state=seed).fit_predict(x)
-        if len(np.unique(labels)) < 2:  # all samples identical
-            scores[k] = -1.0
-            continue
-        sample = min(n, silhouette_samples)
-        scores[k] = float(silhouette_score(x, labels, sample_size=sample if sample < n else None, random_state=seed))
-        if best is None or scores[k] > scores[best.k]:
-            best = Clusters(k, labels.astype(np.int64), scores)
-    if best is None:
-        raise SelectionError("the samples' embeddings are all identical; nothing to cluster (check the renderer)")
-    best.silhouette = scores
-    return best
 
 
 # --------------------------------------------------------------------------------------------
@@ -232,72 +146,6 @@ def median_threshold(corr: np.ndarray, min_threshold: float = MIN_THRESHOLD) -> 
     iu = np.triu_indices(len(r), 1)
     med = float(np.median(r[iu])) if len(iu[0]) else 0.0
     return max(med, float(min_threshold))
-
-
-@dataclass
-class Relations:
-    """Synonym and antonym pairs among descriptors, and where they came from."""
-
-    synonyms: set[frozenset[str]] = field(default_factory=set)
-    antonyms: set[frozenset[str]] = field(default_factory=set)
-    sources: list[str] = field(default_factory=list)
-
-    def relation(self, a: str, b: str) -> str | None:
-        pair = frozenset((a, b))
-        if pair in self.antonyms:
-            return "antonym"
-        if pair in self.synonyms:
-            return "synonym"
-        return None
-
-    def to_json(self) -> dict[str, Any]:
-        return {
-            "sources": self.sources,
-            "synonyms": sorted(sorted(p) for p in self.synonyms),
-            "antonyms": sorted(sorted(p) for p in self.antonyms),
-        }
-
-
-def find_relations(
-    descriptors: Sequence[str],
-    synonyms: Iterable[Sequence[str]] = (),
-    antonyms: Iterable[Sequence[str]] = (),
-    use_wordnet: bool = True,
-) -> Relations:
-    """Pairs declared by the descriptor set plus WordNet's (when a database is found)."""
-    names = {d.lower(): d for d in descriptors}
-    rel = Relations()
-
-    def add(kind: set, a: str, b: str) -> None:
-        a2, b2 = names.get(a.lower()), names.get(b.lower())
-        if a2 and b2 and a2 != b2:
-            kind.add(frozenset((a2, b2)))
-
-    declared = 0
-    for a, b in synonyms:
-        add(rel.synonyms, a, b)
-        declared += 1
-    for a, b in antonyms:
-        add(rel.antonyms, a, b)
-        declared += 1
-    rel.sources.append(f"pairs declared by the descriptor set ({declared})")
-    if use_wordnet:
-        from semantify.wordnet import open_wordnet, relations
-
-        opened = open_wordnet()
-        if opened is None:
-            rel.sources.append("WordNet not found (install nltk and a WordNet database, e.g. apt-get install wordnet-base)")
-        else:
-            reader, where = opened
-            found = relations(reader, descriptors)
-            for a, b in found["synonyms"]:
-                add(rel.synonyms, a, b)
-            for a, b in found["antonyms"]:
-                add(rel.antonyms, a, b)
-            rel.sources.append(where)
-    else:
-        rel.sources.append("WordNet not used (turned off)")
-    return rel
 
 
 def greedy_pick(
@@ -391,6 +239,8 @@ class SelectionResult:
         out = {"selection.json": folder / "selection.json"}
         _write_json(out["selection.json"], self.report)
         if plots:
+            from semantify.selection_plots import plot_clusters, plot_correlation
+
             out["correlation.png"] = plot_correlation(self, folder / "correlation.png")
             out["clusters.png"] = plot_clusters(self, folder / "clusters.png")
         return out
@@ -424,20 +274,8 @@ def select_descriptors(
     ``rank_by="relative"`` orders descriptors by their squared coefficient of variation
     (variance / mean^2, unit-free) instead of the paper's raw score variance.
     """
-    if rank_by not in ("variance", "relative"):
-        raise SelectionError(f"rank_by must be 'variance' or 'relative', not {rank_by!r}")
     names = [str(d) for d in descriptors]
-    s = check_scores(scores, names)
-    if len(embeddings) != len(s):
-        raise SelectionError(f"{len(s)} score rows for {len(embeddings)} embeddings; they must match")
-    missing = [w for w in include if w not in names]
-    if missing:
-        raise SelectionError(f"--include {missing[0]!r} is not among the descriptors scored: {', '.join(names)}")
-    forced = [names.index(w) for w in dict.fromkeys(include)]
-    if num_descriptors is not None and num_descriptors < 1:
-        raise SelectionError(f"--num-descriptors must be at least 1, got {num_descriptors}")
-    if num_descriptors is not None and num_descriptors > len(names):
-        raise SelectionError(f"--num-descriptors {num_descriptors} is more than the {len(names)} candidates")
+    s, forced = _check_inputs(scores, names, embeddings, include, num_descriptors, rank_by)
 
     def step(msg: str) -> None:
         if progress is not None:
@@ -456,36 +294,11 @@ def select_descriptors(
     else:
         variance = raw_variance
     corr = correlation_matrix(s)
-    if isinstance(threshold, str):
-        if threshold != "median":
-            raise SelectionError(f"threshold must be a number in (0, 1] or 'median', not {threshold!r}")
-        thr = median_threshold(corr, min_threshold)
-        thr_rule = f"median of pairwise |r|, at least {min_threshold}"
-    else:
-        thr = float(threshold)
-        if not 0.0 < thr <= 1.0:
-            raise SelectionError(f"threshold must be in (0, 1], got {thr}")
-        thr_rule = "given"
+    thr, thr_rule = _threshold(corr, threshold, min_threshold)
     step("synonyms and antonyms")
     relations = find_relations(names, synonyms, antonyms, use_wordnet)
 
-    reasons: dict[int, str] = {}
-    stage: dict[int, str] = {}
-    spread = np.sqrt(variance)
-    flat_limit = flat_ratio * float(spread.max()) if len(spread) else 0.0
-    eligible: list[int] = []
-    for i in range(len(names)):
-        if i in forced:
-            eligible.append(i)
-        elif spread[i] <= flat_limit:
-            what = "score standard deviation" if rank_by == "variance" else "coefficient of variation"
-            reasons[i] = f"flat: {what} {spread[i]:.3g} is below {flat_ratio:.0%} of the largest ({spread.max():.3g})"
-            stage[i] = "variance"
-        elif assignment[i] < 0:
-            reasons[i] = f"no votes: never among any sample's top {min(top, len(names))} descriptors"
-            stage[i] = "votes"
-        else:
-            eligible.append(i)
+    eligible, reasons, stage = _prefilter(len(names), forced, variance, assignment, flat_ratio, top, rank_by)
 
     def by_variance(idx: Iterable[int]) -> list[int]:
         return sorted(idx, key=lambda i: (-variance[i], i))
@@ -524,6 +337,70 @@ def select_descriptors(
     # order the result by variance (forced first) for a stable slider order
     selected = [i for i in forced] + by_variance(i for i in selected if i not in forced)
 
+    report = _report(
+        names, selected, s, raw_variance, variance, votes, assignment, reasons, stage, clusters, k_range, top,
+        standardise_votes, thr, thr_rule, flat_ratio, rank_by, relations, cluster_picks, num_descriptors, include, corr,
+    )
+    return SelectionResult([names[i] for i in selected], report, names, corr, clusters, features, assignment)
+
+
+def _check_inputs(scores, names, embeddings, include, num_descriptors, rank_by) -> tuple[np.ndarray, list[int]]:
+    """The checked ``(N, K)`` scores and the indices of the ``include`` descriptors."""
+    if rank_by not in ("variance", "relative"):
+        raise SelectionError(f"rank_by must be 'variance' or 'relative', not {rank_by!r}")
+    s = check_scores(scores, names)
+    if len(embeddings) != len(s):
+        raise SelectionError(f"{len(s)} score rows for {len(embeddings)} embeddings; they must match")
+    missing = [w for w in include if w not in names]
+    if missing:
+        raise SelectionError(f"--include {missing[0]!r} is not among the descriptors scored: {', '.join(names)}")
+    if num_descriptors is not None and num_descriptors < 1:
+        raise SelectionError(f"--num-descriptors must be at least 1, got {num_descriptors}")
+    if num_descriptors is not None and num_descriptors > len(names):
+        raise SelectionError(f"--num-descriptors {num_descriptors} is more than the {len(names)} candidates")
+    return s, [names.index(w) for w in dict.fromkeys(include)]
+
+
+def _threshold(corr: np.ndarray, threshold: float | str, min_threshold: float) -> tuple[float, str]:
+    """The correlation threshold and the rule that gave it."""
+    if isinstance(threshold, str):
+        if threshold != "median":
+            raise SelectionError(f"threshold must be a number in (0, 1] or 'median', not {threshold!r}")
+        return median_threshold(corr, min_threshold), f"median of pairwise |r|, at least {min_threshold}"
+    thr = float(threshold)
+    if not 0.0 < thr <= 1.0:
+        raise SelectionError(f"threshold must be in (0, 1], got {thr}")
+    return thr, "given"
+
+
+def _prefilter(count, forced, variance, assignment, flat_ratio, top, rank_by):
+    """Descriptors that may be picked (forced ones always), and why the others may not: flat
+    (their spread is below ``flat_ratio`` of the largest) or without votes."""
+    reasons: dict[int, str] = {}
+    stage: dict[int, str] = {}
+    spread = np.sqrt(variance)
+    flat_limit = flat_ratio * float(spread.max()) if len(spread) else 0.0
+    eligible: list[int] = []
+    for i in range(count):
+        if i in forced:
+            eligible.append(i)
+        elif spread[i] <= flat_limit:
+            what = "score standard deviation" if rank_by == "variance" else "coefficient of variation"
+            reasons[i] = f"flat: {what} {spread[i]:.3g} is below {flat_ratio:.0%} of the largest ({spread.max():.3g})"
+            stage[i] = "variance"
+        elif assignment[i] < 0:
+            reasons[i] = f"no votes: never among any sample's top {min(top, count)} descriptors"
+            stage[i] = "votes"
+        else:
+            eligible.append(i)
+    return eligible, reasons, stage
+
+
+def _report(names, selected, s, raw_variance, variance, votes, assignment, reasons, stage, clusters, k_range, top,
+            standardise_votes, thr, thr_rule, flat_ratio, rank_by, relations, cluster_picks, num_descriptors, include,
+            corr) -> dict[str, Any]:
+    """What ``selection.json`` holds: every candidate with its cluster, votes, variance and why it
+    was kept or dropped, and the settings that decided it."""
     candidates_report = []
     for i, name in enumerate(names):
         c = int(assignment[i])
@@ -564,84 +441,13 @@ def select_descriptors(
         "candidates": candidates_report,
         "correlation": {"descriptors": names, "r": np.round(corr, 4).tolist()},
     }
-    return SelectionResult([names[i] for i in selected], report, names, corr, clusters, features, assignment)
+    return report
 
 
 # --------------------------------------------------------------------------------------------
-# Files and plots
+# Files (the plots are in semantify.selection_plots)
 # --------------------------------------------------------------------------------------------
 def _write_json(path: Path, data: Mapping[str, Any]) -> None:
     from semantify.atomic import write_json
 
     write_json(path, data, ensure_ascii=True)
-
-
-def _save_figure(fig: Any, path: Path) -> Path:
-    import matplotlib.pyplot as plt
-
-    from semantify.atomic import atomic_path
-
-    try:
-        with atomic_path(path) as tmp:
-            fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png")
-    finally:
-        plt.close(fig)
-    return path
-
-
-def plot_correlation(result: SelectionResult, path: str | Path) -> Path:
-    """A heatmap of the candidates' score correlations; selected descriptors in bold."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    names = result.candidates
-    n = len(names)
-    size = max(4.0, 0.38 * n + 2.0)
-    fig, ax = plt.subplots(figsize=(size + 1.0, size))
-    im = ax.imshow(result.correlation, vmin=-1, vmax=1, cmap="RdBu_r")
-    ax.set_xticks(range(n), names, rotation=60, ha="right", fontsize=8)
-    ax.set_yticks(range(n), names, fontsize=8)
-    chosen = set(result.selected)
-    for lab in [*ax.get_xticklabels(), *ax.get_yticklabels()]:
-        if lab.get_text() in chosen:
-            lab.set_fontweight("bold")
-            lab.set_color("darkgreen")
-    if n <= 20:
-        for i in range(n):
-            for j in range(n):
-                ax.text(j, i, f"{result.correlation[i, j]:.2f}", ha="center", va="center", fontsize=6)
-    fig.colorbar(im, ax=ax, fraction=0.046, label="Pearson r")
-    ax.set_title(f"score correlation (selected in green); threshold |r| > {result.report['threshold']['value']:.2f}")
-    return _save_figure(fig, Path(path))
-
-
-def plot_clusters(result: SelectionResult, path: str | Path) -> Path:
-    """The samples in 2-D (PCA of the clustering features), coloured by cluster, with the
-    descriptors each cluster was assigned."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    x = result.features - result.features.mean(0)
-    if x.shape[1] >= 2:
-        _, _, vt = np.linalg.svd(x, full_matrices=False)
-        xy = x @ vt[:2].T
-    else:
-        xy = np.concatenate([x, np.zeros_like(x)], 1)
-    labels = result.clusters.labels
-    fig, ax = plt.subplots(figsize=(7, 6))
-    cmap = plt.get_cmap("tab10")
-    for c in range(result.clusters.k):
-        m = labels == c
-        words = [result.candidates[i] for i in np.nonzero(result.assignment == c)[0]]
-        text = ", ".join(words[:6]) + ("..." if len(words) > 6 else "")
-        ax.scatter(xy[m, 0], xy[m, 1], s=6, color=cmap(c % 10), label=f"{c} ({int(m.sum())}): {text}")
-    ax.set_xlabel("PC 1")
-    ax.set_ylabel("PC 2")
-    sil = result.clusters.silhouette.get(result.clusters.k, math.nan)
-    ax.set_title(f"K-means clusters, k={result.clusters.k} (silhouette {sil:.2f})")
-    ax.legend(fontsize=7, loc="best", markerscale=2)
-    return _save_figure(fig, Path(path))

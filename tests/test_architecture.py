@@ -28,9 +28,14 @@ def modules() -> dict[str, ast.Module]:
 
 
 def imports(tree: ast.Module) -> list[tuple[str, list[str]]]:
-    """Every ``(module, names)`` imported anywhere in the file (top level and in functions)."""
+    """Every ``(module, names)`` imported anywhere in the file (top level and in functions), but
+    in a module-level ``__getattr__``: that only re-exports names that moved to another module."""
+    shims = [n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name == "__getattr__"]
+    skip = {id(node) for shim in shims for node in ast.walk(shim)}
     out = []
     for node in ast.walk(tree):
+        if id(node) in skip:
+            continue
         if isinstance(node, ast.Import):
             out += [(alias.name, []) for alias in node.names]
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:

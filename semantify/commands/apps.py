@@ -15,7 +15,7 @@ ModelPathOpt = Annotated[
 
 
 def _load(bundle: Path, model_path: Path | None):
-    from semantify.mapper import load_bundle
+    from semantify.bundle import load_bundle
 
     return load_bundle(bundle, model_path=model_path)
 
@@ -122,7 +122,8 @@ def evaluate_command(
     from rich.console import Console
     from rich.progress import Progress
 
-    from semantify.evaluation import evaluate_bundle, summary_rows, write_report
+    from semantify.evaluation import evaluate_bundle
+    from semantify.evaluation_files import summary_rows, write_report
 
     b = _load(bundle, model_path)
     with Progress(transient=True, disable=as_json) as bar:

@@ -59,7 +59,8 @@ def generate_command(
 
     Run it again with the same arguments to resume a run that stopped.
     """
-    from semantify.dataset import generate, parse_shard
+    from semantify.dataset import parse_shard
+    from semantify.generation import generate
 
     kwargs = generate_kwargs(
         plugin=plugin, space=space, gender=gender, model_option=model_option, model_path=model_path,

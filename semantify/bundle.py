@@ -1,0 +1,328 @@
+"""The bundle on disk: a trained mapper plus what the apps need, in a folder::
+
+    mapper.safetensors   weights + normalisation tensors (no pickle)
+    mapper.json          format, descriptors, normalisation, slider ranges, defaults, model and
+                         scorer references, capabilities, space, templates, training summary, versions
+    selection.json       why each descriptor was kept or dropped (when selection ran)
+    *.png                plots (correlation heatmap, clusters), when given
+
+:func:`load_bundle` rebuilds everything without the dataset. See ``docs/selection.md``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import warnings
+from collections.abc import Mapping, Sequence
+from functools import cached_property
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from semantify.atomic import atomic_dir, replace_dir  # noqa: F401 - replace_dir: re-exported
+from semantify.errors import BundleError, InputError
+from semantify.mapper import Mapper, TrainResult, build_network
+
+if TYPE_CHECKING:  # pragma: no cover
+    import torch
+
+    from semantify.interfaces import MorphableModel, Scorer
+
+FORMAT = "semantify-bundle"
+FORMAT_VERSION = 1
+WEIGHTS_FILE = "mapper.safetensors"
+META_FILE = "mapper.json"
+SELECTION_FILE = "selection.json"
+#: slider ranges are these percentiles of the dataset's scores; the default is the median
+RANGE_PERCENTILES = (1.0, 99.0)
+
+
+def score_ranges(
+    scores: np.ndarray, descriptors: Sequence[str], percentiles: tuple[float, float] = RANGE_PERCENTILES
+) -> tuple[dict[str, tuple[float, float]], dict[str, float]]:
+    """Slider ranges (percentiles of each descriptor's scores) and defaults (medians)."""
+    s = np.asarray(scores, np.float64)
+    lo = np.percentile(s, percentiles[0], axis=0)
+    hi = np.percentile(s, percentiles[1], axis=0)
+    med = np.median(s, axis=0)
+    ranges = {d: (float(lo[i]), float(hi[i])) for i, d in enumerate(descriptors)}
+    defaults = {d: float(med[i]) for i, d in enumerate(descriptors)}
+    return ranges, defaults
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, Mapping):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None  # JSON has no NaN
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def save_bundle(
+    path: str | Path,
+    *,
+    mapper: Mapper | TrainResult,
+    descriptors: Sequence[str],
+    scores: np.ndarray,
+    model_reference: Mapping[str, Any],
+    space: str,
+    scorer_reference: Mapping[str, Any] | None,
+    templates: Sequence[str] = (),
+    selection: Mapping[str, Any] | None = None,
+    extra: Mapping[str, Any] | None = None,
+    plots: Mapping[str, str | Path] | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """Write a bundle folder atomically (a temporary folder beside it, then a rename).
+
+    :param scores: the ``(N, K)`` dataset scores of ``descriptors``; they give the slider
+        ranges (1st..99th percentile) and the defaults (medians)
+    :param selection: the selection report (written as ``selection.json``)
+    :param extra: more JSON-able facts for ``mapper.json`` (e.g. the training summary, errors)
+    :param plots: ``{"file name.png": source path}`` copied into the bundle
+    :param overwrite: replace an existing bundle; otherwise an existing folder raises BundleError
+    """
+    train = mapper if isinstance(mapper, TrainResult) else None
+    m = train.mapper if train is not None else mapper
+    descriptors = [str(d) for d in descriptors]
+    s = _check_scores(m, descriptors, scores)
+    final = Path(path).expanduser()
+    if final.exists() and not overwrite:
+        raise BundleError(f"{str(final)!r} already exists; choose another folder or pass --overwrite to replace it")
+    meta = bundle_meta(m, descriptors, s, model_reference, space, scorer_reference, templates)
+    if train is not None:
+        meta["training"] = _jsonable(train.summary())
+    if extra:
+        meta.update(_jsonable(dict(extra)))
+    from safetensors.torch import save_file
+
+    with atomic_dir(final) as tmp:
+        save_file(m.state_dict(), str(tmp / WEIGHTS_FILE), metadata={"format": FORMAT, "format_version": str(FORMAT_VERSION)})
+        (tmp / META_FILE).write_text(json.dumps(meta, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+        if selection is not None:
+            (tmp / SELECTION_FILE).write_text(json.dumps(_jsonable(dict(selection)), indent=2) + "\n", encoding="utf-8")
+        for name, src in (plots or {}).items():
+            shutil.copyfile(src, tmp / Path(name).name)
+    return final
+
+
+def _check_scores(m: Mapper, descriptors: list[str], scores: np.ndarray) -> np.ndarray:
+    if len(descriptors) != m.num_descriptors:
+        raise InputError(f"{len(descriptors)} descriptor names for a mapper of {m.num_descriptors} inputs")
+    if len(set(descriptors)) != len(descriptors):
+        raise InputError("descriptor names in a bundle must be unique")
+    s = np.asarray(scores, np.float32)
+    if s.ndim != 2 or s.shape[1] != len(descriptors):
+        raise InputError(f"scores must be (N, {len(descriptors)}), got shape {s.shape}")
+    if not np.isfinite(s).all():
+        raise InputError("scores contain NaN/inf values; regenerate or drop those samples")
+    return s
+
+
+def bundle_meta(
+    m: Mapper,
+    descriptors: list[str],
+    scores: np.ndarray,
+    model_reference: Mapping[str, Any],
+    space: str,
+    scorer_reference: Mapping[str, Any] | None,
+    templates: Sequence[str] = (),
+) -> dict[str, Any]:
+    """``mapper.json`` without the training summary and extras: the network's shape and
+    normalisation, the slider ranges and defaults (from ``scores``), what to rebuild."""
+    from semantify.version import __version__
+
+    ranges, defaults = score_ranges(scores, descriptors)
+    return {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "semantify_version": __version__,
+        "descriptors": descriptors,
+        "templates": list(templates),
+        "space": str(space),
+        "coefficient_dim": int(m.coefficient_dim),
+        "hidden": list(m.hidden),
+        "standardize_outputs": bool(m.standardize_outputs),
+        "normalisation": m.normalisation(),
+        "ranges": {d: list(r) for d, r in ranges.items()},
+        "range_percentiles": list(RANGE_PERCENTILES),
+        "defaults": defaults,
+        "model": _jsonable(dict(model_reference)),
+        "scorer": _jsonable(dict(scorer_reference)) if scorer_reference is not None else None,
+        "weights_file": WEIGHTS_FILE,
+    }
+
+
+class Bundle:
+    """A loaded bundle: the mapper plus what the apps need (descriptors, ranges, the model).
+
+    ``bundle.predict({"tall": 0.3})`` gives ``(D,)`` coefficients of ``bundle.space``;
+    ``bundle.vertices(...)`` gives the ``(V, 3)`` mesh.
+    """
+
+    def __init__(self, path: Path, meta: dict[str, Any], network: Any, model_path: str | Path | None = None):
+        self.path = path
+        self.meta = meta
+        self.network = network
+        self.model_path = model_path
+        self.warnings: list[str] = []
+        self.descriptors: list[str] = list(meta["descriptors"])
+        self.ranges: dict[str, tuple[float, float]] = {d: (float(a), float(b)) for d, (a, b) in meta["ranges"].items()}
+        self.defaults: dict[str, float] = {d: float(v) for d, v in meta["defaults"].items()}
+        self.space: str = str(meta["space"])
+        self.coefficient_dim: int = int(meta["coefficient_dim"])
+        self.model_reference: dict[str, Any] = dict(meta["model"])
+        self.scorer_reference: dict[str, Any] | None = meta.get("scorer")
+        self.templates: tuple[str, ...] = tuple(meta.get("templates", ()))
+
+    def __repr__(self) -> str:
+        return f"Bundle({str(self.path)!r}, model={self.model_reference.get('name')!r}, descriptors={self.descriptors})"
+
+    @cached_property
+    def selection(self) -> dict[str, Any] | None:
+        """The selection report, if the bundle has one."""
+        p = self.path / SELECTION_FILE
+        if not p.is_file():
+            return None
+        try:
+            return json.loads(p.read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError) as exc:
+            raise BundleError(f"{p}: the selection report is damaged ({exc})") from None
+
+    @cached_property
+    def capabilities(self) -> dict[str, Any]:
+        """What the scorer and renderer of its dataset can do (``capabilities["scorer"]["needs_images"]``),
+        as ``mapper.json`` records it, or inferred for a bundle written before it did."""
+        from semantify.capabilities import of_bundle_meta
+
+        return of_bundle_meta(self.meta)
+
+    @property
+    def reads_images(self) -> bool:
+        """Whether its scores come from images, so photos and renders can be fitted."""
+        return bool(self.capabilities["scorer"]["needs_images"])
+
+    @cached_property
+    def model(self) -> MorphableModel:
+        """The model the bundle was trained for; warns when its files' hash differs."""
+        from semantify.plugins import rebuild
+
+        ref = self.model_reference
+        options = dict(ref.get("options") or {})
+        model = rebuild("model", ref, model_path=self.model_path)
+        want, have = ref.get("file_hash"), model.file_hash
+        if want and have and want != have:
+            msg = (
+                f"model {ref['name']!r} files differ from those the bundle {str(self.path)!r} was trained on "
+                f"(file hash {have} here, {want} in the bundle); its sliders may not mean the same"
+            )
+            self.warnings.append(msg)
+            warnings.warn(msg, stacklevel=2)
+        if self.space not in model.spaces:
+            raise BundleError(f"bundle {str(self.path)!r} drives space {self.space!r}, which model {ref['name']!r} lacks")
+        if model.spaces[self.space].dim != self.coefficient_dim:
+            raise BundleError(
+                f"bundle {str(self.path)!r} predicts {self.coefficient_dim} {self.space} coefficients but the model "
+                f"has {model.spaces[self.space].dim}; rebuild it with the bundle's options {options}"
+            )
+        return model
+
+    def scorer(self, **overrides: Any) -> Scorer:
+        """The scorer the bundle's scores came from, rebuilt (options can be overridden, e.g. device)."""
+        from semantify.plugins import rebuild
+
+        if not self.scorer_reference:
+            raise BundleError(f"bundle {str(self.path)!r} records no scorer")
+        return rebuild("scorer", self.scorer_reference, model=lambda: self.model, **overrides)
+
+    def values_vector(self, values: Mapping[str, float] | None = None) -> np.ndarray:
+        """``(K,)`` scores in the bundle's order; missing descriptors take their default."""
+        values = dict(values or {})
+        unknown = [k for k in values if k not in self.defaults]
+        if unknown:
+            raise InputError(f"bundle has no descriptor {unknown[0]!r}; its descriptors: {', '.join(self.descriptors)}")
+        vec = np.array([float(values.get(d, self.defaults[d])) for d in self.descriptors], np.float32)
+        if not np.isfinite(vec).all():
+            raise InputError("descriptor values must be finite numbers")
+        return vec
+
+    def predict(self, values: Mapping[str, float] | None = None) -> np.ndarray:
+        """``(D,)`` float32 coefficients for descriptor values (missing ones take their default)."""
+        return self.predict_batch(self.values_vector(values)[None])[0]
+
+    def predict_batch(self, scores: np.ndarray) -> np.ndarray:
+        """``(B, K)`` scores (bundle's descriptor order) -> ``(B, D)`` float32 coefficients."""
+        import torch
+
+        arr = np.asarray(scores, np.float32)
+        if arr.ndim != 2 or arr.shape[1] != len(self.descriptors):
+            raise InputError(f"scores must be (B, {len(self.descriptors)}) in the order {self.descriptors}, got {arr.shape}")
+        with torch.no_grad():
+            return self.network(torch.from_numpy(np.ascontiguousarray(arr))).numpy().astype(np.float32)
+
+    def predict_torch(self, scores: torch.Tensor) -> torch.Tensor:
+        """Differentiable ``(B, K) -> (B, D)`` (for optimising descriptor values)."""
+        return self.network(scores.to(self.network.score_mean.dtype))
+
+    def vertices(self, values: Mapping[str, float] | None = None, pose: Any = None) -> np.ndarray:
+        """``(V, 3)`` float32 vertices of the mesh for descriptor values; other spaces neutral."""
+        return self.model.vertices_array(pose=pose, **{self.space: self.predict(values)[None]})[0]
+
+
+def load_bundle(path: str | Path, model_path: str | Path | None = None) -> Bundle:
+    """Open a bundle folder; :class:`BundleError` if it is missing, damaged or of a newer format."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    folder = Path(path).expanduser()
+    meta_path = folder / META_FILE
+    if not folder.is_dir():
+        raise BundleError(f"no bundle at {str(folder)!r}; train one with `semantify train` or `semantify fit-model`")
+    if not meta_path.is_file():
+        raise BundleError(f"{str(folder)!r} is not a bundle (no {META_FILE}); point at a folder written by `semantify train`")
+    try:
+        meta = json.loads(meta_path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise BundleError(f"{meta_path} is damaged ({exc}); retrain the bundle") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise BundleError(f"{meta_path} is not a semantify bundle description (format is not {FORMAT!r})")
+    version = meta.get("format_version")
+    if not isinstance(version, int) or version > FORMAT_VERSION:
+        raise BundleError(
+            f"bundle {str(folder)!r} has format version {version}, newer than this semantify reads "
+            f"({FORMAT_VERSION}); upgrade semantify"
+        )
+    try:
+        descriptors = list(meta["descriptors"])
+        dim = int(meta["coefficient_dim"])
+        hidden = tuple(int(h) for h in meta.get("hidden", (800, 500)))
+        for key in ("ranges", "defaults", "space", "model"):
+            meta[key]  # noqa: B018 - presence check
+    except (KeyError, TypeError, ValueError) as exc:
+        raise BundleError(f"{meta_path} is missing or has a bad entry {exc}; retrain the bundle") from None
+    weights = folder / meta.get("weights_file", WEIGHTS_FILE)
+    if not weights.is_file():
+        raise BundleError(f"bundle {str(folder)!r} has no {weights.name}; it is incomplete, retrain it")
+    try:
+        state = load_file(str(weights))
+    except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
+        raise BundleError(f"{weights} is damaged ({exc}); retrain the bundle") from None
+    network = build_network(len(descriptors), dim, hidden)
+    try:
+        network.load_state_dict(state, strict=True)
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()
+        raise BundleError(f"{weights} does not match {META_FILE} ({first[-1].strip() if first else exc}); retrain") from None
+    network.eval()
+    return Bundle(folder, meta, network, model_path)
