@@ -420,7 +420,7 @@ _GENERATION = ("build_manifest", "generate_dataset", "camera_margin", "build_sco
 
 def __getattr__(name: str) -> Any:  # re-exports, loaded on first use (generation imports this module)
     if name in _GENERATION:
-        from semantify import generation
+        import semantify.generation as generation
 
         return getattr(generation, name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

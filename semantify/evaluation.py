@@ -437,7 +437,7 @@ _FILES = ("heatmap_colors", "write_heatmap", "write_report", "summary_rows")
 
 def __getattr__(name: str) -> Any:  # re-exports, loaded on first use (evaluation_files imports this module)
     if name in _FILES:
-        from semantify import evaluation_files
+        import semantify.evaluation_files as evaluation_files
 
         return getattr(evaluation_files, name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -63,7 +63,7 @@ def build_manifest(
     margin: float = DEFAULT_MARGIN,
 ) -> dict[str, Any]:
     """The manifest of a run: every setting that changes what the shards hold."""
-    from semantify import capabilities
+    import semantify.capabilities as capabilities
     from semantify.version import __version__
 
     sampler = model.spaces[space].sampler

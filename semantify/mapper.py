@@ -307,7 +307,7 @@ _MOVED = ("FORMAT", "FORMAT_VERSION", "WEIGHTS_FILE", "META_FILE", "SELECTION_FI
 
 def __getattr__(name: str) -> Any:  # re-exports, loaded on first use (bundle imports this module)
     if name in _MOVED:
-        from semantify import bundle
+        import semantify.bundle as bundle
 
         return getattr(bundle, name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
