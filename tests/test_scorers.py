@@ -173,9 +173,14 @@ def test_uncached_weights_offline_raise_one_clear_error(monkeypatch, tmp_path):
     monkeypatch.setattr(clip_module, "_online", lambda *a, **k: False)  # this machine is offline
     monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_CACHE", str(tmp_path / "empty-cache"))
     monkeypatch.setenv("HOME", str(tmp_path))
-    with pytest.raises(ScorerError, match="--clip-weights FILE") as info:
+    with pytest.raises(ScorerError, match="--clip-weights FOLDER or FILE") as info:
         semantify.get_scorer("clip", model="ViT-B-32", weights="openai")
-    assert "\n" not in str(info.value)
+    message = str(info.value)
+    assert "\n" not in message
+    # which file, where open_clip caches it on a connected machine, and how to copy it
+    assert "open_clip_model.safetensors" in message
+    assert "models--timm--vit_base_patch32_clip_224.openai/snapshots/" in message
+    assert "semantify clip fetch ViT-B-32 openai" in message and "cp -rL" in message
 
 
 def test_weights_that_do_not_fit_the_config_raise_a_scorer_error(tiny_clip, tmp_path):
@@ -189,7 +194,8 @@ def test_weights_that_do_not_fit_the_config_raise_a_scorer_error(tiny_clip, tmp_
     cfg = json.loads(open(other.model).read())
     cfg["embed_dim"] = 48
     bad_config.write_text(json.dumps(cfg))
-    with pytest.raises(ScorerError, match="cannot load CLIP"):
+    with pytest.raises(ScorerError, match=r"tiny-clip.safetensors are (tiny-clip|a ViT of width 64, .*), not wider \(--clip-model\)") as info:
         semantify.get_scorer("clip", model=str(bad_config), weights=tiny_clip.weights)
+    assert "\n" not in str(info.value)
     with pytest.raises(ScorerError, match="does not exist"):
         semantify.get_scorer("clip", model=tiny_clip.model, weights=str(tmp_path / "missing.safetensors"))

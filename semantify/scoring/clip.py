@@ -3,26 +3,34 @@
 - ``model``: an open_clip model name (default ``ViT-B-32``) or a path to an open_clip model
   config JSON (``{"embed_dim": ..., "vision_cfg": {...}, "text_cfg": {...}}``).
 - ``weights``: a pretrained tag such as ``openai`` (open_clip downloads it once on a connected
-  machine and then reads its cache) or a local checkpoint file (``.safetensors``, or a
-  ``.bin``/``.pt`` state dict read with ``weights_only=True``).
-- ``quick_gelu``: the activation the weights were trained with. ``None`` (default) decides:
-  the pretrained tag's setting (True for OpenAI's weights), and for a file True when its name
-  contains ``openai``. The wrong choice silently degrades every embedding, so set it for files.
+  machine and then reads its cache), or a local checkpoint: an open_clip state dict
+  (``.safetensors``, ``.bin``, ``.pt``), OpenAI's TorchScript archive, or a Hugging Face
+  snapshot folder (see :mod:`semantify.scoring.clip_weights`).
+- ``quick_gelu``: the activation the weights were trained with. ``None`` (default) reads it
+  from what travels with the weights (the tag's registry entry; for files the archive, the
+  ``open_clip_config.json`` beside it, its cache folder, its name) and refuses to guess when
+  the architecture has weights of both kinds. A choice that contradicts the weights warns.
+  The choice and its reason are :attr:`ClipScorer.activation`, stored in dataset manifests.
+- Weights of another architecture than ``model`` are one error naming both.
 - Images are preprocessed as open_clip's inference transform does; when renders already have
   the model's input size (the usual case) that is a per-channel normalisation, done batched.
 - Descriptors: the bare word by default (as the paper), or templates such as
   ``"a photo of a {} person"``, whose normalised text embeddings are averaged (an ensemble).
 
-Offline and not cached, one :class:`~semantify.errors.ScorerError` says how to pass a file.
+Offline and not cached, one :class:`~semantify.errors.ScorerError` names the file to copy,
+where open_clip caches it on a connected machine, and how to pass it.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
+import logging
 import os
 import socket
+import warnings
 from collections.abc import Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -30,10 +38,11 @@ import numpy as np
 
 from semantify.errors import ScorerError
 from semantify.interfaces import Scorer
+from semantify.scoring import clip_weights
+from semantify.scoring.clip_weights import Activation, WeightsFile
 
 DEFAULT_MODEL = "ViT-B-32"
 DEFAULT_WEIGHTS = "openai"
-_HF_WEIGHT_NAMES = ("open_clip_model.safetensors", "open_clip_pytorch_model.bin")
 
 
 def _online(host: str = "huggingface.co", port: int = 443, timeout: float = 3.0) -> bool:
@@ -53,34 +62,47 @@ def cached_weights(model_name: str, tag: str) -> str | None:
         return None
     if "file" in cfg:
         return cfg["file"] if os.path.isfile(cfg["file"]) else None
-    hub = cfg.get("hf_hub", "")
-    if hub:
-        try:
-            from huggingface_hub import try_to_load_from_cache
-        except ImportError:  # pragma: no cover
-            try_to_load_from_cache = None
-        if try_to_load_from_cache is not None:
-            repo, filename = os.path.split(hub)  # "org/name/" (default file) or "org/name/file.bin"
-            names = [filename] if filename else []
-            for name in names + list(_HF_WEIGHT_NAMES):
-                hit = try_to_load_from_cache(repo_id=repo, filename=name)
-                if isinstance(hit, str) and os.path.isfile(hit):
-                    return hit
-    url = cfg.get("url", "")
-    if url:
-        local = Path("~/.cache/clip").expanduser() / os.path.basename(url)
-        if local.is_file():
-            return str(local)
-    return None
+    source = clip_weights.source_of(model_name, tag)
+    if source.repo:
+        from huggingface_hub import try_to_load_from_cache
+
+        for name in source.filenames:
+            hit = try_to_load_from_cache(repo_id=source.repo, filename=name)
+            if isinstance(hit, str) and os.path.isfile(hit):
+                return hit
+        return None
+    local = Path(source.cache_folder) / source.filenames[0]
+    return str(local) if local.is_file() else None
 
 
 def file_id(path: str | Path) -> str:
     """``sha256:`` + the first 16 hex digits of a file's hash (identifies weights in manifests)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return "sha256:" + h.hexdigest()[:16]
+    return "sha256:" + WeightsFile(Path(path), Path(path), "safetensors").sha256[:16]
+
+
+def offline_advice(model_name: str, tag: str) -> str:
+    """Which file to copy for ``(model, tag)``, where a connected machine caches it, how to pass it."""
+    source = clip_weights.source_of(model_name, tag)
+    names = " (or ".join(source.filenames) + ")" * (len(source.filenames) - 1)
+    where = clip_weights.home_relative(source.cache_folder) + ("/snapshots/*/" if source.repo else "/")
+    return (
+        f"copy {names} from a connected machine, where `semantify clip fetch {model_name} {tag}` downloads it "
+        f"into {where}" + (f" beside its {clip_weights.HF_CONFIG}" if source.repo else "")
+        + " (cp -rL that folder: the cache holds links), and pass it with --clip-weights FOLDER or FILE"
+        + ("" if model_name == DEFAULT_MODEL else f" --clip-model {model_name}")
+    )
+
+
+@contextmanager
+def _quiet_open_clip():
+    """open_clip logs "initialized randomly" when a model is built before its weights load."""
+    logger = logging.getLogger("open_clip")
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
 
 
 class ClipScorer(Scorer):
@@ -104,6 +126,10 @@ class ClipScorer(Scorer):
         self.weights_arg = str(weights)
         self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
         self.batch_size = int(batch_size)
+        #: messages about a doubtful pairing (also issued with :func:`warnings.warn`)
+        self.warnings: list[str] = []
+        #: the local checkpoint (None while open_clip downloads a tag)
+        self.weights_file: WeightsFile | None = None
         self._load(quick_gelu)
 
     # -- loading -----------------------------------------------------------------------------
@@ -121,8 +147,8 @@ class ClipScorer(Scorer):
                 raise ScorerError(f"CLIP model config {path} cannot be read ({exc}); pass a valid open_clip config JSON") from None
             if isinstance(cfg, dict) and "model_cfg" in cfg:
                 raise ScorerError(
-                    f"{path} is a Hugging Face open_clip_config.json; pass the model config inside it "
-                    "(its model_cfg) as its own JSON file"
+                    f"{path} is a Hugging Face open_clip_config.json; pass the folder holding it with --clip-weights "
+                    "(its activation is read from it) and the model name, or its model_cfg as its own JSON file, with --clip-model"
                 )
             if not isinstance(cfg, dict) or not all(k in cfg for k in ("embed_dim", "vision_cfg", "text_cfg")):
                 raise ScorerError(f"{path} is not an open_clip model config (needs embed_dim, vision_cfg, text_cfg)")
@@ -136,64 +162,96 @@ class ClipScorer(Scorer):
             )
         return name
 
+    def _warn(self, message: str | None) -> None:
+        if message:
+            self.warnings.append(message)
+            warnings.warn(message, UserWarning, stacklevel=4)
+
+    def _resolve_tag(self, name: str, tag: str, quick_gelu: bool | None) -> tuple[str, dict[str, Any], Activation]:
+        """Checkpoint (a cached file, or the tag for open_clip to download), preprocessing, activation."""
+        import open_clip
+
+        tag_cfg = open_clip.get_pretrained_cfg(name, tag)
+        if not tag_cfg:
+            tags = ", ".join(open_clip.list_pretrained_tags_by_model(name)) or "none"
+            raise ScorerError(
+                f"CLIP model {name} has no pretrained weights {tag!r} (its tags: {tags}); "
+                "pass a tag or a local weights file with --clip-weights FILE"
+            )
+        qg = bool(tag_cfg.get("quick_gelu", False))
+        evidence = Activation(qg, f"open_clip's registry: {name}/{tag} was trained with {'QuickGELU' if qg else 'GELU'}")
+        activation = evidence
+        if quick_gelu is not None:
+            activation = Activation(bool(quick_gelu), "set with " + ("--quick-gelu" if quick_gelu else "--no-quick-gelu"))
+            if activation.quick_gelu != evidence.quick_gelu:
+                self._warn(
+                    f"CLIP {name}/{tag} was trained with {evidence.name} but {activation.reason.split()[-1]} builds "
+                    f"{activation.name}: every embedding will be degraded"
+                )
+        self.weights_id = f"{name}:{tag}"
+        checkpoint = cached_weights(name, tag)
+        if checkpoint is None:
+            if not _online():
+                raise ScorerError(f"CLIP weights {name}/{tag} are not cached and this machine is offline; {offline_advice(name, tag)}")
+            checkpoint = tag  # open_clip downloads it into its cache
+        preprocess = {"image_mean": tag_cfg.get("mean"), "image_std": tag_cfg.get("std"),
+                      "image_interpolation": tag_cfg.get("interpolation"), "image_resize_mode": tag_cfg.get("resize_mode")}
+        return checkpoint, preprocess, activation
+
+    def _resolve_file(self, name: str, quick_gelu: bool | None) -> tuple[str | None, dict[str, Any], Activation]:
+        """Checkpoint path (None for TorchScript, loaded separately), preprocessing, activation."""
+        import open_clip
+
+        wf = clip_weights.locate(self.weights_arg)
+        self.weights_file = wf
+        model_cfg = open_clip.get_model_config(name)
+        clip_weights.check_architecture(wf, name, model_cfg)
+        activation, warning = clip_weights.decide_activation(wf, name, model_cfg, quick_gelu)
+        self._warn(warning)
+        self.weights_id = "sha256:" + wf.sha256[:16]
+        preprocess: dict[str, Any] = {}
+        if wf.hf_config is not None:
+            pp = wf.hf_config.get("preprocess_cfg") or {}
+            preprocess = {"image_mean": pp.get("mean"), "image_std": pp.get("std"),
+                          "image_interpolation": pp.get("interpolation"), "image_resize_mode": pp.get("resize_mode")}
+        else:
+            _, hits = clip_weights.registry_entries(wf.path)
+            if hits:
+                cfg = hits[0][2]
+                preprocess = {"image_mean": cfg.get("mean"), "image_std": cfg.get("std"),
+                              "image_interpolation": cfg.get("interpolation"), "image_resize_mode": cfg.get("resize_mode")}
+        return (None if wf.format == "torchscript" else str(wf.path)), preprocess, activation
+
     def _load(self, quick_gelu: bool | None) -> None:
         import open_clip
         import torch
 
         name = self._model_name()
         weights = self.weights_arg
-        preprocess_overrides: dict[str, Any] = {}
-        path = Path(weights).expanduser()
-        if path.is_file():
-            checkpoint = str(path)
-            self.weights_id = file_id(path)
-            auto_quick = "openai" in path.name.lower()
-        elif os.sep in weights or weights.endswith((".safetensors", ".bin", ".pt", ".pth")):
-            raise ScorerError(f"CLIP weights file {weights} does not exist; pass an existing file with --clip-weights")
+        if clip_weights.looks_like_path(weights):
+            checkpoint, preprocess_overrides, activation = self._resolve_file(name, quick_gelu)
         else:
-            tag_cfg = open_clip.get_pretrained_cfg(name, weights)
-            if not tag_cfg:
-                tags = ", ".join(open_clip.list_pretrained_tags_by_model(name)) or "none"
-                raise ScorerError(
-                    f"CLIP model {name} has no pretrained weights {weights!r} (its tags: {tags}); "
-                    "pass a tag or a local weights file with --clip-weights FILE"
-                )
-            auto_quick = bool(tag_cfg.get("quick_gelu", False))
-            self.weights_id = f"{name}:{weights}"
-            checkpoint = cached_weights(name, weights)
-            if checkpoint is not None:
-                preprocess_overrides = {
-                    "image_mean": tag_cfg.get("mean"),
-                    "image_std": tag_cfg.get("std"),
-                    "image_interpolation": tag_cfg.get("interpolation"),
-                    "image_resize_mode": tag_cfg.get("resize_mode"),
-                }
-            elif not _online():
-                raise ScorerError(
-                    f"CLIP weights {name}/{weights} are not cached and this machine is offline; run once on a "
-                    "connected machine (open_clip caches them), or download an open_clip checkpoint and pass "
-                    "it with --clip-weights FILE (and --clip-model NAME)"
-                )
-            else:
-                checkpoint = weights  # open_clip downloads it into its cache
-        self.quick_gelu = auto_quick if quick_gelu is None else bool(quick_gelu)
+            checkpoint, preprocess_overrides, activation = self._resolve_tag(name, weights, quick_gelu)
+        self.activation = activation
+        self.quick_gelu = bool(activation.quick_gelu)
+        # force_quick_gelu turns it on; a model config that has it on is turned off explicitly
+        model_cfg = open_clip.get_model_config(name) or {}
+        activation_kwargs: dict[str, Any] = (
+            {"force_quick_gelu": True} if self.quick_gelu else ({"quick_gelu": False} if model_cfg.get("quick_gelu") else {})
+        )
         try:
-            model, _, preprocess = open_clip.create_model_and_transforms(
-                name,
-                pretrained=checkpoint,
-                device=self.device,
-                force_quick_gelu=self.quick_gelu,
-                **{k: v for k, v in preprocess_overrides.items() if v is not None},
-            )
+            with _quiet_open_clip():
+                model, _, preprocess = open_clip.create_model_and_transforms(
+                    name, pretrained=checkpoint, device="cpu", **activation_kwargs,
+                    **{k: v for k, v in preprocess_overrides.items() if v is not None},
+                )
+            if checkpoint is None and self.weights_file is not None:
+                clip_weights.load_torchscript_into(model, self.weights_file.path)
         except ScorerError:
             raise
         except Exception as exc:  # noqa: BLE001 - open_clip raises RuntimeError/KeyError/OSError...
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise ScorerError(
-                f"cannot load CLIP {name} with weights {weights!r}: {first[:300]}; check that --clip-weights "
-                "matches --clip-model (or pass a matching local file with --clip-weights FILE)"
-            ) from None
-        model.eval()
+            raise self._load_error(name, exc) from None
+        model = model.to(self.device).eval()
         self._model = model
         self._preprocess = preprocess
         self._tokenizer = open_clip.get_tokenizer(name)
@@ -206,6 +264,17 @@ class ClipScorer(Scorer):
         with torch.no_grad():
             self.scale = float(model.logit_scale.exp().item())
         self.embedding_dim = int(model.text_projection.shape[1]) if getattr(model, "text_projection", None) is not None else None
+
+    def _load_error(self, name: str, exc: Exception) -> ScorerError:
+        """One line for a failed load: another architecture names both, anything else its first line."""
+        text = str(exc)
+        if self.weights_file is not None and any(s in text for s in ("size mismatch", "Missing key", "Unexpected key", "changed")):
+            return ScorerError(clip_weights.mismatch_message(self.weights_file, name))
+        first = text.strip().splitlines()[0] if text.strip() else type(exc).__name__
+        return ScorerError(
+            f"cannot load CLIP {name} with weights {self.weights_arg!r}: {first[:300]}; check that --clip-weights "
+            "matches --clip-model (or pass a matching local file with --clip-weights FILE)"
+        )
 
     @staticmethod
     def _normalisation(preprocess) -> tuple[list[float], list[float]]:
@@ -283,4 +352,61 @@ class ClipScorer(Scorer):
         return {"model": self.model_arg, "weights": self.weights_arg, "quick_gelu": self.quick_gelu}
 
     def reference(self) -> dict[str, Any]:
-        return {"name": self.name, "options": self.options, "weights_id": self.weights_id}
+        """``{name, options, weights_id, activation: {quick_gelu, reason}}`` (the manifest's ``scorer``)."""
+        activation = {"quick_gelu": self.quick_gelu, "reason": self.activation.reason}
+        return {"name": self.name, "options": self.options, "weights_id": self.weights_id, "activation": activation}
+
+
+# --------------------------------------------------------------------------------------------
+# Checking weights by hand (``semantify clip check``)
+# --------------------------------------------------------------------------------------------
+def probe_image(size: tuple[int, int]) -> np.ndarray:
+    """A fixed ``(H, W, 3)`` uint8 test picture: colour ramps and a checkerboard, the same everywhere."""
+    h, w = size
+    y, x = np.mgrid[0:h, 0:w]
+    checker = ((x // max(1, w // 8) + y // max(1, h // 8)) % 2) * 255
+    return np.stack([x * 255 // max(1, w - 1), y * 255 // max(1, h - 1), checker], axis=-1).astype(np.uint8)
+
+
+@dataclass
+class WeightsCheck:
+    """What ``semantify clip check`` reports about a checkpoint."""
+
+    model: str
+    model_reason: str
+    weights: str
+    format: str  # a few words, e.g. "OpenAI TorchScript archive"
+    sha256: str | None  # None for a tag open_clip downloads
+    activation: Activation
+    logit_scale: float
+    image_embedding: np.ndarray  # (E,) of :func:`probe_image`
+    word: str
+    word_embedding: np.ndarray  # (E,)
+    score: float  # logit scale x cosine
+    warnings: list[str]
+
+
+def check_weights(
+    weights: str, model: str | None = None, quick_gelu: bool | None = None, device: str | None = None, word: str = "person"
+) -> WeightsCheck:
+    """Load ``weights`` as :class:`ClipScorer` would and report what was decided and why.
+
+    Without ``model`` the architecture is read from the weights (their ``open_clip_config.json``,
+    their cache folder, the shapes of their tensors), else the default.
+    """
+    reason = "given with --clip-model"
+    if model is None:
+        model, reason = DEFAULT_MODEL, "the default"
+        if clip_weights.looks_like_path(weights):
+            guessed, why = clip_weights.guess_model(clip_weights.locate(weights))
+            model, reason = (guessed, f"from {why}") if guessed else (DEFAULT_MODEL, f"the default ({why})")
+    scorer = ClipScorer(model=model, weights=weights, device=device, quick_gelu=quick_gelu)
+    image = scorer.encode_images(probe_image(scorer.image_size)[None])[0]
+    text = scorer.encode_texts([word])[0]
+    wf = scorer.weights_file
+    return WeightsCheck(
+        model=scorer.model_name, model_reason=reason, weights=str(wf.given if wf else weights),
+        format=wf.label if wf else f"open_clip pretrained tag {weights!r}", sha256=wf.sha256 if wf else None,
+        activation=scorer.activation, logit_scale=scorer.scale, image_embedding=image, word=word,
+        word_embedding=text, score=float(scorer.scale * image @ text), warnings=list(scorer.warnings),
+    )
