@@ -36,8 +36,8 @@ SaveImagesOpt = Annotated[bool, typer.Option("--save-images", help="Keep every r
 
 ScorerOpt = Annotated[str, typer.Option("--scorer", help="clip (CLIP similarity) or measure (mesh measurements in metres, offline).", rich_help_panel=PANEL_SCORER)]
 ClipModelOpt = Annotated[str | None, typer.Option("--clip-model", help="open_clip model name (default ViT-B-32) or a model config JSON.", rich_help_panel=PANEL_SCORER)]
-ClipWeightsOpt = Annotated[str | None, typer.Option("--clip-weights", help="Pretrained tag (default openai; downloaded once by open_clip) or a local weights file.", rich_help_panel=PANEL_SCORER)]
-QuickGeluOpt = Annotated[bool | None, typer.Option("--quick-gelu/--no-quick-gelu", help="Activation the CLIP weights were trained with (default: from the tag; True for OpenAI's).", rich_help_panel=PANEL_SCORER)]
+ClipWeightsOpt = Annotated[str | None, typer.Option("--clip-weights", help="Pretrained tag (default openai; downloaded once by open_clip), a local weights file or a Hugging Face snapshot folder (check it with `semantify clip check`).", rich_help_panel=PANEL_SCORER)]
+QuickGeluOpt = Annotated[bool | None, typer.Option("--quick-gelu/--no-quick-gelu", help="Activation the CLIP weights were trained with (QuickGELU for OpenAI's). Default: read from the weights (tag, open_clip_config.json, cache folder, file name); refused when nothing says.", rich_help_panel=PANEL_SCORER)]
 DeviceOpt = Annotated[str | None, typer.Option("--device", help="Torch device for CLIP (default: cuda if available, else cpu).", rich_help_panel=PANEL_SCORER)]
 
 #: defaults of the options above, for commands that declare them

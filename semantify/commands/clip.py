@@ -28,10 +28,11 @@ def check_command(
     device: DeviceOpt = None,
     word: Annotated[str, typer.Option("--word", help="The word whose text embedding is shown.")] = "person",
 ) -> None:
-    """Load CLIP weights as `generate` would; print the model, the activation and why, the
-    weights' sha256, the logit scale and the embeddings of a fixed test image and a word.
+    """Load CLIP weights as `generate` would and say what they are and how they load.
 
-    The same file gives the same numbers on every machine, so compare them after copying.
+    Prints the model, the activation and why, the weights' sha256, the logit scale and the
+    embeddings of a fixed test image and a word. The same file gives the same numbers on every
+    machine, so compare them after copying.
     """
     import warnings
 
@@ -58,8 +59,11 @@ def fetch_command(
     model: Annotated[str, typer.Argument(help="open_clip model name.")] = "ViT-B-32",
     tag: Annotated[str, typer.Argument(help="Pretrained tag (see open_clip.list_pretrained_tags_by_model).")] = "openai",
 ) -> None:
-    """On a connected machine: download open_clip's weights into its cache and print the file
-    to copy to an offline machine (stdout holds only its path, e.g. for scp "$(semantify clip fetch)")."""
+    """On a connected machine: download open_clip's weights and print the file to copy.
+
+    The weights go into open_clip's cache (Hugging Face's); stdout holds only the file's path,
+    e.g. for scp "$(semantify clip fetch)", and stderr says what to copy with it.
+    """
     from semantify.scoring.clip import DEFAULT_MODEL
     from semantify.scoring.clip_weights import fetch, home_relative
 

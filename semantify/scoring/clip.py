@@ -228,7 +228,7 @@ class ClipScorer(Scorer):
 
         name = self._model_name()
         weights = self.weights_arg
-        if clip_weights.looks_like_path(weights):
+        if clip_weights.looks_like_path(weights, tuple(open_clip.list_pretrained_tags_by_model(name))):
             checkpoint, preprocess_overrides, activation = self._resolve_file(name, quick_gelu)
         else:
             checkpoint, preprocess_overrides, activation = self._resolve_tag(name, weights, quick_gelu)
@@ -394,10 +394,12 @@ def check_weights(
     Without ``model`` the architecture is read from the weights (their ``open_clip_config.json``,
     their cache folder, the shapes of their tensors), else the default.
     """
+    import open_clip
+
     reason = "given with --clip-model"
     if model is None:
         model, reason = DEFAULT_MODEL, "the default"
-        if clip_weights.looks_like_path(weights):
+        if clip_weights.looks_like_path(weights, tuple(tag for _, tag in open_clip.list_pretrained())):
             guessed, why = clip_weights.guess_model(clip_weights.locate(weights))
             model, reason = (guessed, f"from {why}") if guessed else (DEFAULT_MODEL, f"the default ({why})")
     scorer = ClipScorer(model=model, weights=weights, device=device, quick_gelu=quick_gelu)

@@ -80,9 +80,11 @@ class WeightsFile:
         return self._sha256
 
 
-def looks_like_path(weights: str) -> bool:
-    """True when ``--clip-weights`` names a file or folder rather than a pretrained tag."""
-    return os.sep in weights or "/" in weights or weights.endswith(WEIGHT_SUFFIXES) or os.path.exists(weights)
+def looks_like_path(weights: str, tags: tuple[str, ...] = ()) -> bool:
+    """True when ``--clip-weights`` names a file or folder rather than one of the pretrained ``tags``."""
+    if os.sep in weights or "/" in weights or weights.endswith(WEIGHT_SUFFIXES):
+        return True
+    return weights not in tags and os.path.exists(weights)
 
 
 def locate(weights: str | Path) -> WeightsFile:
