@@ -162,7 +162,7 @@ def test_openai_torchscript_archive_loads_with_its_own_activation_and_matches(ti
 
 
 def test_a_torchscript_archive_is_read_without_running_it(tmp_path):
-    from semantify.scoring.clip_weights import read_torchscript
+    from semantify.scoring.torchscript import read_torchscript
 
     marker = tmp_path / "ran"
 

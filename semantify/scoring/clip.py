@@ -40,6 +40,7 @@ from semantify.errors import ScorerError
 from semantify.interfaces import Scorer
 from semantify.scoring import clip_weights
 from semantify.scoring.clip_weights import Activation, WeightsFile
+from semantify.scoring.torchscript import load_torchscript_into
 
 DEFAULT_MODEL = "ViT-B-32"
 DEFAULT_WEIGHTS = "openai"
@@ -77,7 +78,7 @@ def cached_weights(model_name: str, tag: str) -> str | None:
 
 def file_id(path: str | Path) -> str:
     """``sha256:`` + the first 16 hex digits of a file's hash (identifies weights in manifests)."""
-    return "sha256:" + WeightsFile(Path(path), Path(path), "safetensors").sha256[:16]
+    return "sha256:" + clip_weights.sha256_of(path)[:16]
 
 
 def offline_advice(model_name: str, tag: str) -> str:
@@ -91,6 +92,12 @@ def offline_advice(model_name: str, tag: str) -> str:
         + " (cp -rL that folder: the cache holds links), and pass it with --clip-weights FOLDER or FILE"
         + ("" if model_name == DEFAULT_MODEL else f" --clip-model {model_name}")
     )
+
+
+def _preprocess_overrides(cfg: dict[str, Any]) -> dict[str, Any]:
+    """``create_model_and_transforms`` image options from a registry entry or a ``preprocess_cfg``."""
+    keys = {"mean": "image_mean", "std": "image_std", "interpolation": "image_interpolation", "resize_mode": "image_resize_mode"}
+    return {arg: cfg[key] for key, arg in keys.items() if cfg.get(key) is not None}
 
 
 @contextmanager
@@ -179,24 +186,16 @@ class ClipScorer(Scorer):
                 "pass a tag or a local weights file with --clip-weights FILE"
             )
         qg = bool(tag_cfg.get("quick_gelu", False))
-        evidence = Activation(qg, f"open_clip's registry: {name}/{tag} was trained with {'QuickGELU' if qg else 'GELU'}")
-        activation = evidence
-        if quick_gelu is not None:
-            activation = Activation(bool(quick_gelu), "set with " + ("--quick-gelu" if quick_gelu else "--no-quick-gelu"))
-            if activation.quick_gelu != evidence.quick_gelu:
-                self._warn(
-                    f"CLIP {name}/{tag} was trained with {evidence.name} but {activation.reason.split()[-1]} builds "
-                    f"{activation.name}: every embedding will be degraded"
-                )
+        evidence = Activation(qg, f"open_clip's registry entry for {name}/{tag}")
+        activation, warning = clip_weights.choose_activation(evidence, quick_gelu, f"CLIP weights {name}/{tag}", name)
+        self._warn(warning)
         self.weights_id = f"{name}:{tag}"
         checkpoint = cached_weights(name, tag)
         if checkpoint is None:
             if not _online():
                 raise ScorerError(f"CLIP weights {name}/{tag} are not cached and this machine is offline; {offline_advice(name, tag)}")
             checkpoint = tag  # open_clip downloads it into its cache
-        preprocess = {"image_mean": tag_cfg.get("mean"), "image_std": tag_cfg.get("std"),
-                      "image_interpolation": tag_cfg.get("interpolation"), "image_resize_mode": tag_cfg.get("resize_mode")}
-        return checkpoint, preprocess, activation
+        return checkpoint, _preprocess_overrides(tag_cfg), activation
 
     def _resolve_file(self, name: str, quick_gelu: bool | None) -> tuple[str | None, dict[str, Any], Activation]:
         """Checkpoint path (None for TorchScript, loaded separately), preprocessing, activation."""
@@ -209,17 +208,11 @@ class ClipScorer(Scorer):
         activation, warning = clip_weights.decide_activation(wf, name, model_cfg, quick_gelu)
         self._warn(warning)
         self.weights_id = "sha256:" + wf.sha256[:16]
-        preprocess: dict[str, Any] = {}
-        if wf.hf_config is not None:
-            pp = wf.hf_config.get("preprocess_cfg") or {}
-            preprocess = {"image_mean": pp.get("mean"), "image_std": pp.get("std"),
-                          "image_interpolation": pp.get("interpolation"), "image_resize_mode": pp.get("resize_mode")}
-        else:
+        if wf.hf_config is not None:  # as open_clip's local-dir loading merges it
+            preprocess = _preprocess_overrides(wf.hf_config.get("preprocess_cfg") or {})
+        else:  # as the tag its cache folder holds
             _, hits = clip_weights.registry_entries(wf.path)
-            if hits:
-                cfg = hits[0][2]
-                preprocess = {"image_mean": cfg.get("mean"), "image_std": cfg.get("std"),
-                              "image_interpolation": cfg.get("interpolation"), "image_resize_mode": cfg.get("resize_mode")}
+            preprocess = _preprocess_overrides(hits[0][2]) if hits else {}
         return (None if wf.format == "torchscript" else str(wf.path)), preprocess, activation
 
     def _load(self, quick_gelu: bool | None) -> None:
@@ -242,11 +235,10 @@ class ClipScorer(Scorer):
         try:
             with _quiet_open_clip():
                 model, _, preprocess = open_clip.create_model_and_transforms(
-                    name, pretrained=checkpoint, device="cpu", **activation_kwargs,
-                    **{k: v for k, v in preprocess_overrides.items() if v is not None},
+                    name, pretrained=checkpoint, device="cpu", **activation_kwargs, **preprocess_overrides
                 )
             if checkpoint is None and self.weights_file is not None:
-                clip_weights.load_torchscript_into(model, self.weights_file.path)
+                load_torchscript_into(model, self.weights_file.path)
         except ScorerError:
             raise
         except Exception as exc:  # noqa: BLE001 - open_clip raises RuntimeError/KeyError/OSError...
@@ -376,7 +368,7 @@ class WeightsCheck:
     model_reason: str
     weights: str
     format: str  # a few words, e.g. "OpenAI TorchScript archive"
-    sha256: str | None  # None for a tag open_clip downloads
+    sha256: str | None  # None for a tag that is not cached
     activation: Activation
     logit_scale: float
     image_embedding: np.ndarray  # (E,) of :func:`probe_image`
@@ -406,9 +398,11 @@ def check_weights(
     image = scorer.encode_images(probe_image(scorer.image_size)[None])[0]
     text = scorer.encode_texts([word])[0]
     wf = scorer.weights_file
+    cached = None if wf else cached_weights(scorer.model_name, weights)
     return WeightsCheck(
-        model=scorer.model_name, model_reason=reason, weights=str(wf.given if wf else weights),
-        format=wf.label if wf else f"open_clip pretrained tag {weights!r}", sha256=wf.sha256 if wf else None,
+        model=scorer.model_name, model_reason=reason, weights=str(wf.given if wf else cached or weights),
+        format=wf.label if wf else f"open_clip's cached weights for the tag {weights!r}",
+        sha256=wf.sha256 if wf else (clip_weights.sha256_of(cached) if cached else None),
         activation=scorer.activation, logit_scale=scorer.scale, image_embedding=image, word=word,
         word_embedding=text, score=float(scorer.scale * image @ text), warnings=list(scorer.warnings),
     )

@@ -4,10 +4,8 @@ Formats, told from the file's first bytes (never its name):
 
 - open_clip state dicts: ``.safetensors``, or ``.bin``/``.pt``/``.pth`` read by open_clip with
   ``torch.load(weights_only=True)``;
-- OpenAI's TorchScript archive (``ViT-B-32.pt`` of the original CLIP package). It is read
-  without running it: a restricted unpickler walks its ``data.pkl`` (module types become
-  plain records, tensors come from the archive's raw storages) and any other global is
-  refused at the moment the pickle asks for it;
+- OpenAI's TorchScript archive (``ViT-B-32.pt`` of the original CLIP package), read without
+  running it (:mod:`semantify.scoring.torchscript`);
 - a Hugging Face snapshot folder given as the path: its checkpoint
   (``open_clip_model.safetensors``, ``open_clip_pytorch_model.bin``, ...) and the
   ``open_clip_config.json`` beside it.
@@ -23,10 +21,8 @@ open_clip's pretrained-tag registry; the model config; and only then the file's 
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import os
-import pickle
 import re
 import zipfile
 from dataclasses import dataclass, field
@@ -34,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from semantify.errors import ScorerError
+from semantify.scoring.torchscript import read_torchscript
 
 HF_CONFIG = "open_clip_config.json"
 #: checkpoint names in a Hugging Face snapshot folder, most preferred first (as open_clip's)
@@ -42,8 +39,6 @@ HF_WEIGHT_NAMES = (
     "open_clip_pytorch_model.pth", "model.safetensors", "pytorch_model.bin", "pytorch_model.pth", "model.pth",
 )
 WEIGHT_SUFFIXES = (".safetensors", ".bin", ".pt", ".pth")
-#: entries of OpenAI's TorchScript state dicts that are not weights of open_clip's model
-TORCHSCRIPT_EXTRAS = ("input_resolution", "context_length", "vocab_size")
 
 FORMAT_LABELS = {
     "safetensors": "open_clip state dict (safetensors)",
@@ -72,12 +67,17 @@ class WeightsFile:
     @property
     def sha256(self) -> str:
         if self._sha256 is None:
-            h = hashlib.sha256()
-            with open(self.path, "rb") as f:
-                for block in iter(lambda: f.read(1 << 20), b""):
-                    h.update(block)
-            self._sha256 = h.hexdigest()
+            self._sha256 = sha256_of(self.path)
         return self._sha256
+
+
+def sha256_of(path: str | Path) -> str:
+    """The hex sha256 of a file, read in blocks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def looks_like_path(weights: str, tags: tuple[str, ...] = ()) -> bool:
@@ -150,37 +150,27 @@ def _read_hf_config(folder: Path) -> dict[str, Any] | None:
     return cfg
 
 
-def hf_repo_of(path: Path) -> str | None:
-    """``org/name`` of the Hugging Face cache folder (``models--org--name``) a path lies in."""
-    for part in reversed(Path(path).absolute().parts):
-        m = re.fullmatch(r"models--([^/]+?)--(.+)", part)
-        if m:
-            return f"{m.group(1)}/{m.group(2).replace('--', '/')}"
-    return None
-
-
 def registry_entries(path: Path) -> tuple[str, list[tuple[str, str, dict[str, Any]]]]:
-    """open_clip's ``(model, tag, cfg)`` for the repo or cache folder a path lies in, and that folder's name."""
+    """open_clip's ``(model, tag, cfg)`` entries for the folder a checkpoint lies in, and that
+    folder's name: a Hugging Face cache folder (``models--org--name``) names its repo; a folder
+    named like a repo (``vit_base_patch32_clip_224.openai``) is a snapshot copied under its name."""
     import open_clip
 
-    repo = hf_repo_of(path)
-    folders = [p.name.lower() for p in Path(path).absolute().parents][:4]
-    if repo:
-        wanted, label = {repo.lower()}, f"models--{repo.replace('/', '--')}"
-    else:
-        wanted, label = set(), ""
-    hits: list[tuple[str, str, dict[str, Any]]] = []
+    folders = [p.name for p in Path(path).absolute().parents][:4]  # <rev>/snapshots/models--org--name
+    cache = {f"{m.group(1)}/{m.group(2)}".lower(): f for f in folders if (m := re.fullmatch(r"models--(.+?)--(.+)", f))}
+    named = {f.lower(): f for f in folders}
+    label, hits = "", []
     for model, tag in open_clip.list_pretrained():
         cfg = open_clip.get_pretrained_cfg(model, tag)
-        hub = str(cfg.get("hf_hub") or "").strip("/")
-        if not hub:
+        repo = os.path.split(str(cfg.get("hf_hub") or ""))[0].lower()  # "org/name/" or "org/name/file"
+        if not repo:
             continue
-        hub_repo = "/".join(hub.split("/")[:2]).lower()
-        if hub_repo in wanted:
+        folder = cache.get(repo) if cache else named.get(repo.split("/")[-1])
+        if folder:
+            label = folder
             hits.append((model, tag, cfg))
-        elif not repo and hub_repo.split("/")[-1] in folders:  # a copied snapshot named after its repo
-            hits.append((model, tag, cfg))
-            label = hub_repo.split("/")[-1]
+    if cache and not hits:
+        label = next(iter(cache.values()))
     return label, hits
 
 
@@ -248,19 +238,20 @@ def quick_gelu_tags(model_name: str) -> list[str]:
     return [t for t in open_clip.list_pretrained_tags_by_model(base) if open_clip.get_pretrained_cfg(base, t).get("quick_gelu")]
 
 
-def decide_activation(
-    wf: WeightsFile, model_name: str, model_cfg: dict[str, Any] | None, quick_gelu: bool | None
+def choose_activation(
+    evidence: Activation, quick_gelu: bool | None, what: str, model_name: str
 ) -> tuple[Activation, str | None]:
-    """The activation to build (and a warning when a forced choice contradicts the weights)."""
-    evidence = activation_evidence(wf, model_name, model_cfg)
+    """The activation to build from the weights' ``evidence`` and the caller's ``quick_gelu``,
+    and a warning when a forced choice contradicts the weights. With neither, an architecture
+    that has weights of both kinds is refused rather than guessed."""
     if quick_gelu is not None:
-        chosen = Activation(bool(quick_gelu), "set with " + ("--quick-gelu" if quick_gelu else "--no-quick-gelu"))
+        flag = "--quick-gelu" if quick_gelu else "--no-quick-gelu"
+        chosen = Activation(bool(quick_gelu), f"set with {flag}")
         warning = None
         if evidence.quick_gelu is not None and evidence.quick_gelu != chosen.quick_gelu:
-            flag = "--quick-gelu" if quick_gelu else "--no-quick-gelu"
             warning = (
-                f"CLIP weights {wf.given} were trained with {evidence.name} ({evidence.reason}) but {flag} "
-                f"builds {chosen.name}: every embedding will be degraded; drop {flag} unless you know better"
+                f"{what} were trained with {evidence.name} ({evidence.reason}) but {flag} builds {chosen.name}: "
+                f"every embedding will be degraded; drop {flag} unless you know better"
             )
         return chosen, warning
     if evidence.quick_gelu is not None:
@@ -268,167 +259,19 @@ def decide_activation(
     needing = quick_gelu_tags(model_name)
     if needing:
         raise ScorerError(
-            f"cannot tell which activation CLIP weights {wf.given} were trained with: nothing in or beside the "
-            f"file says (no {HF_CONFIG}, no Hugging Face cache folder, no tag in its name), and {model_name} weights "
-            f"differ ({', '.join(needing)} use QuickGELU, the others GELU); pass --quick-gelu for OpenAI's weights "
-            "or --no-quick-gelu for the others"
+            f"cannot tell which activation {what} were trained with: nothing in or beside the file says (no "
+            f"{HF_CONFIG}, no Hugging Face cache folder, no tag in its name), and {model_name} weights differ "
+            f"({', '.join(needing)} use QuickGELU, the others GELU); pass --quick-gelu for OpenAI's weights or "
+            "--no-quick-gelu for the others"
         )
     return Activation(False, f"no pretrained {model_name} weights in open_clip's registry use QuickGELU"), None
 
 
-# --------------------------------------------------------------------------------------------
-# OpenAI's TorchScript archive, read without running it
-# --------------------------------------------------------------------------------------------
-_STORAGE_DTYPES = {
-    "FloatStorage": "float32", "HalfStorage": "float16", "BFloat16Storage": "bfloat16",
-    "DoubleStorage": "float64", "LongStorage": "int64", "IntStorage": "int32",
-    "ShortStorage": "int16", "CharStorage": "int8", "ByteStorage": "uint8", "BoolStorage": "bool",
-}
-_JIT_LIST_BUILDERS = ("build_intlist", "build_tensorlist", "build_doublelist", "build_boollist")
-
-
-class _Record:
-    """A TorchScript object (a module) as plain data: its class name and its attributes."""
-
-    type_name = ""
-    state: Any = None
-
-    def __setstate__(self, state: Any) -> None:
-        self.state = state
-
-
-@dataclass(frozen=True)
-class _StorageRef:
-    key: str
-    dtype: str
-
-
-@dataclass(frozen=True)
-class _TensorRef:
-    storage: _StorageRef
-    offset: int
-    size: tuple[int, ...]
-    stride: tuple[int, ...]
-
-
-def _rebuild_tensor(storage, offset, size, stride, *_ignored):
-    return _TensorRef(storage, int(offset), tuple(int(s) for s in size), tuple(int(s) for s in stride))
-
-
-class _ArchiveUnpickler(pickle.Unpickler):
-    """Rebuilds only records, tensor references and builtin containers; refuses anything else."""
-
-    def __init__(self, data: bytes, source: Path):
-        super().__init__(io.BytesIO(data))
-        self.source = source
-        self.module_types: set[str] = set()
-
-    def find_class(self, module: str, name: str):
-        if module.startswith("__torch__"):
-            self.module_types.add(name)
-            return type(name, (_Record,), {"type_name": f"{module}.{name}"})
-        if (module, name) == ("torch._utils", "_rebuild_tensor_v2"):
-            return _rebuild_tensor
-        if (module, name) == ("collections", "OrderedDict"):
-            return dict
-        if module == "torch" and name in _STORAGE_DTYPES:
-            return name
-        if module == "torch.jit._pickle" and name in _JIT_LIST_BUILDERS:
-            return list
-        if (module, name) == ("torch.jit._pickle", "restore_type_tag"):
-            return lambda value, _type: value
-        raise ScorerError(
-            f"TorchScript archive {self.source} asks for {module}.{name}, which a CLIP checkpoint does not need; "
-            "nothing from it was run. Pass an open_clip state dict (.safetensors) instead"
-        )
-
-    def persistent_load(self, pid):
-        if not (isinstance(pid, tuple) and len(pid) >= 3 and pid[0] == "storage" and pid[1] in _STORAGE_DTYPES):
-            raise ScorerError(f"TorchScript archive {self.source} has an unknown storage record; pass an open_clip state dict instead")
-        return _StorageRef(str(pid[2]), _STORAGE_DTYPES[pid[1]])
-
-
-@dataclass
-class TorchScriptWeights:
-    """What a TorchScript archive holds: its module type names and ``{name: tensor}``."""
-
-    module_types: set[str]
-    state_dict: dict[str, Any]  # torch tensors, or ``_TensorRef`` when read with tensors=False
-
-    def shapes(self) -> dict[str, tuple[int, ...]]:
-        return {k: tuple(getattr(v, "size", None) or ()) if isinstance(v, _TensorRef) else tuple(v.shape) for k, v in self.state_dict.items()}
-
-
-def read_torchscript(path: Path, tensors: bool = True) -> TorchScriptWeights:
-    """Read a TorchScript archive's module types and weights (``tensors=False``: only their shapes)."""
-    try:
-        with zipfile.ZipFile(path) as zf:
-            roots = [n for n in zf.namelist() if n.count("/") == 1 and n.endswith("/data.pkl")]
-            if len(roots) != 1:
-                raise ScorerError(f"{path} is not a TorchScript archive (no single data.pkl); pass an open_clip state dict instead")
-            prefix = roots[0][: -len("data.pkl")]
-            if prefix + "byteorder" in zf.namelist() and zf.read(prefix + "byteorder").strip() not in (b"", b"little"):
-                raise ScorerError(f"TorchScript archive {path} is big-endian; convert it to safetensors on the machine that made it")
-            unpickler = _ArchiveUnpickler(zf.read(roots[0]), path)
-            try:
-                root = unpickler.load()
-            except ScorerError:
-                raise
-            except Exception as exc:  # noqa: BLE001 - a damaged pickle raises many kinds
-                raise ScorerError(f"TorchScript archive {path} is damaged ({type(exc).__name__}: {exc}); copy it again") from None
-            refs = _flatten(root)
-            state = {k: _materialise(zf, prefix, v, path) for k, v in refs.items()} if tensors else refs
-    except zipfile.BadZipFile:
-        raise ScorerError(f"CLIP weights {path} are a damaged zip file; copy them again") from None
-    for key in TORCHSCRIPT_EXTRAS:
-        state.pop(key, None)
-    state = {k: v for k, v in state.items() if not k.endswith("attn_mask")}  # masks are rebuilt, not weights
-    return TorchScriptWeights(unpickler.module_types, state)
-
-
-def _flatten(record: Any, prefix: str = "") -> dict[str, _TensorRef]:
-    out: dict[str, _TensorRef] = {}
-    state = record.state if isinstance(record, _Record) else None
-    if isinstance(state, dict):
-        for key, value in state.items():
-            if isinstance(value, _TensorRef):
-                out[prefix + str(key)] = value
-            elif isinstance(value, _Record):
-                out.update(_flatten(value, f"{prefix}{key}."))
-    return out
-
-
-def _materialise(zf: zipfile.ZipFile, prefix: str, ref: _TensorRef, path: Path):
-    import torch
-
-    dtype = getattr(torch, ref.storage.dtype)
-    try:
-        raw = bytearray(zf.read(f"{prefix}data/{ref.storage.key}"))
-    except KeyError:
-        raise ScorerError(f"TorchScript archive {path} lacks storage {ref.storage.key}; copy it again") from None
-    base = torch.frombuffer(raw, dtype=dtype) if raw else torch.empty(0, dtype=dtype)
-    try:
-        return torch.as_strided(base, ref.size, ref.stride, ref.offset).clone()
-    except RuntimeError:
-        raise ScorerError(f"TorchScript archive {path} has a tensor outside its storage; copy it again") from None
-
-
-def load_torchscript_into(model, path: Path) -> None:
-    """Load an OpenAI TorchScript archive's weights into an open_clip model, as open_clip
-    loads a state dict (text-tower renaming, position-embedding resizing, strict)."""
-    import torch
-    from open_clip.model import convert_to_custom_text_state_dict, resize_pos_embed, resize_text_pos_embed
-
-    state = {k: v.float() if v.is_floating_point() else v for k, v in read_torchscript(path).state_dict.items()}
-    if "positional_embedding" in state and not hasattr(model, "positional_embedding"):
-        state = convert_to_custom_text_state_dict(state)
-    for key in ("logit_scale", "logit_bias"):
-        param = getattr(model, key, None)
-        if isinstance(param, torch.Tensor) and key in state and param.ndim != state[key].ndim:
-            state[key] = state[key].reshape(param.shape)
-    resize_pos_embed(state, model)
-    resize_text_pos_embed(state, model)
-    model.load_state_dict(state, strict=True)
+def decide_activation(
+    wf: WeightsFile, model_name: str, model_cfg: dict[str, Any] | None, quick_gelu: bool | None
+) -> tuple[Activation, str | None]:
+    """:func:`choose_activation` for a local checkpoint, from :func:`activation_evidence`."""
+    return choose_activation(activation_evidence(wf, model_name, model_cfg), quick_gelu, f"CLIP weights {wf.given}", model_name)
 
 
 # --------------------------------------------------------------------------------------------
