@@ -85,6 +85,9 @@ def test_the_hf_config_beside_the_file_decides_before_its_folder_name(tiny_clip,
     assert (on.quick_gelu, has_quick_gelu(on)) == (True, True)
     assert (off.quick_gelu, has_quick_gelu(off)) == (False, False)
     assert "open_clip_config.json" in on.activation.reason and "open_clip_config.json" in off.activation.reason
+    # a config that says nothing yields to the cache folder it lies in
+    cached = save_hf_snapshot(tiny_clip, tmp_path / "hub" / OPENAI_CACHE / "snapshots" / "1", quick_gelu=None)
+    assert get_scorer(tiny_clip, cached).quick_gelu is True
 
 
 def test_a_copied_snapshot_named_after_its_repo_is_found_in_the_registry(tiny_clip, tmp_path):
@@ -329,7 +332,7 @@ def test_clip_fetch_downloads_through_open_clip_and_prints_the_file_to_copy(tiny
     shutil.copytree(printed.parent, copied)
     check = cli("clip", "check", str(copied), "--clip-model", tiny_clip.model)
     assert check.exit_code == 0, check.output
-    assert field(check.stdout, "activation").startswith("QuickGELU (the open_clip_config.json beside it")
+    assert field(check.stdout, "activation") == "QuickGELU (the open_clip_config.json beside it sets quick_gelu: true)"
 
 
 def test_clip_fetch_offline_is_one_clear_line(hub):

@@ -15,7 +15,8 @@ degrades every embedding, so :func:`activation_evidence` reads it from what trav
 weights, in this order: the TorchScript archive's own module types; the Hugging Face
 ``open_clip_config.json`` beside the file (its ``model_cfg``); the Hugging Face cache or repo
 folder the file sits in (``models--timm--vit_base_patch32_clip_224.openai``), looked up in
-open_clip's pretrained-tag registry; the model config; and only then the file's name.
+open_clip's pretrained-tag registry; the model config; and only then the file's name. (A
+config that lacks ``quick_gelu`` means GELU, but yields to the folder and the model config.)
 """
 
 from __future__ import annotations
@@ -197,9 +198,12 @@ def activation_evidence(wf: WeightsFile, model_name: str, model_cfg: dict[str, A
             return Activation(True, "the TorchScript archive's own modules are QuickGELU")
         if "GELU" in kinds:
             return Activation(False, "the TorchScript archive's own modules are GELU")
+    unset = None  # a config without the key builds GELU in open_clip, but says less than one with it
     if wf.hf_config is not None:
-        qg = bool(wf.hf_config["model_cfg"].get("quick_gelu", False))
-        return Activation(qg, f"the {HF_CONFIG} beside it " + ("sets quick_gelu" if qg else "does not set quick_gelu"))
+        if "quick_gelu" in wf.hf_config["model_cfg"]:
+            qg = bool(wf.hf_config["model_cfg"]["quick_gelu"])
+            return Activation(qg, f"the {HF_CONFIG} beside it sets quick_gelu: {str(qg).lower()}")
+        unset = Activation(False, f"the {HF_CONFIG} beside it does not set quick_gelu (open_clip builds GELU)")
     label, hits = registry_entries(wf.path)
     settings = {bool(cfg.get("quick_gelu", False)) for _, _, cfg in hits}
     if len(settings) == 1:
@@ -210,7 +214,7 @@ def activation_evidence(wf: WeightsFile, model_name: str, model_cfg: dict[str, A
         return Activation(True, f"its folder {label} names OpenAI's weights, trained with QuickGELU")
     if model_cfg and model_cfg.get("quick_gelu"):
         return Activation(True, f"the model config {model_name} sets quick_gelu")
-    return _from_file_name(wf.path.name, model_name)
+    return unset or _from_file_name(wf.path.name, model_name)
 
 
 def _from_file_name(name: str, model_name: str) -> Activation:

@@ -122,7 +122,8 @@ def read_torchscript(path: Path, tensors: bool = True) -> TorchScriptWeights:
             except Exception as exc:  # noqa: BLE001 - a damaged pickle raises many kinds
                 raise ScorerError(f"TorchScript archive {path} is damaged ({type(exc).__name__}: {exc}); copy it again") from None
             refs = _flatten(root)
-            state = {k: _materialise(zf, prefix, v, path) for k, v in refs.items()} if tensors else refs
+            storages: dict[str, Any] = {}  # views of one storage share its bytes
+            state = {k: _materialise(zf, prefix, v, path, storages) for k, v in refs.items()} if tensors else refs
     except zipfile.BadZipFile:
         raise ScorerError(f"CLIP weights {path} are a damaged zip file; copy them again") from None
     for key in TORCHSCRIPT_EXTRAS:
@@ -143,15 +144,17 @@ def _flatten(record: Any, prefix: str = "") -> dict[str, _TensorRef]:
     return out
 
 
-def _materialise(zf: zipfile.ZipFile, prefix: str, ref: _TensorRef, path: Path):
+def _materialise(zf: zipfile.ZipFile, prefix: str, ref: _TensorRef, path: Path, storages: dict[str, Any]):
     import torch
 
     dtype = getattr(torch, ref.storage.dtype)
-    try:
-        raw = bytearray(zf.read(f"{prefix}data/{ref.storage.key}"))
-    except KeyError:
-        raise ScorerError(f"TorchScript archive {path} lacks storage {ref.storage.key}; copy it again") from None
-    base = torch.frombuffer(raw, dtype=dtype) if raw else torch.empty(0, dtype=dtype)
+    base = storages.get(ref.storage.key)
+    if base is None:
+        try:
+            raw = bytearray(zf.read(f"{prefix}data/{ref.storage.key}"))
+        except KeyError:
+            raise ScorerError(f"TorchScript archive {path} lacks storage {ref.storage.key}; copy it again") from None
+        base = storages[ref.storage.key] = torch.frombuffer(raw, dtype=dtype) if raw else torch.empty(0, dtype=dtype)
     try:
         return torch.as_strided(base, ref.size, ref.stride, ref.offset).clone()
     except RuntimeError:
