@@ -372,3 +372,13 @@ def test_generate_forced_against_the_weights_warns_and_records_the_choice(tiny_c
     assert "trained with QuickGELU" in result.stderr and "--no-quick-gelu builds GELU" in result.stderr
     manifest = json.loads((tmp_path / "ds" / "manifest.json").read_text())
     assert manifest["scorer"]["activation"] == {"quick_gelu": False, "reason": "set with --no-quick-gelu"}
+
+
+def test_a_file_that_is_not_clip_says_so(tiny_clip, tmp_path):
+    import torch
+    from safetensors.torch import save_file
+
+    other = tmp_path / "unet.safetensors"
+    save_file({"encoder.weight": torch.zeros(3, 3)}, str(other))
+    with pytest.raises(ScorerError, match=r"are not an open_clip CLIP checkpoint \(its first entries: encoder.weight\)"):
+        get_scorer(tiny_clip, other)

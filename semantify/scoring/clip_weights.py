@@ -376,6 +376,8 @@ def mismatch_message(wf: WeightsFile, model_name: str) -> str:
         raise
     except Exception:  # noqa: BLE001 - the description is a help; the mismatch stands
         theirs = "of another architecture"
+    if theirs.startswith("not "):
+        return f"CLIP weights {wf.given} are {theirs}; pass a CLIP checkpoint such as open_clip_model.safetensors with --clip-weights"
     hint = f"pass --clip-model {theirs}" if " " not in theirs else "pass the --clip-model they were trained as (a name or a config JSON)"
     return f"CLIP weights {wf.given} are {theirs}, not {model_name} (--clip-model); {hint}"
 
@@ -389,8 +391,8 @@ def check_architecture(wf: WeightsFile, model_name: str, model_cfg: dict[str, An
     want = signature_of_config(model_cfg or {})
     if want is None:
         return  # timm or Hugging Face towers: open_clip's own load reports the mismatch
-    have = signature_of_shapes(weight_shapes(wf))
-    if have is None or any(have[k] != want[k] for k in want if k not in _RESIZABLE):
+    have = signature_of_shapes(weight_shapes(wf))  # None: another layout, which open_clip's load judges
+    if have is not None and any(have[k] != want[k] for k in want if k not in _RESIZABLE):
         raise ScorerError(mismatch_message(wf, model_name))
 
 
