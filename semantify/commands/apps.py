@@ -92,17 +92,57 @@ def export_command(
     set_: Annotated[list[str] | None, typer.Option("--set", help='Descriptor value, e.g. --set fat=30 --set "long legs"=25.')] = None,
     raw: Annotated[list[str] | None, typer.Option("--raw", help="Override one coefficient after the mapper, e.g. --raw shape0=1.2.")] = None,
     pose: Annotated[str | None, typer.Option(help="A named pose of the model (e.g. a-pose).")] = None,
+    shape_keys: Annotated[bool, typer.Option("--shape-keys", help="Write the sliders themselves: the mesh at the defaults "
+                                             "plus one glTF morph target per descriptor (a .glb; errors in the .json).")] = False,
+    both_directions: Annotated[bool, typer.Option("--both-directions", help="With --shape-keys: a second target per "
+                                                  "descriptor, '<name> (low)', for the bottom half of its slider.")] = False,
+    samples: Annotated[int, typer.Option("--samples", min=1, help="With --shape-keys: slider settings the targets are fitted on.")] = 512,
+    seed: Annotated[int, typer.Option("--seed", help="With --shape-keys: seed of the slider settings.")] = 0,
     force: Annotated[bool, typer.Option("--force", help="Replace existing files.")] = False,
     model_path: ModelPathOpt = None,
 ) -> None:
-    """Write the mesh the sliders show for some descriptor values, with its parameters JSON."""
+    """Write the mesh the sliders show for some descriptor values, with its parameters JSON;
+    or, with --shape-keys, a GLB whose morph targets are the sliders."""
     from semantify.apps.export import export_mesh, parse_assignments
+    from semantify.errors import InputError
 
+    if shape_keys:
+        given = [name for name, value in (("--set", set_), ("--raw", raw), ("--pose", pose)) if value]
+        if given:
+            raise InputError(f"--shape-keys exports every slider from its default; drop {', '.join(given)}")
+        _export_shape_keys(_load(bundle, model_path), out, both_directions, samples, seed, force)
+        return
+    if both_directions:
+        raise InputError("--both-directions is an option of --shape-keys; add --shape-keys or drop it")
     values = parse_assignments(set_ or [], "--set")
     raw_values = parse_assignments(raw or [], "--raw")
     b = _load(bundle, model_path)
     result = export_mesh(b, out, values=values, raw=raw_values, pose=pose, overwrite=force)
     typer.echo(f"wrote {result.mesh_path} ({len(result.vertices)} vertices) and {result.parameters_path}")
+
+
+def _export_shape_keys(b, out: Path, both_directions: bool, samples: int, seed: int, force: bool) -> None:
+    from rich.console import Console
+    from rich.progress import Progress
+    from rich.table import Table
+
+    from semantify.shapekeys import write_shape_keys
+
+    with Progress(transient=True) as bar:
+        task = bar.add_task("fitting shape keys", total=None)
+        result = write_shape_keys(b, out, both_directions=both_directions, samples=samples, seed=seed, overwrite=force,
+                                  progress=lambda done, total: bar.update(task, completed=done, total=total))
+    keys = result.keys
+    table = Table("shape key", "weight 0 -> 1", "error mm (mean)", "error mm (max)", "moves mm (max)",
+                  title=f"shape keys: least-squares fit on {samples} slider settings")
+    for k in keys.keys:
+        table.add_row(k.name, f"{k.default:.3g} -> {k.end:.3g}", f"{k.error_mm_mean:.2f}", f"{k.error_mm_max:.2f}",
+                      f"{k.moves_mm_max:.1f}")
+    console = Console()
+    console.print(table)
+    console.print(f"all keys set at random: error {keys.error_mm_mean:.2f} mm mean, {keys.error_mm_max:.2f} mm max "
+                  f"(those meshes are {keys.moves_mm_mean:.1f} mm from the default on average)")
+    console.print(f"wrote {result.mesh_path} ({len(keys.keys)} morph targets, {len(keys.base)} vertices) and {result.report_path}")
 
 
 def evaluate_command(
