@@ -182,3 +182,15 @@ def relations(reader: Any, words: Iterable[str]) -> dict[str, list[tuple[str, st
                 if other in by_lower and by_lower[other] != w:
                     found[kind].add(tuple(sorted((w, by_lower[other]))))
     return {k: sorted(v) for k, v in found.items()}
+
+
+def adjectives(reader: Any) -> list[str]:
+    """Every WordNet adjective (head and satellite lemmas), lower case with spaces for
+    underscores, sorted. Proper adjectives (``Afghan``) and lemmas with digits or symbols
+    (``10th``, ``a cappella's``) are left out: they describe no shape."""
+    out = set()
+    for name in reader.all_lemma_names(pos="a"):
+        word = name.replace("_", " ")
+        if word == word.lower() and all(c.isalpha() or c in " -" for c in word) and word[0].isalpha():
+            out.add(word)
+    return sorted(out)

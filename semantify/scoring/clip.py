@@ -83,6 +83,42 @@ def file_id(path: str | Path) -> str:
     return "sha256:" + h.hexdigest()[:16]
 
 
+def _token_lengths(tokens):
+    """Tokens per row up to and including the last non-padding one (padding is 0)."""
+    import torch
+
+    positions = torch.arange(tokens.shape[1], device=tokens.device).expand_as(tokens)
+    return torch.where(tokens != 0, positions + 1, 0).max(dim=1).values
+
+
+def _supports_short_text(model) -> bool:
+    """A standard open_clip text tower: causal attention mask, pooled at the end-of-text token."""
+    import open_clip
+    import torch
+
+    mask = getattr(model, "attn_mask", None)
+    if not isinstance(model, open_clip.CLIP) or mask is None or getattr(model, "text_pool_type", None) not in ("argmax", "eos"):
+        return False
+    causal = torch.triu(torch.ones_like(mask, dtype=torch.bool), diagonal=1)
+    return bool(torch.equal(torch.isinf(mask) & (mask < 0), causal))
+
+
+def _short_text(model, tokens, length: int):
+    """open_clip's ``CLIP.encode_text`` on the first ``length`` token positions only."""
+    from open_clip.transformer import text_global_pool
+    from torch import nn
+
+    tokens = tokens[:, :length]
+    cast = model.transformer.get_cast_dtype()
+    x = model.token_embedding(tokens).to(cast) + model.positional_embedding[:length].to(cast)
+    x = model.ln_final(model.transformer(x, attn_mask=model.attn_mask[:length, :length]))
+    x = text_global_pool(x, tokens, model.text_pool_type, eos_token_id=getattr(model, "text_eos_id", None))
+    projection = model.text_projection
+    if projection is not None:
+        x = projection(x) if isinstance(projection, nn.Linear) else x @ projection
+    return x
+
+
 class ClipScorer(Scorer):
     """open_clip image and text towers; score = logit scale x cosine similarity."""
 
@@ -195,6 +231,7 @@ class ClipScorer(Scorer):
             ) from None
         model.eval()
         self._model = model
+        self._cut_padding: bool | None = None  # decided on the first text batch
         self._preprocess = preprocess
         self._tokenizer = open_clip.get_tokenizer(name)
         self.model_name = name
@@ -242,16 +279,44 @@ class ClipScorer(Scorer):
         return np.concatenate(out) if out else np.zeros((0, self.embedding_dim or 0), np.float32)
 
     def encode_texts(self, texts: Sequence[str]) -> np.ndarray:
-        """``(T, E)`` unit-length float32 text embeddings."""
+        """``(T, E)`` unit-length float32 text embeddings, in batches of similar token length."""
         import torch
 
-        out = []
+        texts = list(texts)
+        if not texts:
+            return np.zeros((0, self.embedding_dim or 0), np.float32)
+        tokens = self._tokenizer(texts)
+        lengths = _token_lengths(tokens)
+        order = np.argsort(lengths.numpy(), kind="stable")  # short words together: short batches
+        out = np.zeros((len(texts), 0), np.float32)
         with torch.no_grad():
             for start in range(0, len(texts), 256):
-                tokens = self._tokenizer(list(texts[start : start + 256])).to(self.device)
-                e = self._model.encode_text(tokens)
-                out.append(torch.nn.functional.normalize(e.float(), dim=-1).cpu().numpy())
-        return np.concatenate(out)
+                rows = torch.from_numpy(order[start : start + 256])
+                e = self._encode_tokens(tokens[rows], int(lengths[rows].max()))
+                e = torch.nn.functional.normalize(e.float(), dim=-1).cpu().numpy()
+                if out.shape[1] == 0:
+                    out = np.zeros((len(texts), e.shape[1]), np.float32)
+                out[order[start : start + 256]] = e
+        return out
+
+    def _encode_tokens(self, tokens, length: int):
+        """The text tower on ``(B, context)`` tokens. A causal CLIP text tower pooled at the end
+        of the text never looks past it, so the padding after ``length`` tokens is cut off:
+        a word of a few tokens then costs a few positions instead of the whole context (77),
+        about 8x faster for single words. Checked against the full tower once per scorer."""
+        import torch
+
+        model = self._model
+        tokens = tokens.to(self.device)
+        if self._cut_padding is None:
+            self._cut_padding = _supports_short_text(model)
+            if self._cut_padding:  # compare with open_clip's own path on these tokens once
+                full = model.encode_text(tokens[:4])
+                short = _short_text(model, tokens[:4], int(_token_lengths(tokens[:4]).max()))
+                self._cut_padding = bool(torch.allclose(full, short, atol=1e-4 * float(full.abs().max()) + 1e-6))
+        if self._cut_padding and length < tokens.shape[1]:
+            return _short_text(model, tokens, length)
+        return model.encode_text(tokens)
 
     def embed_samples(self, images=None, vertices=None, faces=None) -> np.ndarray:
         """``(B, n_views, E)`` unit-length image embeddings of ``(B, n_views, H, W, 3)`` renders."""
