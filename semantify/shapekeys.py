@@ -167,14 +167,12 @@ def weight_matrix(keys: Sequence[ShapeKey], descriptors: Sequence[str], values: 
 def bundle_meshes(bundle: Any, values: np.ndarray, batch_size: int = 64, progress: Progress | None = None,
                   done: int = 0, total: int | None = None) -> np.ndarray:
     """``(N, V, 3)`` float32 meshes of the bundle for ``(N, K)`` slider values, in batches."""
-    from semantify.evaluation import batch_vertices
-
     values = np.asarray(values, np.float32)
     total = len(values) if total is None else total
     out = []
     for start in range(0, len(values), batch_size):
         coefficients = bundle.predict_batch(values[start : start + batch_size])
-        out.append(batch_vertices(bundle.model, bundle.space, coefficients))
+        out.append(bundle.model.vertices_array(**{bundle.space: coefficients}))
         if progress is not None:
             progress(done + min(start + batch_size, len(values)), total)
     return np.concatenate(out) if out else np.zeros((0, bundle.model.num_vertices, 3), np.float32)
@@ -345,7 +343,7 @@ def glb_bytes(
 ) -> bytes:
     """A binary glTF 2.0 file: one mesh (positions, normals, optional colours) with one morph
     target per ``(name, offsets)``, named in the mesh's ``extras.targetNames``."""
-    from semantify import __version__
+    from semantify.version import __version__
 
     base = np.asarray(base, np.float32)
     faces = np.asarray(faces)
@@ -410,7 +408,7 @@ def glb_bytes(
 # --------------------------------------------------------------------------------------------
 def report_document(bundle: Any, keys: ShapeKeys, mesh_path: Path) -> dict[str, Any]:
     """The JSON written beside the GLB: what each target means and how faithful it is."""
-    from semantify import __version__
+    from semantify.version import __version__
 
     return {
         "format": "semantify-shape-keys",
@@ -431,26 +429,6 @@ def report_document(bundle: Any, keys: ShapeKeys, mesh_path: Path) -> dict[str, 
         "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "semantify_version": __version__,
     }
-
-
-def report_path(mesh_path: str | Path) -> Path:
-    """``body.glb`` -> ``body.json`` beside it."""
-    return Path(mesh_path).with_suffix(".json")
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    import os
-    import tempfile
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 @dataclass
@@ -476,10 +454,12 @@ def write_shape_keys(
     Existing files are kept unless ``overwrite``; both files are written under temporary names
     and renamed, after the fit, so a failed fit leaves nothing behind.
     """
+    from semantify.atomic import write_bytes, write_json
+
     out = Path(out).expanduser()
     if out.suffix.lower() != ".glb":
         raise InputError(f"shape keys are written as glTF binary: name the file .glb, not {out.name!r}")
-    report = report_path(out)
+    report = out.with_suffix(".json")  # body.glb -> body.json beside it
     for p in (out, report):
         if p.exists() and not overwrite:
             raise InputError(f"{str(p)!r} already exists; choose another name or pass --force to replace it")
@@ -491,6 +471,6 @@ def write_shape_keys(
     data = glb_bytes(keys.base, keys.faces, [(k.name, k.offsets) for k in keys.keys], colors=model.vertex_colors,
                      rotation=up_rotation(model.up, model.front), name=str(bundle.model_reference.get("name", "mesh")),
                      extras=extras)
-    _write_atomic(out, data)
-    _write_atomic(report, (json.dumps(document, indent=2, allow_nan=False) + "\n").encode("utf-8"))
+    write_bytes(out, data)
+    write_json(report, document)
     return ShapeKeyExport(out, report, keys, document)

@@ -8,11 +8,9 @@ import functools
 import http.server
 import io
 import json
-import os
 import shutil
 import subprocess
 import sys
-import tempfile
 import threading
 from pathlib import Path
 
@@ -26,8 +24,6 @@ from semantify.shapekeys import LOW_SUFFIX, glb_bytes, up_rotation, write_shape_
 ROOT = Path(__file__).resolve().parent.parent
 ARTIFACTS = ROOT / "test-artifacts"
 THREE = ARTIFACTS / "cache" / "npm" / "node_modules" / "three"
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-CHROMEDRIVER = shutil.which("chromedriver") or ("/usr/bin/chromedriver" if os.path.exists("/usr/bin/chromedriver") else None)
 
 
 def run_cli(*args):
@@ -273,9 +269,9 @@ window.pageReady = true;
 
 
 def _serve(folder: Path):
-    handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(folder))
+    """A local web server for ``folder`` (in a thread), as a user would serve a three.js page."""
 
-    class Quiet(handler.func):
+    class Quiet(http.server.SimpleHTTPRequestHandler):
         def log_message(self, *args):
             pass
 
@@ -297,14 +293,10 @@ def _iou(a: np.ndarray, b: np.ndarray) -> float:
 
 @pytest.mark.browser
 @pytest.mark.slow
-@pytest.mark.skipif(not (CHROMIUM and CHROMEDRIVER),
-                    reason="needs chromium and chromedriver (apt-get install -y chromium chromium-driver)")
 @pytest.mark.skipif(not (THREE / "build" / "three.module.js").is_file(),
                     reason="needs three.js from npm in test-artifacts/cache/npm (run ./scripts/setup)")
-def test_threejs_loads_the_keys_and_a_weight_changes_the_picture(toy, toy_keys, tmp_path):
+def test_threejs_loads_the_keys_and_a_weight_changes_the_picture(toy, toy_keys, tmp_path, chromium):
     from PIL import Image
-    from selenium import webdriver
-    from selenium.webdriver.chrome.service import Service
     from selenium.webdriver.support.ui import WebDriverWait
 
     site = tmp_path / "site"
@@ -318,15 +310,7 @@ def test_threejs_loads_the_keys_and_a_weight_changes_the_picture(toy, toy_keys, 
     (site / "default.glb").write_bytes(glb_bytes(toy.vertices(), faces, []))
     (site / "tall.glb").write_bytes(glb_bytes(toy.vertices({"tall": top}), faces, []))
     server = _serve(site)
-    options = webdriver.ChromeOptions()
-    options.binary_location = CHROMIUM
-    for arg in ("--headless", "--no-sandbox", "--disable-gpu", "--use-angle=swiftshader",
-                "--enable-unsafe-swiftshader", "--disable-background-networking", "--disable-component-update",
-                "--disable-sync", "--window-size=400,500"):
-        options.add_argument(arg)
-    profile = tempfile.mkdtemp(prefix="semantify-chromium-")
-    options.add_argument(f"--user-data-dir={profile}")
-    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)
+    driver = chromium
     try:
         driver.set_script_timeout(60)
         driver.get(f"http://127.0.0.1:{server.server_address[1]}/index.html")
@@ -358,6 +342,4 @@ def test_threejs_loads_the_keys_and_a_weight_changes_the_picture(toy, toy_keys, 
         assert rows[-1] - rows[0] > rows0[-1] - rows0[0]  # "tall" at weight 1: a taller figure
         assert _iou(one_mask, end_mask) > 0.97 > _iou(zero_mask, end_mask)  # close to the slider's true end
     finally:
-        driver.quit()
         server.shutdown()
-        shutil.rmtree(profile, ignore_errors=True)

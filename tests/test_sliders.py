@@ -2,12 +2,9 @@
 
 from __future__ import annotations
 
-import os
-import shutil
 import socket
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -20,8 +17,6 @@ from semantify.errors import InputError
 from semantify.mapper import load_bundle
 
 ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts"
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-CHROMEDRIVER = shutil.which("chromedriver") or ("/usr/bin/chromedriver" if os.path.exists("/usr/bin/chromedriver") else None)
 
 
 def free_port() -> int:
@@ -160,61 +155,45 @@ def test_cli_port_in_use_is_one_line_and_exit_2(toy_app_bundle):
 # -- a real browser --------------------------------------------------------------------------
 @pytest.mark.browser
 @pytest.mark.slow
-@pytest.mark.skipif(not (CHROMIUM and CHROMEDRIVER),
-                    reason="needs chromium and chromedriver (apt-get install -y chromium chromium-driver)")
-def test_browser_moves_a_slider_and_the_server_mesh_changes(app):
-    from selenium import webdriver
-    from selenium.webdriver.chrome.service import Service
+def test_browser_moves_a_slider_and_the_server_mesh_changes(app, chromium):
     from selenium.webdriver.common.by import By
     from selenium.webdriver.common.keys import Keys
     from selenium.webdriver.support.ui import WebDriverWait
 
-    options = webdriver.ChromeOptions()
-    options.binary_location = CHROMIUM
-    for arg in ("--headless", "--no-sandbox", "--disable-gpu", "--use-angle=swiftshader",
-                "--enable-unsafe-swiftshader", "--disable-background-networking", "--disable-component-update",
-                "--disable-sync", "--window-size=1280,860"):
-        options.add_argument(arg)
-    profile = tempfile.mkdtemp(prefix="semantify-chromium-")
-    options.add_argument(f"--user-data-dir={profile}")
-    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)
-    try:
-        driver.get(app.url)
-        wait = WebDriverWait(driver, 60)
-        wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, '[role="slider"]')) >= 4)
-        wait.until(lambda d: d.find_elements(By.TAG_NAME, "canvas"))
-        assert "tall" in driver.find_element(By.TAG_NAME, "body").text
-        name = app.names[0]
-        before = app.mesh_vertices()
-        thumb = driver.find_elements(By.CSS_SELECTOR, '[role="slider"]')[0]  # "tall", the first descriptor
-        top = app.sessions[name].ranges["tall"][1]
-        thumb.click()  # focus (a click may also snap the value to the nearest step)
-        thumb.send_keys(Keys.END)  # the keyboard moves it to the top of its range
-        deadline = time.time() + 30
-        while time.time() < deadline and app.sessions[name].values["tall"] != pytest.approx(top):
-            time.sleep(0.1)
-        time.sleep(0.3)  # any update still on its way lands
-        after = app.mesh_vertices()
-        assert app.sessions[name].values["tall"] == pytest.approx(top), "the slider message did not arrive"
-        assert not np.allclose(after, before), "the server's mesh did not change after the slider moved"
-        np.testing.assert_allclose(after, app.sessions[name].bundle.vertices({"tall": top}), atol=1e-5)
-        assert np.ptp(after[:, 1]) > np.ptp(before[:, 1])  # "tall" at its top: a taller mesh
-        for close in driver.find_elements(By.CSS_SELECTOR, "button.mantine-Notification-closeButton"):
-            close.click()
-        time.sleep(2.0)  # let the software WebGL renderer draw the new mesh
-        ARTIFACTS.mkdir(exist_ok=True)
-        shot = ARTIFACTS / "sliders.png"
-        driver.save_screenshot(str(shot))
-        from PIL import Image
+    driver = chromium
+    driver.get(app.url)
+    wait = WebDriverWait(driver, 60)
+    wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, '[role="slider"]')) >= 4)
+    wait.until(lambda d: d.find_elements(By.TAG_NAME, "canvas"))
+    assert "tall" in driver.find_element(By.TAG_NAME, "body").text
+    name = app.names[0]
+    before = app.mesh_vertices()
+    thumb = driver.find_elements(By.CSS_SELECTOR, '[role="slider"]')[0]  # "tall", the first descriptor
+    top = app.sessions[name].ranges["tall"][1]
+    thumb.click()  # focus (a click may also snap the value to the nearest step)
+    thumb.send_keys(Keys.END)  # the keyboard moves it to the top of its range
+    deadline = time.time() + 30
+    while time.time() < deadline and app.sessions[name].values["tall"] != pytest.approx(top):
+        time.sleep(0.1)
+    time.sleep(0.3)  # any update still on its way lands
+    after = app.mesh_vertices()
+    assert app.sessions[name].values["tall"] == pytest.approx(top), "the slider message did not arrive"
+    assert not np.allclose(after, before), "the server's mesh did not change after the slider moved"
+    np.testing.assert_allclose(after, app.sessions[name].bundle.vertices({"tall": top}), atol=1e-5)
+    assert np.ptp(after[:, 1]) > np.ptp(before[:, 1])  # "tall" at its top: a taller mesh
+    for close in driver.find_elements(By.CSS_SELECTOR, "button.mantine-Notification-closeButton"):
+        close.click()
+    time.sleep(2.0)  # let the software WebGL renderer draw the new mesh
+    ARTIFACTS.mkdir(exist_ok=True)
+    shot = ARTIFACTS / "sliders.png"
+    driver.save_screenshot(str(shot))
+    from PIL import Image
 
-        image = np.asarray(Image.open(shot).convert("RGB")).astype(int)
-        assert image.shape[0] > 500 and image.shape[1] > 1000
-        centre = image[100:-100, 400:800]  # where the figure stands
-        skin = (np.abs(centre - np.array([205, 170, 150])).sum(axis=2) < 90).mean()
-        assert skin > 0.05, "the screenshot does not show the mesh"
-    finally:
-        driver.quit()
-        shutil.rmtree(profile, ignore_errors=True)
+    image = np.asarray(Image.open(shot).convert("RGB")).astype(int)
+    assert image.shape[0] > 500 and image.shape[1] > 1000
+    centre = image[100:-100, 400:800]  # where the figure stands
+    skin = (np.abs(centre - np.array([205, 170, 150])).sum(axis=2) < 90).mean()
+    assert skin > 0.05, "the screenshot does not show the mesh"
 
 
 def test_pose_dropdown_poses_every_bundle_and_keeps_the_shape(fresh_plugins, tmp_path):
