@@ -184,8 +184,8 @@ def discover(
 ) -> Discovery:
     """Score ``words`` on the dataset's stored embeddings, keep the responsive ones and run the
     paper's selection on the ``candidates`` with the largest spread."""
-    from semantify.fitting import run_selection
     from semantify.interfaces import DescriptorSet
+    from semantify.selection import select_descriptors
 
     check_open_vocabulary(dataset)
     words = list(dict.fromkeys(str(w) for w in words))
@@ -204,10 +204,12 @@ def discover(
     names = [words[i] for i in chosen]
     if step is not None:
         step(f"selecting among {len(names)} words")
-    result = run_selection(
-        dataset, DescriptorSet(name=vocabulary_name, descriptors=tuple(names)), num_descriptors=num_descriptors,
-        k_range=k_range, seed=seed, use_wordnet=use_wordnet, progress=step,
-    )
+    scores = np.asarray(scorer.scores(dataset.embeddings, names), np.float64)  # the same scorer, a few words
+    result = select_descriptors(scores, names, dataset.embeddings, num_descriptors=num_descriptors, k_range=k_range,
+                                use_wordnet=use_wordnet, seed=seed, progress=step)
+    result.report["dataset"] = str(dataset.path)
+    result.report["descriptor_set"] = vocabulary_name
+    result.report["templates"] = []
     model = dataset.manifest["model"]
     descriptor_set = DescriptorSet(
         name=f"discovered-{dataset.path.name}",

@@ -221,6 +221,33 @@ def test_cli_discover_refuses_to_replace_a_folder_and_a_measure_dataset(clip_app
     assert len(not_a_dataset.stderr.strip().splitlines()) == 1
 
 
+def test_cli_discover_on_anny_renders_scored_by_clip(tiny_clip, tmp_path):
+    pytest.importorskip("anny")
+    import semantify
+    from semantify.dataset import generate_dataset
+
+    scorer = semantify.get_scorer("clip", model=tiny_clip.model, weights=tiny_clip.weights)
+    dataset = generate_dataset(tmp_path / "anny", semantify.get_model("anny"), samples=40, views=("front",),
+                               size=tiny_clip.image_size, scorer=scorer, renderer=semantify.get_renderer("soft", antialias=1))
+    words = tmp_path / "words.txt"
+    words.write_text("tall\nshort\nfat\nthin\nold\nyoung\nmuscular\nfeminine\nmasculine\nheavy\n")
+    result = run_cli("discover", str(dataset.path), "--vocabulary", str(words), "--min-spread", "0",
+                     "--k-range", "2..3", "--no-wordnet")
+    assert result.returncode == 0, result.stderr
+    found = json.loads((dataset.path / "discovery" / "descriptors.json").read_text())
+    assert found["models"] == ["anny"] and found["spaces"] == ["phenotype"] and found["descriptors"]
+    report = json.loads((dataset.path / "discovery" / "discovery.json").read_text())
+    assert report["words"] == 10 and report["samples"] == 40
+
+
+def test_cli_discover_refuses_an_anny_measure_dataset(anny_measure_bundle):
+    result = run_cli("discover", str(anny_measure_bundle.dataset))
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "'measure'" in lines[0] and "--scorer clip" in lines[0], result.stderr
+    assert not (anny_measure_bundle.dataset / "discovery").exists()
+
+
 def test_short_text_context_gives_open_clips_own_embeddings(tiny_clip):
     import open_clip
     import torch
