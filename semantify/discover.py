@@ -31,7 +31,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from semantify.errors import DatasetError, DescriptorSetError, InputError
+from semantify.errors import DatasetError, DescriptorSetError, InputError, UnknownNameError
 
 if TYPE_CHECKING:  # pragma: no cover
     from semantify.dataset import Dataset
@@ -72,6 +72,8 @@ def load_vocabulary(spec: str) -> tuple[list[str], str]:
         ds = get_descriptor_set(spec)
     except DescriptorSetError as exc:
         raise DescriptorSetError(f"--vocabulary: {exc}") from None
+    except UnknownNameError as exc:
+        raise InputError(f"--vocabulary {spec!r} is not {WORDNET_ADJECTIVES}, a file or a descriptor preset: {exc}") from None
     return list(ds.descriptors), f"{ds.name} ({len(ds.descriptors)} words)"
 
 

@@ -168,6 +168,8 @@ def test_empty_vocabulary_and_missing_files_are_clear(planted_dataset, tmp_path)
         load_vocabulary(str(empty))
     with pytest.raises(DescriptorSetError, match="does not exist"):
         load_vocabulary(str(tmp_path / "nope.txt"))
+    with pytest.raises(InputError, match="'wordnet-nouns' is not wordnet-adjectives, a file or a descriptor preset"):
+        load_vocabulary("wordnet-nouns")
     with pytest.raises(DatasetError, match="not a dataset"):
         from semantify.dataset import open_dataset
 
