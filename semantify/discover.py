@@ -21,9 +21,6 @@ fixed vocabulary, such as the measurements, has nothing to discover.
 
 from __future__ import annotations
 
-import json
-import shutil
-import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,6 +29,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from semantify.errors import DatasetError, DescriptorSetError, InputError, UnknownNameError
+from semantify.selection import DEFAULT_K_RANGE
 
 if TYPE_CHECKING:  # pragma: no cover
     from semantify.dataset import Dataset
@@ -176,7 +174,7 @@ def discover(
     candidates: int = DEFAULT_CANDIDATES,
     min_spread: float = DEFAULT_MIN_SPREAD,
     num_descriptors: int | None = None,
-    k_range: str | tuple[int, int] = "2..10",
+    k_range: str | tuple[int, int] = DEFAULT_K_RANGE,
     seed: int = 0,
     use_wordnet: bool = True,
     scorer: Scorer | None = None,
@@ -263,22 +261,16 @@ def write_discovery(discovery: Discovery, out: str | Path, overwrite: bool = Fal
     """Write the folder ``out``: ``descriptors.json`` (a descriptor set), ``discovery.json`` (the
     ranking), ``selection.json`` and the selection's plots. Built beside it and renamed, so an
     interrupted run leaves the old folder as it was."""
-    from semantify.mapper import replace_dir
+    from semantify.atomic import atomic_dir, write_json
 
     final = Path(out).expanduser()
     if final.exists() and not overwrite:
         raise InputError(f"{str(final)!r} already exists; choose another --out or pass --force to replace it")
     if final.exists() and not final.is_dir():
         raise InputError(f"{str(final)!r} is a file; --out names a folder")
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.tmp-", dir=final.parent))
-    try:
+    with atomic_dir(final) as tmp:
         discovery.selection.write(tmp, plots=plots)
-        (tmp / DESCRIPTORS_FILE).write_text(json.dumps(discovery.descriptor_set.to_json(), indent=2) + "\n", encoding="utf-8")
-        (tmp / REPORT_FILE).write_text(json.dumps(discovery.report, indent=2, allow_nan=False) + "\n", encoding="utf-8")
-        replace_dir(tmp, final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        write_json(tmp / DESCRIPTORS_FILE, discovery.descriptor_set.to_json())
+        write_json(tmp / REPORT_FILE, discovery.report)
     names = [DESCRIPTORS_FILE, REPORT_FILE, "selection.json"] + (["correlation.png", "clusters.png"] if plots else [])
     return {name: final / name for name in names}

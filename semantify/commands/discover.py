@@ -7,7 +7,9 @@ from typing import Annotated
 
 import typer
 
+from semantify.commands.fit import KRangeOpt, NumOpt, WordnetOpt
 from semantify.discover import DEFAULT_CANDIDATES, DEFAULT_MIN_SPREAD, WORDNET_ADJECTIVES
+from semantify.fitting import SELECTION_DEFAULTS
 
 
 def discover_command(
@@ -17,17 +19,15 @@ def discover_command(
                                             "descriptor preset, or a file (one word a line, or a descriptor-set JSON).")]
     = WORDNET_ADJECTIVES,
     out: Annotated[Path | None, typer.Option("--out", "-o", help="Folder for descriptors.json, discovery.json, "
-                                             "selection.json and plots [default: DATASET/discovery].")] = None,
+                                             "selection.json and plots. Default: DATASET/discovery.")] = None,
     candidates: Annotated[int, typer.Option("--candidates", min=2, help="Words with the largest spread that go to selection.")]
     = DEFAULT_CANDIDATES,
     min_spread: Annotated[float, typer.Option("--min-spread", min=0.0, max=0.99, help="Drop words whose spread over the "
                                               "samples is below this fraction of the largest (near-constant).")]
     = DEFAULT_MIN_SPREAD,
-    num_descriptors: Annotated[int | None, typer.Option("--num-descriptors", "-k", min=1, help="How many to select "
-                                                        "[default: as many as the algorithm keeps].")] = None,
-    k_range: Annotated[str, typer.Option("--k-range", help="Cluster counts tried, LOW..HIGH.")] = "2..10",
-    wordnet: Annotated[bool, typer.Option("--wordnet/--no-wordnet", help="Drop WordNet synonyms/antonyms of chosen words.")]
-    = True,
+    num_descriptors: NumOpt = None,
+    k_range: KRangeOpt = SELECTION_DEFAULTS["k_range"],
+    wordnet: WordnetOpt = SELECTION_DEFAULTS["use_wordnet"],
     seed: Annotated[int, typer.Option("--seed", help="Seed of K-means.")] = 0,
     force: Annotated[bool, typer.Option("--force", help="Replace an existing --out folder.")] = False,
 ) -> None:
