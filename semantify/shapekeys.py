@@ -228,13 +228,8 @@ def fit_shape_keys(
     moves = _distances_mm(eval_meshes, base[None])
 
     for key, values in zip(keys, sweeps, strict=True):
-        meshes = bundle_meshes(bundle, values, progress=progress, done=done, total=total)
+        _measure_sweep(key, names, base, values, bundle_meshes(bundle, values, progress=progress, done=done, total=total))
         done += len(values)
-        weights = weight_matrix([key], names, values)[:, 0].astype(np.float32)
-        err = _distances_mm(base + weights[:, None, None] * key.offsets, meshes)
-        key.error_mm_mean, key.error_mm_max = float(err.mean()), float(err.max())
-        key.sweep = [(round(float(w_), 6), float(e)) for w_, e in zip(weights, err.mean(1), strict=True)]
-        key.moves_mm_max = float(_distances_mm(meshes, base[None]).max())
 
     settings = {
         "method": "least squares, no intercept, over slider values uniform in the box of the bundle's ranges",
@@ -250,6 +245,15 @@ def fit_shape_keys(
         error_mm_mean=float(overall.mean()), error_mm_max=float(overall.max()), moves_mm_mean=float(moves.mean()),
         settings=settings,
     )
+
+
+def _measure_sweep(key: ShapeKey, names: Sequence[str], base: np.ndarray, values: np.ndarray, meshes: np.ndarray) -> None:
+    """Set ``key``'s errors from the bundle's ``meshes`` along its sweep ``values``."""
+    weights = weight_matrix([key], names, values)[:, 0].astype(np.float32)
+    err = _distances_mm(base + weights[:, None, None] * key.offsets, meshes)
+    key.error_mm_mean, key.error_mm_max = float(err.mean()), float(err.max())
+    key.sweep = [(round(float(w), 6), float(e)) for w, e in zip(weights, err.mean(1), strict=True)]
+    key.moves_mm_max = float(_distances_mm(meshes, base[None]).max())
 
 
 def _sweep(key: ShapeKey, names: Sequence[str], defaults: np.ndarray) -> np.ndarray:

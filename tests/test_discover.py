@@ -139,7 +139,8 @@ def test_discover_with_noise_only_finds_nothing_that_varies(planted_dataset, noi
 def test_candidates_limit_how_many_words_reach_selection(planted_dataset, noise_words):
     from semantify.discover import discover
 
-    result = discover(planted_dataset, noise_words[:300] + list(PLANTED), candidates=3, min_spread=0.0, use_wordnet=False)
+    result = discover(planted_dataset, noise_words[:300] + list(PLANTED), candidates=3, min_spread=0.0, use_wordnet=False,
+                      k_range="2..4")
     assert len(result.report["to_selection"]) == 3
     assert set(result.selected) <= set(PLANTED)
     left = [r for r in result.report["ranking"] if r["status"] == "not a candidate"]
