@@ -224,14 +224,17 @@ class LBSModel(MorphableModel):
         ``weights``, ``kintree_table``, ``posedirs``), given the blend shapes chosen per space."""
         from semantify.modelfiles import dense
 
+        def array(key: str) -> np.ndarray:
+            return dense(data[key], f"{source}: {key}")
+
         self._setup(
-            v_template=dense(data["v_template"]),
-            faces=dense(data["f"]),
+            v_template=array("v_template"),
+            faces=array("f"),
             dirs=dirs,
-            J_regressor=dense(data["J_regressor"]),
-            weights=dense(data["weights"]),
-            kintree_table=dense(data["kintree_table"]),
-            posedirs=dense(data["posedirs"]),
+            J_regressor=array("J_regressor"),
+            weights=array("weights"),
+            kintree_table=array("kintree_table"),
+            posedirs=array("posedirs"),
             source=source,
         )
 
@@ -304,7 +307,9 @@ def require_keys(data: Mapping[str, Any], keys: Sequence[str], source: str, labe
 
 def check_joint_count(kintree_table: Any, expected: int, source: str, label: str, official: Sequence[str]) -> None:
     """Raise when a file has another model's joint count (e.g. a SMPL file given to FLAME)."""
-    k = np.asarray(kintree_table)
+    from semantify.modelfiles import dense
+
+    k = dense(kintree_table, f"{source}: kintree_table")
     joints = int(k.shape[-1]) if k.ndim == 2 else -1
     if joints == expected:
         return

@@ -79,7 +79,7 @@ class FLAME(LBSModel):
         data = load_model_file(self.path)
         require_keys(data, LBS_KEYS + ("posedirs",), source, self.label)
         check_joint_count(data["kintree_table"], 5, source, self.label, self.file_names(self.gender))
-        shapedirs = dense(data["shapedirs"])
+        shapedirs = dense(data["shapedirs"], f"{source}: shapedirs")
         if shapedirs.ndim != 3 or shapedirs.shape[2] <= NUM_SHAPE_IN_FILE:
             raise ModelFileError(
                 f"{source}: shapedirs has shape {shapedirs.shape}, expected (vertices, 3, 400): "

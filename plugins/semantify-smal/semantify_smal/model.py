@@ -96,12 +96,12 @@ class SMAL(LBSModel):
         data = load_model_file(self.path)
         require_keys(data, LBS_KEYS + ("posedirs",), source, self.label)
         check_joint_count(data["kintree_table"], 33, source, self.label, MODEL_NAMES)
-        shapedirs = dense(data["shapedirs"])
+        shapedirs = dense(data["shapedirs"], f"{source}: shapedirs")
         if shapedirs.ndim != 3:
             raise ModelFileError(f"{source}: shapedirs has shape {shapedirs.shape}, expected (vertices, 3, 41)")
         self.num_betas_in_file = shapedirs.shape[2]
         dirs = {"shape": take_components(shapedirs, 0, self.num_betas, shapedirs.shape[2], source, "num_betas", "shape")}
-        v_template = dense(data["v_template"])
+        v_template = dense(data["v_template"], f"{source}: v_template")
         self._setup_from_file(data, dirs, source)
         self.up, self.front = view_axes(np.asarray(v_template, np.float64))
         self.data_path = None
@@ -116,12 +116,10 @@ class SMAL(LBSModel):
         source = path.name
         data = load_model_file(path)
         require_keys(data, ("cluster_means", "cluster_cov"), source, "SMAL family data")
-        try:
-            means = np.stack([np.asarray(dense(m), np.float64).ravel() for m in data["cluster_means"]])
-            covs = np.stack([np.asarray(dense(c), np.float64) for c in data["cluster_cov"]])
-        except ValueError as exc:
-            raise ModelFileError(f"{source}: cluster_means/cluster_cov do not stack ({exc})") from None
-        n, d = means.shape
+        means = dense(data["cluster_means"], f"{source}: cluster_means").astype(np.float64)
+        covs = dense(data["cluster_cov"], f"{source}: cluster_cov").astype(np.float64)
+        n, d = (len(means), means[:1].size) if means.ndim >= 1 else (0, 0)
+        means = means.reshape(n, d) if n and d else np.zeros((0, 0))
         if n != len(FAMILIES) or covs.shape != (n, d, d) or d != self.num_betas_in_file:
             raise ModelFileError(
                 f"{source}: cluster_means {means.shape} / cluster_cov {covs.shape} do not match the five families "

@@ -113,7 +113,7 @@ class SMPL(_Body):
         self.gender = _check_gender(gender)
         self.num_betas = int(num_betas)
         self.path, data = self._load(self.gender, model_path)
-        shapedirs = dense(data["shapedirs"])
+        shapedirs = dense(data["shapedirs"], f"{self.path.name}: shapedirs")
         if shapedirs.ndim != 3:
             raise_shape(self.path.name, "shapedirs", shapedirs.shape, "(vertices, 3, components)")
         dirs = {"shape": take_components(shapedirs, 0, self.num_betas, shapedirs.shape[2], self.path.name,
@@ -151,7 +151,7 @@ class SMPLX(_Body):
         self.num_betas, self.num_expression = int(num_betas), int(num_expression)
         self.path, data = self._load(self.gender, model_path)
         source = self.path.name
-        shapedirs = dense(data["shapedirs"])
+        shapedirs = dense(data["shapedirs"], f"{source}: shapedirs")
         if shapedirs.ndim != 3:
             raise_shape(source, "shapedirs", shapedirs.shape, "(vertices, 3, components)")
         total = shapedirs.shape[2]
