@@ -19,6 +19,16 @@ class Relations:
     antonyms: set[frozenset[str]] = field(default_factory=set)
     sources: list[str] = field(default_factory=list)
 
+    def partners(self) -> dict[str, dict[str, str]]:
+        """``{word: {related word: "synonym" or "antonym"}}`` (antonym wins, as in :meth:`relation`)."""
+        out: dict[str, dict[str, str]] = {}
+        for kind, pairs in (("synonym", self.synonyms), ("antonym", self.antonyms)):
+            for pair in pairs:
+                a, b = tuple(pair)
+                out.setdefault(a, {})[b] = kind
+                out.setdefault(b, {})[a] = kind
+        return out
+
     def relation(self, a: str, b: str) -> str | None:
         pair = frozenset((a, b))
         if pair in self.antonyms:

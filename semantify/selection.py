@@ -86,14 +86,18 @@ def standardise(scores: np.ndarray) -> np.ndarray:
 
 def vote_matrix(scores: np.ndarray, labels: np.ndarray, k: int, top: int = TOP_VOTES) -> np.ndarray:
     """``(k, K)`` votes: each sample votes for its ``top`` best-scoring descriptors; per cluster,
-    votes are summed and divided by the cluster's size (so each entry is in [0, 1])."""
+    votes are summed and divided by the cluster's size (so each entry is in [0, 1]).
+
+    Rows are ranked in blocks, so memory stays near the scores' own size with 10,000 words.
+    """
     s = np.asarray(scores, np.float64)
+    labels = np.asarray(labels)
     top = min(int(top), s.shape[1])
-    best = np.argsort(-s, axis=1, kind="stable")[:, :top]
-    onehot = np.zeros_like(s)
-    np.put_along_axis(onehot, best, 1.0, axis=1)
     votes = np.zeros((k, s.shape[1]))
-    np.add.at(votes, np.asarray(labels), onehot)
+    block = max(1, (1 << 22) // max(s.shape[1], 1))
+    for start in range(0, len(s), block):
+        best = np.argsort(-s[start : start + block], axis=1, kind="stable")[:, :top]
+        np.add.at(votes, (np.repeat(labels[start : start + block], top), best.ravel()), 1.0)
     sizes = np.bincount(labels, minlength=k).astype(np.float64)
     return votes / np.maximum(sizes, 1.0)[:, None]
 
@@ -128,12 +132,14 @@ def assign_clusters(votes: np.ndarray, scores: np.ndarray | None = None, labels:
 # --------------------------------------------------------------------------------------------
 def correlation_matrix(scores: np.ndarray) -> np.ndarray:
     """``(K, K)`` Pearson correlation of score columns; a constant column correlates 0 (1 with itself)."""
-    s = np.asarray(scores, np.float64)
-    c = s - s.mean(0)
+    c = np.array(scores, np.float64)  # one copy, centred and scaled in place
+    c -= c.mean(0)
     norm = np.linalg.norm(c, axis=0)
     ok = norm > 1e-12
-    c = c / np.where(ok, norm, 1.0)
-    r = np.clip(c.T @ c, -1.0, 1.0)
+    c /= np.where(ok, norm, 1.0)
+    r = c.T @ c
+    del c
+    np.clip(r, -1.0, 1.0, out=r)
     r[~ok, :] = 0.0
     r[:, ~ok] = 0.0
     np.fill_diagonal(r, 1.0)
@@ -142,10 +148,17 @@ def correlation_matrix(scores: np.ndarray) -> np.ndarray:
 
 def median_threshold(corr: np.ndarray, min_threshold: float = MIN_THRESHOLD) -> float:
     """The median of all pairwise |r| (upper triangle), but at least ``min_threshold``."""
-    r = np.abs(np.asarray(corr))
-    iu = np.triu_indices(len(r), 1)
-    med = float(np.median(r[iu])) if len(iu[0]) else 0.0
-    return max(med, float(min_threshold))
+    r = np.asarray(corr)
+    n = len(r)
+    if n < 2:
+        return float(min_threshold)
+    values = np.empty(n * (n - 1) // 2)  # gathered row by row: no K x K temporaries
+    pos = 0
+    for i in range(n - 1):
+        row = r[i, i + 1 :]
+        np.abs(row, out=values[pos : pos + len(row)])
+        pos += len(row)
+    return max(float(np.median(values, overwrite_input=True)), float(min_threshold))
 
 
 def greedy_pick(
@@ -159,28 +172,38 @@ def greedy_pick(
     """The paper's greedy filter over descriptor indices in ``order`` (highest variance first).
 
     Forced indices are taken first, in the order given, and never dropped. Returns the kept
-    indices (in pick order) and ``{dropped index: reason}``.
+    indices (in pick order) and ``{dropped index: reason}``. Each pick drops its correlated
+    followers in one array operation, so 10,000 candidates take seconds.
     """
     forced = list(dict.fromkeys(forced))
-    queue = forced + [i for i in order if i not in set(forced)]
+    forced_set = set(forced)
+    queue = np.array(forced + [i for i in order if i not in forced_set], dtype=np.int64)
+    alive = np.ones(len(queue), bool)
+    droppable = ~np.isin(queue, np.array(forced, dtype=np.int64))
+    position = {int(i): p for p, i in enumerate(queue)}
+    index_of = {n: i for i, n in enumerate(names)}
+    partners = relations.partners() if relations else {}
     kept: list[int] = []
     dropped: dict[int, str] = {}
-    while queue:
-        head = queue.pop(0)
+    for p in range(len(queue)):
+        if not alive[p]:
+            continue
+        head = int(queue[p])
         kept.append(head)
-        rest = []
-        for j in queue:
-            if j in forced:
-                rest.append(j)
-                continue
-            kind = relations.relation(names[head], names[j]) if relations else None
-            if kind:
-                dropped[j] = f"{kind} of {names[head]}"
-            elif abs(corr[head, j]) > threshold:
-                dropped[j] = f"correlated with {names[head]} at r={corr[head, j]:.2f}"
-            else:
-                rest.append(j)
-        queue = rest
+        later = np.nonzero(alive[p + 1 :] & droppable[p + 1 :])[0] + p + 1
+        if not len(later):
+            continue
+        for other, kind in partners.get(names[head], {}).items():
+            q = position.get(index_of[other]) if other in index_of else None
+            if q is not None and q > p and alive[q] and droppable[q]:
+                dropped[int(queue[q])] = f"{kind} of {names[head]}"
+                alive[q] = False
+        later = later[alive[later]]
+        r = corr[head, queue[later]]
+        hit = np.abs(r) > threshold
+        for q, value in zip(later[hit], r[hit], strict=True):
+            dropped[int(queue[q])] = f"correlated with {names[head]} at r={value:.2f}"
+        alive[later[hit]] = False
     return kept, dropped
 
 
@@ -321,7 +344,9 @@ def select_descriptors(
             kept.append(i)
     # add-back prefers descriptors dropped for correlation (or no votes) over flat ones and
     # synonyms/antonyms of a pick, which would give two sliders for one word or its opposite
-    related = {i for i in range(len(names)) for k in kept if relations.relation(names[i], names[k])}
+    partners = relations.partners()
+    index_of = {n: i for i, n in enumerate(names)}
+    related = {index_of[o] for k in kept for o in partners.get(names[k], {}) if o in index_of}
     last = related | {i for i, st in stage.items() if st == "variance"}
     selected, cut, added = meet_count(kept, variance, by_variance(range(len(names))), num_descriptors, forced, last)
     for i in cut:
@@ -439,7 +464,7 @@ def _report(names, selected, s, raw_variance, variance, votes, assignment, reaso
         "num_descriptors": num_descriptors,
         "include": list(dict.fromkeys(include)),
         "candidates": candidates_report,
-        "correlation": {"descriptors": names, "r": np.round(corr, 4).tolist()},
+        "correlation": _correlation_report(corr, names, selected),
     }
     return report
 
@@ -447,6 +472,18 @@ def _report(names, selected, s, raw_variance, variance, votes, assignment, reaso
 # --------------------------------------------------------------------------------------------
 # Files (the plots are in semantify.selection_plots)
 # --------------------------------------------------------------------------------------------
+#: the report keeps the whole correlation matrix up to this many candidates (else the selected ones')
+REPORT_CORRELATION_MAX = 300
+
+
+def _correlation_report(corr: np.ndarray, names: Sequence[str], selected: Sequence[int]) -> dict[str, Any]:
+    if len(names) <= REPORT_CORRELATION_MAX:
+        return {"descriptors": list(names), "r": np.round(corr, 4).tolist()}
+    idx = list(selected)
+    return {"descriptors": [names[i] for i in idx], "r": np.round(corr[np.ix_(idx, idx)], 4).tolist(),
+            "note": f"among the selected only: {len(names)} candidates are too many for the whole matrix"}
+
+
 def _write_json(path: Path, data: Mapping[str, Any]) -> None:
     from semantify.atomic import write_json
 

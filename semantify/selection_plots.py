@@ -25,6 +25,23 @@ def _save_figure(fig: Any, path: Path) -> Path:
     return path
 
 
+#: the heatmap draws at most this many descriptors (the selected ones first, then by variance)
+PLOT_MAX = 60
+
+
+def _plotted(result: Any, most: int = PLOT_MAX) -> list[int]:
+    """Candidate indices the heatmap shows: all of them, or the selected then the highest-variance."""
+    names = result.candidates
+    if len(names) <= most:
+        return list(range(len(names)))
+    index_of = {n: i for i, n in enumerate(names)}
+    chosen = [index_of[w] for w in result.selected][:most]
+    variance = {c["descriptor"]: c["variance"] for c in result.report["candidates"]}
+    taken = set(chosen)
+    rest = sorted((i for i in range(len(names)) if i not in taken), key=lambda i: -variance[names[i]])
+    return sorted(chosen + rest[: most - len(chosen)])
+
+
 def plot_correlation(result: Any, path: str | Path) -> Path:
     """A heatmap of the candidates' score correlations; selected descriptors in bold."""
     import matplotlib
@@ -32,11 +49,13 @@ def plot_correlation(result: Any, path: str | Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    names = result.candidates
+    shown = _plotted(result)
+    names = [result.candidates[i] for i in shown]
     n = len(names)
+    corr = result.correlation[np.ix_(shown, shown)]
     size = max(4.0, 0.38 * n + 2.0)
     fig, ax = plt.subplots(figsize=(size + 1.0, size))
-    im = ax.imshow(result.correlation, vmin=-1, vmax=1, cmap="RdBu_r")
+    im = ax.imshow(corr, vmin=-1, vmax=1, cmap="RdBu_r")
     ax.set_xticks(range(n), names, rotation=60, ha="right", fontsize=8)
     ax.set_yticks(range(n), names, fontsize=8)
     chosen = set(result.selected)
@@ -47,9 +66,10 @@ def plot_correlation(result: Any, path: str | Path) -> Path:
     if n <= 20:
         for i in range(n):
             for j in range(n):
-                ax.text(j, i, f"{result.correlation[i, j]:.2f}", ha="center", va="center", fontsize=6)
+                ax.text(j, i, f"{corr[i, j]:.2f}", ha="center", va="center", fontsize=6)
     fig.colorbar(im, ax=ax, fraction=0.046, label="Pearson r")
-    ax.set_title(f"score correlation (selected in green); threshold |r| > {result.report['threshold']['value']:.2f}")
+    part = "" if n == len(result.candidates) else f", {n} of {len(result.candidates)} shown"
+    ax.set_title(f"score correlation (selected in green{part}); threshold |r| > {result.report['threshold']['value']:.2f}")
     return _save_figure(fig, Path(path))
 
 
