@@ -9,6 +9,7 @@ one per bundle; tests and scripts drive it directly.
 from __future__ import annotations
 
 import datetime
+import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -16,6 +17,17 @@ from typing import Any
 import numpy as np
 
 from semantify.errors import InputError
+
+
+def finite(value: Any, name: str) -> float:
+    """``value`` as a finite float; NaN, infinity or text from a client is an :class:`InputError`."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise InputError(f"{name}: {value!r} is not a number") from None
+    if not math.isfinite(number):
+        raise InputError(f"{name}: {value!r} is not a finite number; slider values must be finite")
+    return number
 
 
 class SliderSession:
@@ -82,7 +94,7 @@ class SliderSession:
 
     def clamp(self, name: str, value: float) -> float:
         lo, hi = self.ranges[name]
-        return float(min(max(float(value), lo), hi))
+        return float(min(max(finite(value, name), lo), hi))
 
     def set_value(self, name: str, value: float) -> np.ndarray:
         """Set one descriptor (clamped to its slider range); returns the new vertices."""
@@ -119,15 +131,16 @@ class SliderSession:
 
     def set_raw(self, name: str | int, value: float, fit: bool = True) -> np.ndarray:
         """Set one raw coefficient; the descriptor values follow (a short fit) when ``fit``."""
+        index = self.coefficient_index(name)
         self.coefficients = self.coefficients.copy()
-        self.coefficients[self.coefficient_index(name)] = float(value)
+        self.coefficients[index] = finite(value, self.coefficient_names[index])
         self._vertices_from_coefficients()
         if fit:
             self.fit_values_to_mesh()
         return self.vertices
 
     def set_coefficients(self, coefficients: Sequence[float], fit: bool = True) -> np.ndarray:
-        c = np.asarray(coefficients, np.float32).reshape(-1)
+        c = np.asarray([finite(v, "a coefficient") for v in np.asarray(coefficients, np.float64).reshape(-1)], np.float32)
         if c.shape[0] != len(self.coefficient_names):
             raise InputError(f"{len(c)} coefficients given; the {self.space!r} space has {len(self.coefficient_names)}")
         self.coefficients = c.copy()

@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from semantify.apps.origins import OriginPolicy, origin_checked
 from semantify.apps.slider_session import SliderSession
 from semantify.errors import InputError
 
@@ -48,6 +49,9 @@ def check_port_free(host: str, port: int) -> None:
         raise InputError(f"port {port} is not a TCP port; pick one from 1 to 65535 with --port")
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     with socket.socket(family, socket.SOCK_STREAM) as s:
+        # as the server itself binds: a port whose last connections linger in TIME_WAIT (the app
+        # was stopped with Ctrl-C a moment ago) is free to listen on again
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind((host, int(port)))
         except OSError as exc:
@@ -126,6 +130,7 @@ class SlidersApp:
         save_dir: str | Path = "semantify-exports",
         layout: str = "side by side",
         seed: int = 0,
+        allow_origins: Sequence[str] = (),
     ):
         if not bundles:
             raise InputError("no bundle given; pass one or more bundle folders")
@@ -137,7 +142,8 @@ class SlidersApp:
             name: SliderSession(b, pose=pose, seed=seed + i, name=name)
             for i, (name, b) in enumerate(zip(self.names, bundles, strict=True))
         }
-        self.save_dir = Path(save_dir)
+        self.save_dir = Path(save_dir).expanduser().absolute()
+        self.origins = OriginPolicy(port, allow_origins)
         self.layout = layout
         self.server = None
         self._controls: dict[str, _Controls] = {n: _Controls() for n in self.names}
@@ -156,8 +162,13 @@ class SlidersApp:
         import viser
 
         check_port_free(self.host, self.port)
-        with _quiet_stdout():  # viser prints a banner; library code does not print
+        with _quiet_stdout(), origin_checked(self.origins) as installed:  # viser prints a banner; we do not
             server = viser.ViserServer(host=self.host, port=self.port, label="Semantify", verbose=False)
+        if not installed:  # fail closed: no server without the Origin check
+            with _quiet_stdout():
+                server.stop()
+            raise InputError(f"viser {viser.__version__} starts its server in a way semantify cannot guard; "
+                             "install the viser version semantify was tested with")
         if server.get_port() != self.port:  # viser moves to the next free port; we refuse instead
             with _quiet_stdout():
                 server.stop()
@@ -317,7 +328,8 @@ class SlidersApp:
                                     initial_value=self.sessions[self.names[0]].pose or "rest")
             pose.on_update(lambda _e: self._set_pose(None if pose.value == "rest" else pose.value))
         with gui.add_folder("save", expand_by_default=False):
-            self._save_dir = gui.add_text("folder", str(self.save_dir))
+            gui.add_markdown(f"Saves go to `{self.save_dir}`.")
+            self._save_dir = gui.add_text("subfolder", "", hint=f"a folder inside {self.save_dir} (empty: that folder)")
             self._save_format = gui.add_dropdown("mesh format", ["glb", "obj", "ply"], initial_value="glb")
         for name in self.names:
             s = self.sessions[name]
@@ -452,12 +464,27 @@ class SlidersApp:
             c.mesh.visible = self._visible(name)
             c.folder.visible = self._visible(name)
 
+    def save_folder(self, subfolder: str | None) -> Path:
+        """The folder a save from the page writes to: ``subfolder`` inside the save directory;
+        anything that leads outside it (``..``, an absolute path, a symbolic link) is refused."""
+        base = self.save_dir.resolve()
+        text = str(subfolder or "").strip()
+        target = (base / text).resolve() if text else base
+        if "\x00" in text or text.startswith("~") or not target.is_relative_to(base):
+            raise InputError(f"saves stay inside {base}; {text!r} leads outside it")
+        return target
+
     def _save(self, name: str) -> list[Path]:
         s, c = self.sessions[name], self._controls[name]
-        folder = Path(self._save_dir.value or self.save_dir).expanduser()
         paths: list[Path] = []
-        if self._locked(name, lambda: paths.extend(s.save(folder, formats=(self._save_format.value,)))):
-            c.status.content = "saved " + ", ".join(p.name for p in paths) + f" in {folder}"
+
+        def save() -> None:
+            folder = self.save_folder(self._save_dir.value)
+            fmt = str(self._save_format.value)
+            paths.extend(s.save(folder, formats=(fmt,)))
+
+        if self._locked(name, save):
+            c.status.content = "saved " + ", ".join(p.name for p in paths) + f" in {paths[0].parent}"
         return paths
 
     def _photo(self, name: str, uploaded: Any) -> None:
@@ -476,10 +503,13 @@ def serve(
     layout: str = "side by side",
     torch_threads: int | None = 1,
     image: str | Path | None = None,
+    allow_origins: Sequence[str] = (),
 ) -> SlidersApp:
     """Load bundles and start the app (returns it running; call ``serve_forever()`` to block).
 
     :param image: start every bundle from this photo's zero-shot fit (CLIP bundles)
+    :param allow_origins: pages of other origins that may use the sliders (``"*"``: any); by
+        default only the server's own page may
     :param torch_threads: torch's intra-op threads for this process; 1 is fastest for one
         slider's ``(1, K)`` forward pass (with 2+ threads on a busy machine an update can take
         20 ms instead of 1 ms). ``None`` leaves torch's setting alone.
@@ -491,7 +521,8 @@ def serve(
     if torch_threads is not None:
         torch.set_num_threads(int(torch_threads))
     bundles = [load_bundle(p, model_path=model_path) for p in bundle_paths]
-    app = SlidersApp(bundles, host=host, port=port, pose=pose, save_dir=save_dir, layout=layout)
+    app = SlidersApp(bundles, host=host, port=port, pose=pose, save_dir=save_dir, layout=layout,
+                     allow_origins=allow_origins)
     if image is not None:  # before the server starts, so an unreadable photo leaves no server behind
         from semantify.apps.image_to_shape import load_image
 

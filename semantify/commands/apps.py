@@ -36,12 +36,17 @@ def sliders_command(
     image: Annotated[
         Path | None, typer.Option("--image", help="Start from this photo's zero-shot fit (CLIP bundles).")
     ] = None,
+    allow_origin: Annotated[
+        list[str] | None, typer.Option("--allow-origin", help="Let pages of this origin use the sliders too, e.g. "
+                                       "http://lab:8080 (repeatable; * for any). Default: only the app's own page.")
+    ] = None,
 ) -> None:
     """Open the web sliders: one slider per descriptor, the mesh updates as you move them."""
     from semantify.apps.sliders import serve
 
     app = serve(bundles, host=host, port=port, model_path=model_path, pose=pose, save_dir=save_dir,
-                layout="one at a time" if one_at_a_time else "side by side", image=image)
+                layout="one at a time" if one_at_a_time else "side by side", image=image,
+                allow_origins=allow_origin or ())
     typer.echo(f"sliders for {', '.join(app.names)} at {app.url}  (Ctrl-C to stop)")
     app.serve_forever()
 
@@ -114,7 +119,7 @@ def evaluate_command(
     steps: Annotated[int, typer.Option(help="Most optimisation steps per target.")] = 1000,
     recover: Annotated[bool | None, typer.Option("--recover/--no-recover",
                                                  help="Render-and-recover [default: CLIP bundles only].")] = None,
-    seed: Annotated[int, typer.Option(help="Seed of the held-out targets.")] = 0,
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the held-out targets.")] = 0,
     as_json: Annotated[bool, typer.Option("--json", help="Print the JSON report instead of tables.")] = False,
     model_path: ModelPathOpt = None,
 ) -> None:
@@ -124,7 +129,10 @@ def evaluate_command(
 
     from semantify.evaluation import evaluate_bundle
     from semantify.evaluation_files import summary_rows, write_report
+    from semantify.folders import check_replaceable
 
+    out = out if out is not None else Path(bundle) / "evaluation"
+    check_replaceable(out, "evaluation", "evaluate --out")  # before the evaluation runs, not after
     b = _load(bundle, model_path)
     with Progress(transient=True, disable=as_json) as bar:
         tasks: dict[str, int] = {}
@@ -136,7 +144,7 @@ def evaluate_command(
 
         report = evaluate_bundle(b, theta=theta, targets=targets, steps=steps, seed=seed, recover=recover,
                                  progress=progress)
-        write_report(report, out if out is not None else Path(bundle) / "evaluation", model=b.model)
+        write_report(report, out, model=b.model)
     if as_json:
         typer.echo(json.dumps(report.to_json(), indent=2))
         return

@@ -1,0 +1,145 @@
+"""What the sliders server accepts: only its own page's websocket, saves inside the save folder,
+finite values; and it starts again on its port right after it stopped."""
+
+from __future__ import annotations
+
+import json
+import math
+import socket
+
+import numpy as np
+import pytest
+
+from semantify.apps.origins import OriginPolicy
+from semantify.apps.sliders import SlidersApp, SliderSession
+from semantify.errors import InputError
+from tests import test_sliders
+from tests.test_sliders import free_port
+
+bundle = test_sliders.bundle  # the same module-scoped bundle fixture
+
+
+@pytest.fixture
+def app(bundle, tmp_path):
+    app = SlidersApp([bundle], port=free_port(), save_dir=tmp_path / "exports").start()
+    yield app
+    app.stop()
+
+
+def handshake(port: int, origin: str | None, host: str | None = None) -> int:
+    """The HTTP status the server answers a websocket handshake with (101: accepted)."""
+    import viser
+
+    lines = ["GET / HTTP/1.1", f"Host: {host or f'127.0.0.1:{port}'}", "Upgrade: websocket", "Connection: Upgrade",
+             "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==", "Sec-WebSocket-Version: 13",
+             f"Sec-WebSocket-Protocol: viser-v{viser.__version__}"]
+    if origin is not None:
+        lines.append(f"Origin: {origin}")
+    with socket.create_connection(("127.0.0.1", port), timeout=20) as s:
+        s.sendall(("\r\n".join(lines) + "\r\n\r\n").encode())
+        reply = s.recv(4096).decode("latin1")
+    return int(reply.split()[1])
+
+
+# --------------------------------------------------------------------------------------------
+# Origin
+# --------------------------------------------------------------------------------------------
+def test_a_page_of_another_site_cannot_open_the_websocket(app):
+    assert handshake(app.port, "http://evil.example") == 403
+    assert handshake(app.port, f"http://evil.example:{app.port}") == 403
+    assert handshake(app.port, "null") == 403  # a sandboxed frame or a file:// page
+
+
+def test_the_apps_own_page_and_scripts_can(app):
+    assert handshake(app.port, f"http://127.0.0.1:{app.port}") == 101
+    assert handshake(app.port, f"http://localhost:{app.port}", host=f"localhost:{app.port}") == 101
+    assert handshake(app.port, None) == 101  # not a browser page: no Origin header
+
+
+def test_a_dns_rebinding_name_is_refused(app):
+    """evil.example made to resolve to 127.0.0.1: Origin and Host agree, but the name is not ours."""
+    assert handshake(app.port, f"http://evil.example:{app.port}", host=f"evil.example:{app.port}") == 403
+
+
+def test_other_origins_are_allowed_only_when_the_user_says_so(bundle):
+    app = SlidersApp([bundle], port=free_port(), allow_origins=["http://lab.example:9000"]).start()
+    try:
+        assert handshake(app.port, "http://lab.example:9000") == 101
+        assert handshake(app.port, "http://evil.example") == 403
+    finally:
+        app.stop()
+    with pytest.raises(InputError, match="--allow-origin 'lab'"):
+        OriginPolicy(8080, ["lab"])
+
+
+# --------------------------------------------------------------------------------------------
+# Saving
+# --------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("subfolder", ["../..", "../outside", "/tmp", "~", "a/../../b"])
+def test_saves_from_the_page_stay_inside_the_save_folder(app, tmp_path, subfolder):
+    name = app.names[0]
+    app._save_dir.value = subfolder  # what a client sets through the page's text box
+    before = sorted(p for p in tmp_path.rglob("*"))
+    assert app._save(name) == []
+    assert "saves stay inside" in app.errors[-1]
+    assert sorted(p for p in tmp_path.rglob("*")) == before
+
+
+def test_a_symbolic_link_inside_the_save_folder_does_not_lead_out(app, tmp_path):
+    (tmp_path / "exports").mkdir(exist_ok=True)
+    (tmp_path / "exports" / "link").symlink_to(tmp_path)
+    with pytest.raises(InputError, match="leads outside"):
+        app.save_folder("link")
+
+
+def test_a_save_into_a_subfolder_works(app, tmp_path):
+    app._save_dir.value = "bodies/today"
+    paths = app._save(app.names[0])
+    assert paths and all(p.parent == tmp_path / "exports" / "bodies" / "today" for p in paths)
+
+
+# --------------------------------------------------------------------------------------------
+# Values
+# --------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
+def test_non_finite_slider_values_are_refused_and_change_nothing(bundle, app, tmp_path, value):
+    session = SliderSession(bundle)
+    before = session.vertices.copy()
+    with pytest.raises(InputError, match="not a finite number"):
+        session.set_value("tall", value)
+    with pytest.raises(InputError, match="not a finite number"):
+        session.set_raw(0, value)
+    with pytest.raises(InputError, match="not a finite number"):
+        session.set_coefficients([value] * len(session.coefficient_names))
+    np.testing.assert_array_equal(session.vertices, before)
+    name = app.names[0]
+    shown = app.mesh_vertices()
+    app._controls[name].sliders["tall"].value = value  # what a client message sets
+    assert np.isfinite(app.mesh_vertices()).all()
+    np.testing.assert_array_equal(app.mesh_vertices(), shown)
+    assert "finite" in app.errors[-1]
+    app._save_dir.value = ""
+    saved = app._save(name)
+    doc = json.loads(next(p for p in saved if p.suffix == ".json").read_text())  # valid JSON: no NaN
+    assert all(math.isfinite(v) for v in doc["descriptors"].values())
+
+
+# --------------------------------------------------------------------------------------------
+# Restarting
+# --------------------------------------------------------------------------------------------
+def test_the_app_starts_again_on_its_port_right_after_it_stopped(bundle):
+    port = free_port()
+    app = SlidersApp([bundle], port=port).start()
+    assert handshake(port, None) == 101
+    client = socket.create_connection(("127.0.0.1", port))  # a connection the server closes first
+    client.sendall(b"GET /index.html HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n")
+    app.stop()
+    client.settimeout(20)
+    while client.recv(65536):  # until the server's close arrives: its side is now in TIME_WAIT
+        pass
+    client.close()
+    again = SlidersApp([bundle], port=port).start()  # the old connections linger in TIME_WAIT
+    try:
+        assert again.port == port and handshake(port, None) == 101
+    finally:
+        again.stop()
