@@ -9,10 +9,13 @@ recognises and removes when a run resumes in a folder a killed run left.
 
 from __future__ import annotations
 
+import ctypes
+import errno
 import json
 import os
 import secrets
 import shutil
+import sys
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -23,6 +26,28 @@ from semantify.errors import InputError
 
 #: what every temporary name contains (after a leading dot and the final name)
 TEMP_MARK = ".tmp-"
+#: what a folder set aside during a replacement contains (never a temporary name: see replace_dir)
+ASIDE = ".old-"
+
+
+def current_umask() -> int:
+    """The process's umask, read without changing it where the system tells it (Linux)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def as_umask_allows(path: Path, folder: bool = False) -> None:
+    """Give a file (0666) or folder (0777) made by ``mkstemp``/``mkdtemp`` (0600/0700) the mode a
+    plain ``open``/``mkdir`` would give it under the user's umask."""
+    os.chmod(path, (0o777 if folder else 0o666) & ~current_umask())
 
 
 def temp_path(path: str | Path) -> Path:
@@ -37,6 +62,8 @@ def is_temp(name: str) -> bool:
 
 
 def check_new(path: Path, overwrite: bool) -> None:
+    if path.is_dir():  # writing a file never replaces a folder
+        raise InputError(f"{str(path)!r} is a folder; give a file name, e.g. {str(path / ('out' + path.suffix))!r}")
     if path.exists() and not overwrite:
         raise InputError(f"{str(path)!r} already exists; choose another name or pass --force to replace it")
 
@@ -74,8 +101,13 @@ def write_text(path: str | Path, text: str, overwrite: bool = True) -> Path:
 
 
 def write_json(path: str | Path, document: Any, overwrite: bool = True, ensure_ascii: bool = False) -> Path:
-    """Write a JSON document (indented, one final newline) atomically."""
-    return write_text(path, json.dumps(document, indent=2, ensure_ascii=ensure_ascii) + "\n", overwrite)
+    """Write a JSON document (indented, one final newline) atomically; NaN or infinity, which
+    JSON lacks, is an :class:`InputError` and nothing is written."""
+    try:
+        text = json.dumps(document, indent=2, ensure_ascii=ensure_ascii, allow_nan=False) + "\n"
+    except ValueError:
+        raise InputError(f"{str(path)!r} would hold NaN or infinite numbers, which are not JSON; nothing was written") from None
+    return write_text(path, text, overwrite)
 
 
 def copy_file(src: str | Path, dst: str | Path) -> Path:
@@ -89,17 +121,50 @@ def temp_dir(final: str | Path) -> Path:
     """A new empty folder beside ``final`` with a temporary name, to fill and then :func:`replace_dir`."""
     final = Path(final)
     final.parent.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(prefix=f".{final.name}{TEMP_MARK}{os.getpid()}-", dir=final.parent))
+    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}{TEMP_MARK}{os.getpid()}-", dir=final.parent))
+    as_umask_allows(tmp, folder=True)  # mkdtemp makes 0700; the folder is as any other the user makes
+    return tmp
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths atomically (Linux renameat2 RENAME_EXCHANGE); False where unsupported."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    if renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.EINVAL, errno.ENOSYS, errno.EOPNOTSUPP, errno.EXDEV):
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
+def aside_paths(final: Path) -> list[Path]:
+    return sorted(final.parent.glob(f".{final.name}{ASIDE}*")) if final.parent.is_dir() else []
 
 
 def replace_dir(tmp: Path, final: Path) -> None:
-    """Move the finished folder ``tmp`` to ``final``, replacing an old one only at the last step."""
-    old = None
-    if final.exists():
-        old = temp_path(final)
-        os.replace(final, old)
-    os.replace(tmp, final)
-    if old is not None:
+    """Move the finished folder ``tmp`` to ``final``; an old ``final`` is replaced without a moment
+    when the path is missing: in one atomic exchange where the file system has it (Linux
+    ``renameat2(RENAME_EXCHANGE)``); elsewhere the old folder is renamed aside (``.NAME.old-PID``,
+    not a temporary name, so no clean-up deletes it), the new one renamed in, and the old one
+    deleted. A run killed between those two renames leaves the old folder aside, and
+    :func:`semantify.folders.recover` puts it back."""
+    tmp, final = Path(tmp), Path(final)
+    if not final.exists():
+        os.replace(tmp, final)
+    elif _exchange(tmp, final):  # final now holds the new folder, tmp the old one
+        shutil.rmtree(tmp, ignore_errors=True)
+    else:
+        aside = final.with_name(f".{final.name}{ASIDE}{os.getpid()}")
+        os.replace(final, aside)
+        os.replace(tmp, final)
+    for old in aside_paths(final):  # this one, and any a killed run left
         shutil.rmtree(old, ignore_errors=True)
 
 

@@ -12,7 +12,6 @@
 from __future__ import annotations
 
 import json
-import math
 import shutil
 import warnings
 from collections.abc import Mapping, Sequence
@@ -22,9 +21,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from semantify.atomic import atomic_dir, replace_dir  # noqa: F401 - replace_dir: re-exported
+from semantify.atomic import TEMP_MARK, atomic_dir, replace_dir  # noqa: F401 - replace_dir: re-exported
 from semantify.errors import BundleError, InputError
+from semantify.folders import check_replaceable, folder_lock, recover
 from semantify.mapper import Mapper, TrainResult, build_network
+from semantify.schema import jsonable
 
 if TYPE_CHECKING:  # pragma: no cover
     import torch
@@ -53,22 +54,6 @@ def score_ranges(
     return ranges, defaults
 
 
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, Mapping):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        obj = obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None  # JSON has no NaN
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
-
-
 def save_bundle(
     path: str | Path,
     *,
@@ -91,29 +76,38 @@ def save_bundle(
     :param selection: the selection report (written as ``selection.json``)
     :param extra: more JSON-able facts for ``mapper.json`` (e.g. the training summary, errors)
     :param plots: ``{"file name.png": source path}`` copied into the bundle
-    :param overwrite: replace an existing bundle; otherwise an existing folder raises BundleError
+    :param overwrite: replace an existing bundle (only a bundle semantify wrote: see
+        :func:`semantify.folders.check_replaceable`); otherwise an existing folder raises BundleError
     """
     train = mapper if isinstance(mapper, TrainResult) else None
     m = train.mapper if train is not None else mapper
     descriptors = [str(d) for d in descriptors]
     s = _check_scores(m, descriptors, scores)
+    bad = [k for k, v in m.state_dict().items() if v.is_floating_point() and not bool(v.isfinite().all())]
+    if bad:
+        raise InputError(f"the mapper's {bad[0]} holds NaN or infinite values (training diverged); nothing was written")
     final = Path(path).expanduser()
-    if final.exists() and not overwrite:
-        raise BundleError(f"{str(final)!r} already exists; choose another folder or pass --overwrite to replace it")
     meta = bundle_meta(m, descriptors, s, model_reference, space, scorer_reference, templates)
     if train is not None:
-        meta["training"] = _jsonable(train.summary())
+        meta["training"] = jsonable(train.summary())
     if extra:
-        meta.update(_jsonable(dict(extra)))
+        meta.update(jsonable(dict(extra)))
     from safetensors.torch import save_file
 
-    with atomic_dir(final) as tmp:
-        save_file(m.state_dict(), str(tmp / WEIGHTS_FILE), metadata={"format": FORMAT, "format_version": str(FORMAT_VERSION)})
-        (tmp / META_FILE).write_text(json.dumps(meta, indent=2, allow_nan=False) + "\n", encoding="utf-8")
-        if selection is not None:
-            (tmp / SELECTION_FILE).write_text(json.dumps(_jsonable(dict(selection)), indent=2) + "\n", encoding="utf-8")
-        for name, src in (plots or {}).items():
-            shutil.copyfile(src, tmp / Path(name).name)
+    with folder_lock(final):  # one run per bundle; nothing but a bundle is replaced
+        if final.exists() and not overwrite:
+            raise BundleError(f"{str(final)!r} already exists; choose another folder or pass --overwrite to replace it")
+        check_replaceable(final, "bundle")
+        for stale in final.parent.glob(f".{final.name}{TEMP_MARK}*"):  # left by a killed run (we hold the lock)
+            shutil.rmtree(stale, ignore_errors=True)
+        with atomic_dir(final) as tmp:
+            save_file(m.state_dict(), str(tmp / WEIGHTS_FILE), metadata={"format": FORMAT, "format_version": str(FORMAT_VERSION)})
+            (tmp / META_FILE).write_text(json.dumps(meta, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+            if selection is not None:
+                (tmp / SELECTION_FILE).write_text(json.dumps(jsonable(dict(selection)), indent=2, allow_nan=False) + "\n",
+                                                  encoding="utf-8")
+            for name, src in (plots or {}).items():
+                shutil.copyfile(src, tmp / Path(name).name)
     return final
 
 
@@ -158,8 +152,8 @@ def bundle_meta(
         "ranges": {d: list(r) for d, r in ranges.items()},
         "range_percentiles": list(RANGE_PERCENTILES),
         "defaults": defaults,
-        "model": _jsonable(dict(model_reference)),
-        "scorer": _jsonable(dict(scorer_reference)) if scorer_reference is not None else None,
+        "model": jsonable(dict(model_reference)),
+        "scorer": jsonable(dict(scorer_reference)) if scorer_reference is not None else None,
         "weights_file": WEIGHTS_FILE,
     }
 
@@ -192,13 +186,12 @@ class Bundle:
     @cached_property
     def selection(self) -> dict[str, Any] | None:
         """The selection report, if the bundle has one."""
+        from semantify.schema import AnyValue, Map, read_checked
+
         p = self.path / SELECTION_FILE
         if not p.is_file():
             return None
-        try:
-            return json.loads(p.read_text(encoding="utf-8"))
-        except (OSError, json.JSONDecodeError) as exc:
-            raise BundleError(f"{p}: the selection report is damaged ({exc})") from None
+        return read_checked(p, Map(AnyValue()), BundleError, "retrain the bundle", "selection report")
 
     @cached_property
     def capabilities(self) -> dict[str, Any]:
@@ -285,39 +278,40 @@ def load_bundle(path: str | Path, model_path: str | Path | None = None) -> Bundl
     from safetensors import SafetensorError
     from safetensors.torch import load_file
 
+    from semantify.schema import bundle_meta as bundle_schema
+    from semantify.schema import read_checked
+
     folder = Path(path).expanduser()
+    recover(folder)  # a replacement killed half-way: the old bundle comes back
     meta_path = folder / META_FILE
     if not folder.is_dir():
         raise BundleError(f"no bundle at {str(folder)!r}; train one with `semantify train` or `semantify fit-model`")
     if not meta_path.is_file():
         raise BundleError(f"{str(folder)!r} is not a bundle (no {META_FILE}); point at a folder written by `semantify train`")
-    try:
-        meta = json.loads(meta_path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise BundleError(f"{meta_path} is damaged ({exc}); retrain the bundle") from None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise BundleError(f"{meta_path} is not a semantify bundle description (format is not {FORMAT!r})")
-    version = meta.get("format_version")
-    if not isinstance(version, int) or version > FORMAT_VERSION:
-        raise BundleError(
-            f"bundle {str(folder)!r} has format version {version}, newer than this semantify reads "
-            f"({FORMAT_VERSION}); upgrade semantify"
-        )
-    try:
-        descriptors = list(meta["descriptors"])
-        dim = int(meta["coefficient_dim"])
-        hidden = tuple(int(h) for h in meta.get("hidden", (800, 500)))
-        for key in ("ranges", "defaults", "space", "model"):
-            meta[key]  # noqa: B018 - presence check
-    except (KeyError, TypeError, ValueError) as exc:
-        raise BundleError(f"{meta_path} is missing or has a bad entry {exc}; retrain the bundle") from None
+    schema = bundle_schema(FORMAT_VERSION, f"bundle {str(folder)!r}", BundleError, "upgrade semantify")
+    meta = read_checked(meta_path, schema, BundleError, "retrain the bundle", "bundle description")
+    descriptors = list(meta["descriptors"])
+    dim = int(meta["coefficient_dim"])
+    hidden = tuple(int(h) for h in meta.get("hidden", (800, 500)))
     weights = folder / meta.get("weights_file", WEIGHTS_FILE)
     if not weights.is_file():
         raise BundleError(f"bundle {str(folder)!r} has no {weights.name}; it is incomplete, retrain it")
+    widths = [len(descriptors), *hidden, dim]
+    parameters = sum((a + 1) * b for a, b in zip(widths, widths[1:], strict=False))
+    if 4 * parameters > weights.stat().st_size:  # float32: checked before the network is built
+        raise BundleError(
+            f"{meta_path} describes a network of {parameters:,} weights but {weights.name} holds "
+            f"{weights.stat().st_size:,} bytes; the bundle is damaged, retrain it"
+        )
     try:
         state = load_file(str(weights))
     except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
         raise BundleError(f"{weights} is damaged ({exc}); retrain the bundle") from None
+    bad = [name for name, t in state.items() if t.is_floating_point() and not bool(t.isfinite().all())]
+    if bad:
+        raise BundleError(
+            f"{weights} holds NaN or infinite values (in {bad[0]}): its training diverged; retrain it with a lower --lr"
+        )
     network = build_network(len(descriptors), dim, hidden)
     try:
         network.load_state_dict(state, strict=True)

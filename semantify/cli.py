@@ -61,16 +61,31 @@ def fail(message: str, code: int = 2) -> None:
     raise typer.Exit(code)
 
 
+def usage_error_line(exc: Exception) -> str:
+    """A usage error (a bad option value, a missing argument) as one line pointing at the help."""
+    message = " ".join(exc.format_message().split()).rstrip(".")
+    ctx = getattr(exc, "ctx", None)
+    where = f"; see `{ctx.command_path} --help`" if ctx is not None else ""
+    return f"error: {message}{where}"
+
+
 def main() -> None:
     try:
         _add_commands()
-        app()
+        code = app(standalone_mode=False)
     except SemantifyError as exc:
         typer.echo(f"error: {exc}", err=True)
         sys.exit(2)
-    except KeyboardInterrupt:
+    except typer.TyperException as exc:  # a bad option value, a missing argument, an unknown command
+        if type(exc).__name__ == "NoArgsIsHelpError":  # `semantify` alone: the help, as always
+            exc.show()
+        else:
+            typer.echo(usage_error_line(exc), err=True)
+        sys.exit(2)
+    except (KeyboardInterrupt, typer.Abort):
         typer.echo("interrupted", err=True)
         sys.exit(130)
+    sys.exit(code if isinstance(code, int) else 0)
 
 
 if __name__ == "__main__":  # pragma: no cover

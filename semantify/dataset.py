@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import io
 import json
-import math
 import re
 import zipfile
 from collections.abc import Callable, Iterable, Sequence
@@ -38,6 +37,7 @@ import numpy as np
 from semantify.atomic import atomic_path, remove_stale_temps, write_json
 from semantify.atomic import copy_file as _copy_atomic
 from semantify.errors import DatasetError, InputError
+from semantify.folders import folder_lock
 from semantify.interfaces import DEFAULT_MARGIN, MorphableModel, Scorer, View
 
 FORMAT = "semantify-dataset"
@@ -88,14 +88,45 @@ def _remove_stale_temps(folder: Path) -> None:
     remove_stale_temps(folder / IMAGES)
 
 
-def shard_plan(samples: int, shard_size: int, shard: tuple[int, int] | None = None) -> list[range]:
-    """The sample ranges of the shard files a run is responsible for (all, or ``k % n == i``)."""
-    count = math.ceil(samples / shard_size)
-    ranges = [range(k * shard_size, min((k + 1) * shard_size, samples)) for k in range(count)]
-    if shard is None:
-        return ranges
-    i, n = shard
-    return [r for k, r in enumerate(ranges) if k % n == i]
+class ShardPlan:
+    """The shard files a run is responsible for (all, or ``k % n == i``), computed lazily.
+
+    A huge ``samples`` costs nothing until shards are made: ``len``, indexing, iteration and
+    :attr:`samples` are arithmetic, and :meth:`present` lists only the files in a folder.
+    """
+
+    def __init__(self, samples: int, shard_size: int, shard: tuple[int, int] | None = None):
+        self.total, self.size = int(samples), int(shard_size)
+        self.count = -(-self.total // self.size)
+        self.numbers = range(self.count) if shard is None else range(shard[0], self.count, shard[1])
+
+    def __len__(self) -> int:
+        return len(self.numbers)
+
+    def range_of(self, k: int) -> range:
+        return range(k * self.size, min((k + 1) * self.size, self.total))
+
+    def __getitem__(self, j: int) -> range:
+        return self.range_of(self.numbers[j])
+
+    def __iter__(self):
+        return (self.range_of(k) for k in self.numbers)
+
+    @property
+    def samples(self) -> int:
+        """Samples in the planned shards."""
+        full = len(self.numbers) * self.size
+        return full - (self.count * self.size - self.total if self.count - 1 in self.numbers else 0)
+
+    def present(self, folder: Path) -> set[int]:
+        """Numbers of the planned shards whose files are already in ``folder``."""
+        found = {int(m.group(1)) for p in folder.iterdir() if (m := SHARD_RE.match(p.name))} if folder.is_dir() else set()
+        return {k for k in found if k in self.numbers}
+
+
+def shard_plan(samples: int, shard_size: int, shard: tuple[int, int] | None = None) -> ShardPlan:
+    """The sample ranges of the shard files a run is responsible for (see :class:`ShardPlan`)."""
+    return ShardPlan(samples, shard_size, shard)
 
 
 def parse_shard(text: str | None) -> tuple[int, int] | None:
@@ -145,7 +176,7 @@ class Dataset:
     def _arrays(self) -> dict[str, np.ndarray]:
         coeffs, embs, idx = [], [], []
         for f in self.shard_files:
-            c, e, i = _read_shard(f)
+            c, e, i = _read_shard(f, self.manifest)
             coeffs.append(c)
             embs.append(e)
             idx.append(i)
@@ -208,8 +239,8 @@ class Dataset:
 
     @property
     def complete(self) -> bool:
-        expected = {shard_name(k) for k in range(len(shard_plan(int(self.manifest["samples"]), int(self.manifest["shard_size"]))))}
-        return expected <= {f.name for f in self.shard_files}
+        plan = shard_plan(self.manifest["samples"], self.manifest["shard_size"])
+        return len({k for f in self.shard_files if (m := SHARD_RE.match(f.name)) and (k := int(m.group(1))) < plan.count}) == plan.count
 
     @property
     def contact_sheet(self) -> Path | None:
@@ -255,18 +286,39 @@ class Dataset:
         return np.asarray(out, np.float32)
 
 
-def _read_shard(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _read_shard(path: Path, manifest: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A shard's arrays, checked against the manifest (dimensions, sample indices); NaN scores are
+    reported later, naming the descriptor they spoil."""
+    from semantify.modelfiles import read_npz_arrays
+
     fix = "delete it and run the same `semantify generate` command again to redo it"
     try:
-        with np.load(path, allow_pickle=False) as data:
-            c = np.asarray(data["coefficients"], np.float32)
-            e = np.asarray(data["embeddings"], np.float32)
-            i = np.asarray(data["indices"], np.int64)
-    except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as exc:
-        raise DatasetError(f"shard {path} is damaged ({exc}); {fix}") from None
+        arrays = read_npz_arrays(path, str(path), DatasetError)
+    except DatasetError as exc:
+        raise DatasetError(f"shard {path} is damaged ({str(exc).removeprefix(str(path)).strip(' :')}); {fix}") from None
+    missing = [k for k in ("coefficients", "embeddings", "indices") if k not in arrays]
+    if missing:
+        raise DatasetError(f"shard {path} is damaged (it lacks {missing[0]}); {fix}")
+    c, e, i = arrays["coefficients"], arrays["embeddings"], arrays["indices"]
+    dim = manifest["sampler"]["dim"]
+    views = len(manifest.get("embedding_views") or manifest.get("views") or ()) or None
+    k = int(SHARD_RE.match(path.name).group(1)) if SHARD_RE.match(path.name) else None
+    size = manifest["shard_size"]
+    expected = None if k is None else range(k * size, min((k + 1) * size, manifest["samples"]))
+    problem = None
     if c.ndim != 2 or e.ndim != 3 or i.ndim != 1 or not len(c) == len(e) == len(i):
-        raise DatasetError(f"shard {path} has inconsistent arrays; {fix}")
-    return c, e, i
+        problem = "its arrays do not agree in shape"
+    elif c.shape[1] != dim:
+        problem = f"it holds {c.shape[1]} coefficients per sample, the dataset's {manifest['space']!r} space has {dim}"
+    elif views is not None and e.shape[1] != views:
+        problem = f"it holds {e.shape[1]} embeddings per sample, the dataset has {views} views"
+    elif manifest.get("embedding_dim") not in (None, e.shape[2]):
+        problem = f"its embeddings have {e.shape[2]} values, the dataset's have {manifest['embedding_dim']}"
+    elif i.dtype.kind not in "iu" or (expected is not None and not np.array_equal(i, np.arange(expected.start, expected.stop))):
+        problem = f"it does not hold samples {expected.start}..{expected.stop - 1}" if expected else "its indices are not integers"
+    if problem:
+        raise DatasetError(f"shard {path} does not belong to this dataset: {problem}; {fix}")
+    return c.astype(np.float32, copy=False), e.astype(np.float32, copy=False), i.astype(np.int64, copy=False)
 
 
 def _read_manifest(folder: Path) -> dict[str, Any]:
@@ -277,18 +329,10 @@ def _read_manifest(folder: Path) -> dict[str, Any]:
         raise DatasetError(
             f"{folder} is not a dataset (no {MANIFEST}); make one with `semantify generate --out {folder}`"
         )
-    try:
-        manifest = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as exc:
-        raise DatasetError(f"{path} is damaged ({exc}); generate the dataset again into a new folder") from None
-    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
-        raise DatasetError(f"{path} is not a semantify dataset manifest; point to a folder made by `semantify generate`")
-    version = manifest.get("format_version")
-    if not isinstance(version, int) or version > FORMAT_VERSION:
-        raise DatasetError(
-            f"{folder} has dataset format {version}, newer than this semantify reads ({FORMAT_VERSION}); upgrade semantify"
-        )
-    return manifest
+    from semantify.schema import dataset_manifest, read_checked
+
+    schema = dataset_manifest(FORMAT_VERSION, str(path), DatasetError, "upgrade semantify")
+    return read_checked(path, schema, DatasetError, "generate the dataset again into a new folder", "dataset manifest")
 
 
 def _shard_files(folder: Path) -> list[Path]:
@@ -367,28 +411,35 @@ def merge_datasets(sources: Sequence[str | Path], out: str | Path) -> Dataset:
             raise DatasetError(f"{f} was made with other settings than {folders[0]} ({diff}); merge only parts of one run")
     base["shard"] = None
     base["embedding_dim"] = next((m["embedding_dim"] for m in manifests if m.get("embedding_dim") is not None), None)
-    out = Path(out).expanduser()
-    base = _prepare_folder(out, base)
-    if base.get("embedding_dim") is not None:
-        write_json_atomic(out / MANIFEST, base)
-
     chosen: dict[str, Path] = {}
-    for folder in folders:
+    for folder in folders:  # every shard is checked before anything is written
         for shard in _shard_files(folder):
             if shard.name in chosen:
-                if not _same_samples(chosen[shard.name], shard):
+                if not _same_samples(chosen[shard.name], shard, base):
                     raise DatasetError(
                         f"{shard.name} differs between {chosen[shard.name].parent} and {folder}; "
                         "they are not parts of one run"
                     )
                 continue
+            _read_shard(shard, base)
             chosen[shard.name] = shard
+    out = Path(out).expanduser()
+    with folder_lock(out):
+        _merge_into(out, base, chosen, folders, manifests)
+    return open_dataset(out)
+
+
+def _merge_into(out: Path, base: dict[str, Any], chosen: dict[str, Path], folders: list[Path],
+                manifests: list[dict[str, Any]]) -> None:
+    base = _prepare_folder(out, base)
+    if base.get("embedding_dim") is not None:
+        write_json_atomic(out / MANIFEST, base)
     for name, src in sorted(chosen.items()):
         dst = out / name
         if dst.exists():
             if dst.resolve() == src.resolve():
                 continue
-            if not _same_samples(dst, src):
+            if not _same_samples(dst, src, base):
                 raise DatasetError(f"{dst} differs from {src}; merge into a new --out folder")
             continue
         _copy_atomic(src, dst)
@@ -404,12 +455,11 @@ def merge_datasets(sources: Sequence[str | Path], out: str | Path) -> Dataset:
             for png in images.glob("*.png"):
                 if not (out / IMAGES / png.name).exists():
                     _copy_atomic(png, out / IMAGES / png.name)
-    return open_dataset(out)
 
 
-def _same_samples(a: Path, b: Path) -> bool:
-    ca, ea, ia = _read_shard(a)
-    cb, eb, ib = _read_shard(b)
+def _same_samples(a: Path, b: Path, manifest: dict[str, Any]) -> bool:
+    ca, ea, ia = _read_shard(a, manifest)
+    cb, eb, ib = _read_shard(b, manifest)
     return np.array_equal(ia, ib) and np.array_equal(ca, cb) and np.allclose(ea, eb, atol=1e-5)
 
 

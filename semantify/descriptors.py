@@ -8,7 +8,7 @@ Wherever a preset name is accepted, a path to such a file works too.
 
 from __future__ import annotations
 
-import json
+import re
 from pathlib import Path
 
 from semantify.errors import DescriptorSetError, UnknownNameError
@@ -17,27 +17,34 @@ from semantify.interfaces import DescriptorSet
 
 def read_descriptor_file(path: str | Path) -> DescriptorSet:
     """Read a text or JSON descriptor file; problems raise :class:`DescriptorSetError` naming the line."""
+    from semantify.schema import DESCRIPTOR_SET, invisible_character, read_json, validate
+
     path = Path(path).expanduser()
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise DescriptorSetError(f"descriptor file {str(path)!r} does not exist") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DescriptorSetError(f"cannot read descriptor file {str(path)!r}: {exc}") from None
+    fix = "fix the file (one descriptor a line, or a JSON list)"
     if path.suffix.lower() == ".json":
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise DescriptorSetError(f"descriptor file {str(path)!r} is not valid JSON: {exc}") from None
+        data = read_json(path, DescriptorSetError, fix, "descriptor file")
         if isinstance(data, list):
             data = {"descriptors": data}
         if not isinstance(data, dict):
             raise DescriptorSetError(f"descriptor file {str(path)!r} must hold an object or a list")
+        data = validate(data, DESCRIPTOR_SET, str(path), DescriptorSetError, fix)
         return DescriptorSet.from_json(data, name=data.get("name") or path.stem)
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except FileNotFoundError:
+        raise DescriptorSetError(f"descriptor file {str(path)!r} does not exist") from None
+    except UnicodeDecodeError as exc:
+        raise DescriptorSetError(f"descriptor file {str(path)!r} is not UTF-8 text (invalid byte at offset {exc.start})") from None
+    except OSError as exc:
+        raise DescriptorSetError(f"cannot read descriptor file {str(path)!r}: {exc.strerror or exc}") from None
     words: list[str] = []
     lines: dict[str, int] = {}
-    for number, raw in enumerate(text.splitlines(), start=1):
-        word = " ".join(raw.split("#", 1)[0].split())
+    for number, raw in enumerate(text.removeprefix("\ufeff").split("\n"), start=1):
+        line = raw.removesuffix("\r").split("#", 1)[0]
+        bad = invisible_character(line.replace("\t", " "))
+        if bad is not None:
+            raise DescriptorSetError(f"{path}:{number}: {line.strip()!r} holds {bad}; write printable text only")
+        word = " ".join(line.split())
         if not word:
             continue
         key = word.lower()
@@ -72,8 +79,21 @@ def get_descriptor_set(name_or_path: str) -> DescriptorSet:
 
 
 def parse_descriptor_list(value: str) -> DescriptorSet:
-    """A preset, a file, or a comma-separated list typed on the command line."""
+    """A preset, a file, a comma-separated list, or one descriptor typed on the command line.
+
+    A single word that is neither a preset nor a file is that one descriptor (``tall``), unless
+    it is close to a preset's name (a typo of ``smplx-male`` is an error that suggests it).
+    """
+    import difflib
+
+    from semantify.plugins import registry
+
+    def clean(word: str) -> str:  # runs of spaces become one; invisible characters stay (and are refused)
+        return re.sub(r"[ \t]+", " ", word).strip(" \t")
+
     if "," in value and not looks_like_path(value):
-        words = tuple(" ".join(w.split()) for w in value.split(","))
-        return DescriptorSet(name="command line", descriptors=words)
-    return get_descriptor_set(value)
+        return DescriptorSet(name="command line", descriptors=tuple(clean(w) for w in value.split(",")))
+    presets = registry("descriptor_set")
+    if value in presets or looks_like_path(value) or difflib.get_close_matches(value, presets.names(), n=1, cutoff=0.8):
+        return get_descriptor_set(value)
+    return DescriptorSet(name="command line", descriptors=(clean(value),))

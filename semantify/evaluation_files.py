@@ -20,6 +20,10 @@ def heatmap_colors(delta: np.ndarray, cmap: str = "YlOrRd") -> np.ndarray:
     return (colors * 255).round().astype(np.uint8)
 
 
+#: the coverage heatmap draws at most this many descriptors (one column, and one render, each)
+HEATMAP_MAX = 24
+
+
 def write_heatmap(
     path: str | Path,
     model: Any,
@@ -76,22 +80,35 @@ def write_heatmap(
 
 
 def write_report(report: EvaluationReport, out: str | Path, model: Any = None, renderer: Any = None) -> EvaluationReport:
-    """Write ``evaluation.json`` and ``coverage.png`` into ``out`` (replacing earlier ones)."""
-    from semantify.atomic import write_json
-    from semantify.errors import SemantifyError
+    """Write ``evaluation.json`` and ``coverage.png`` into ``out`` (replacing earlier ones; ``out``
+    must be new, empty, or an evaluation folder)."""
+    from semantify.folders import check_replaceable, folder_lock
 
     out = Path(out).expanduser()
-    out.mkdir(parents=True, exist_ok=True)
+    with folder_lock(out):
+        check_replaceable(out, "evaluation", "evaluate --out")  # never over a user's folder
+        out.mkdir(parents=True, exist_ok=True)
+        return _write_report(report, out, model, renderer)
+
+
+def _write_report(report: EvaluationReport, out: Path, model: Any, renderer: Any) -> EvaluationReport:
+    from semantify.atomic import write_json
+    from semantify.errors import SemantifyError
+    from semantify.schema import jsonable
+
     delta = report.delta
     if delta is not None and model is not None:
+        names = list(report.coverage.descriptors)
+        if len(names) > HEATMAP_MAX:  # the figure grows by a column per descriptor: draw the first ones
+            delta, names = delta[:HEATMAP_MAX], names[:HEATMAP_MAX]
+            report.notes.append(f"coverage.png shows the first {HEATMAP_MAX} of {len(report.coverage.descriptors)} descriptors")
         try:
-            png = write_heatmap(out / "coverage.png", model, delta, report.coverage.descriptors,
-                                report.coverage.theta, renderer=renderer)
+            png = write_heatmap(out / "coverage.png", model, delta, names, report.coverage.theta, renderer=renderer)
             report.files["heatmap"] = str(png)
         except SemantifyError as exc:
             report.notes.append(f"no heatmap: {exc}")
     report.files["json"] = str(out / "evaluation.json")
-    write_json(out / "evaluation.json", report.to_json(), overwrite=True)
+    write_json(out / "evaluation.json", jsonable(report.to_json()), overwrite=True)  # no value: null
     return report
 
 

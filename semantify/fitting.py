@@ -4,7 +4,6 @@ evaluation, and the bundle. No printing; the CLI (``semantify.commands.fit``) sh
 
 from __future__ import annotations
 
-import json
 import tempfile
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -35,17 +34,19 @@ SELECTION_DEFAULTS: dict[str, Any] = {
 # --------------------------------------------------------------------------------------------
 # Library: descriptors for a dataset
 # --------------------------------------------------------------------------------------------
-def read_selection_report(path: Path) -> list[str] | None:
-    """The ``selected`` list of a ``selection.json``, or None if ``path`` is not such a report."""
+def read_selection_report(path: Path) -> dict[str, Any] | None:
+    """A checked ``selection.json`` (its ``selected`` words, ``templates``...), or None if
+    ``path`` is not such a report (another JSON file, e.g. a descriptor list, is not one)."""
+    from semantify.errors import SelectionError
+    from semantify.schema import read_json, selection_report, validate
+
     if path.suffix.lower() != ".json" or not path.is_file():
         return None
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError):
+    fix = "run `semantify select` again to rewrite it"
+    data = read_json(path, SelectionError, fix, "selection report")
+    if not isinstance(data, dict) or data.get("format") != "semantify-selection":
         return None
-    if isinstance(data, dict) and data.get("format") == "semantify-selection":
-        return [str(w) for w in data.get("selected", [])]
-    return None
+    return validate(data, selection_report(str(path), SelectionError), str(path), SelectionError, fix)
 
 
 def default_descriptor_set(dataset: Dataset) -> DescriptorSet:
@@ -88,8 +89,9 @@ def resolve_descriptors(dataset: Dataset, spec: str | None) -> DescriptorSet:
 
     if spec is None:
         return default_descriptor_set(dataset)
-    selected = read_selection_report(Path(spec).expanduser())
-    if selected is not None:
+    report = read_selection_report(Path(spec).expanduser())
+    if report is not None:
+        selected = report["selected"]
         if not selected:
             raise DescriptorSetError(f"selection report {spec!r} selected no descriptors")
         return DescriptorSet(name=f"selection {spec}", descriptors=tuple(selected))
@@ -226,6 +228,7 @@ def run_training(
     its plots. Returns the bundle path and the evaluation (see :func:`evaluate`).
     """
     from semantify.bundle import save_bundle
+    from semantify.folders import check_replaceable
     from semantify.mapper import train_mapper
 
     check_dataset(dataset)
@@ -235,6 +238,7 @@ def run_training(
     out = Path(out).expanduser()
     if out.exists() and not overwrite:  # fail before training, not after
         raise BundleError(f"{str(out)!r} already exists; choose another --out or pass --overwrite to replace it")
+    check_replaceable(out, "bundle")  # --overwrite replaces a bundle, never a dataset or a user's folder
     scores = dataset_scores(dataset, words, templates)
     model = dataset.model(model_path)
     t0 = time.perf_counter()
@@ -249,7 +253,7 @@ def run_training(
     with tempfile.TemporaryDirectory() as tmp:
         if isinstance(selection, (str, Path)):  # a selection.json written by `semantify select`
             report_path = Path(selection)
-            report = json.loads(report_path.read_text(encoding="utf-8"))
+            report = read_selection_report(report_path)
             plots = {p.name: p for p in report_path.parent.glob("*.png") if p.name in ("correlation.png", "clusters.png")}
         elif selection is not None:
             files = selection.write(tmp)
@@ -326,13 +330,19 @@ def fit_model(
     :param paper_defaults: train with the paper's 50 epochs, batch 1500, lr 1e-4 instead
     :param overwrite: replace ``out/bundle``; the dataset is always reused when its settings match
     """
+    from semantify.folders import check_replaceable
     from semantify.generation import generate
+    from semantify.mapper import check_training_settings
 
     progress = progress or FitProgress()
     out = Path(out).expanduser()
     bundle_dir = out / "bundle"
     if bundle_dir.exists() and not overwrite:  # fail before hours of generation, not after
         raise BundleError(f"{bundle_dir} already exists; pass --overwrite to replace it (the dataset is reused)")
+    check_replaceable(bundle_dir, "bundle")  # --overwrite replaces a bundle, never a user's folder
+    if paper_defaults:
+        epochs, batch_size, lr = PAPER_EPOCHS, PAPER_BATCH_SIZE, PAPER_LR
+    check_training_settings(epochs, batch_size, lr)
     seed = int(generate_options.get("seed", 0))
     t0 = time.perf_counter()
     dataset = generate(out / "dataset", **{**generate_options, "progress": progress.generating})
@@ -343,8 +353,6 @@ def fit_model(
         k_range=k_range, seed=seed, use_wordnet=use_wordnet, progress=progress.selecting,
     )
     progress.selected(selection)
-    if paper_defaults:
-        epochs, batch_size, lr = PAPER_EPOCHS, PAPER_BATCH_SIZE, PAPER_LR
     path, metrics = run_training(
         dataset, selection.selected, bundle_dir, templates=descriptor_set.templates, epochs=epochs,
         batch_size=batch_size, lr=lr, hidden=hidden, seed=seed, selection=selection, overwrite=overwrite,

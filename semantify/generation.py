@@ -34,6 +34,7 @@ from semantify.dataset import (
     write_npz_atomic,
 )
 from semantify.errors import InputError
+from semantify.folders import folder_lock
 from semantify.interfaces import DEFAULT_MARGIN, MorphableModel, Renderer, Scorer, View
 from semantify.render import DEFAULT_RENDERER
 from semantify.scoring import DEFAULT_SCORER
@@ -124,14 +125,17 @@ def generate_dataset(
     """
     from semantify.plugins import build
     from semantify.render import parse_views
+    from semantify.schema import MAX_IMAGE_SIZE, MAX_SAMPLES
 
     samples, size, batch_size, shard_size = int(samples), int(size), int(batch_size), int(shard_size)
-    if samples < 1:
-        raise InputError("--samples must be at least 1")
-    if size < 16:
-        raise InputError("--size must be at least 16 pixels")
+    if not 1 <= samples <= MAX_SAMPLES:
+        raise InputError(f"--samples must be from 1 to {MAX_SAMPLES:,}, not {samples:,}")
+    if not 16 <= size <= MAX_IMAGE_SIZE:
+        raise InputError(f"--size must be from 16 to {MAX_IMAGE_SIZE} pixels, not {size:,}")
     if batch_size < 1 or shard_size < 1:
         raise InputError("--batch-size must be at least 1")
+    if int(seed) < 0:
+        raise InputError(f"--seed must be a whole number of at least 0, not {seed}")
     shard = _check_shard(shard)
     space = space or model.default_space
     if space not in model.spaces:
@@ -157,11 +161,11 @@ def generate_dataset(
         model, space, view_list, renderer if scorer.needs_images else None, scorer,
         samples=samples, size=size, seed=seed, shard_size=shard_size, shard=shard, margin=margin,
     )
-    manifest = _prepare_folder(out, manifest)
-
     try:
-        _run(out, model, space, view_list, renderer, picture_renderer, scorer, manifest,
-             batch_size=batch_size, save_images=save_images, progress=progress)
+        with folder_lock(out):  # one run per folder: a second one is told which process writes it
+            manifest = _prepare_folder(out, manifest)
+            _run(out, model, space, view_list, renderer, picture_renderer, scorer, manifest,
+                 batch_size=batch_size, save_images=save_images, progress=progress)
     finally:
         if own_renderer and renderer is not None:
             renderer.close()
@@ -218,10 +222,11 @@ def _run(out, model, space, views, renderer, picture_renderer, scorer, manifest,
     from semantify.render import model_cameras
 
     plan = shard_plan(manifest["samples"], manifest["shard_size"], _check_shard(manifest["shard"]))
-    total = sum(len(r) for r in plan)
+    total = plan.samples
     shard_size = manifest["shard_size"]
-    todo = [r for r in plan if not (out / shard_name(r.start // shard_size)).exists()]
-    done = total - sum(len(r) for r in todo)
+    present = plan.present(out)
+    todo = (r for r in plan if r.start // shard_size not in present)  # lazy: --samples may be huge
+    done = sum(len(plan.range_of(k)) for k in present)
     if progress is not None:
         progress(done, total)
     sampler, seed = model.spaces[space].sampler, manifest["seed"]
@@ -231,7 +236,7 @@ def _run(out, model, space, views, renderer, picture_renderer, scorer, manifest,
         return picture_renderer.render(vertices, model.faces, cameras, manifest["size"], model.vertex_colors)
 
     sheet = _ContactSheet(out / CONTACT_SHEET, plan[0] if plan else range(0))
-    if sheet.needed and sheet.shard not in todo:  # resumed after the sheet's shard was done: draw it again
+    if sheet.needed and sheet.shard.start // shard_size in present:  # resumed after its shard was done: draw again
         sheet.write(draw(model.vertices_array(**{space: sampler.sample(np.asarray(sheet.indices), seed)})))
     images_dir = out / IMAGES if save_images else None
     if images_dir is not None:
@@ -243,7 +248,7 @@ def _run(out, model, space, views, renderer, picture_renderer, scorer, manifest,
         for b0 in range(0, len(indices), batch_size):
             batch = slice(b0, b0 + batch_size)
             embeddings.append(_embed_batch(model, space, coeffs[batch], indices[batch], scorer, draw,
-                                           sheet if r is sheet.shard else None, images_dir, views))
+                                           sheet if r == sheet.shard else None, images_dir, views))
             done += len(indices[batch])
             if progress is not None:
                 progress(done, total)
@@ -251,7 +256,7 @@ def _run(out, model, space, views, renderer, picture_renderer, scorer, manifest,
         if manifest.get("embedding_dim") is None:
             manifest["embedding_dim"] = int(emb_all.shape[-1])
             write_json_atomic(out / MANIFEST, manifest)
-        if sheet.needed and r is sheet.shard:
+        if sheet.needed and r == sheet.shard:
             sheet.write()
         write_npz_atomic(
             out / shard_name(r.start // shard_size),

@@ -341,9 +341,14 @@ class DescriptorSet:
         if not self.descriptors:
             raise DescriptorSetError(f"{where} is empty; give at least one descriptor")
         seen: dict[str, int] = {}
+        from semantify.schema import invisible_character
+
         for i, word in enumerate(self.descriptors):
             if not isinstance(word, str) or not word.strip():
                 raise DescriptorSetError(f"{where}: entry {i + 1} is blank; remove it")
+            bad = invisible_character(word)
+            if bad is not None:
+                raise DescriptorSetError(f"{where}: entry {i + 1} {word!r} holds {bad}; write printable text only")
             if word != word.strip():
                 raise DescriptorSetError(f"{where}: {word!r} has surrounding spaces; remove them")
             key = word.lower()

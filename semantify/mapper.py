@@ -180,6 +180,16 @@ def check_training_inputs(scores: np.ndarray, coefficients: np.ndarray) -> tuple
     return s, c
 
 
+def check_training_settings(epochs: int, batch_size: int, lr: float) -> None:
+    """One-line :class:`InputError` for an epoch count, batch size or learning rate that cannot train."""
+    if epochs < 1:
+        raise InputError(f"--epochs must be at least 1, not {epochs}")
+    if batch_size < 1:
+        raise InputError(f"--batch-size must be at least 1, not {batch_size}")
+    if not 0 < lr < math.inf:
+        raise InputError(f"--lr must be a positive finite number, not {lr} (the paper's is 1e-4)")
+
+
 def train_mapper(
     scores: np.ndarray,
     coefficients: np.ndarray,
@@ -200,8 +210,7 @@ def train_mapper(
     import torch
 
     s, c = check_training_inputs(scores, coefficients)
-    if epochs < 1 or batch_size < 1 or not lr > 0:
-        raise InputError(f"epochs, batch size and lr must be positive (got {epochs}, {batch_size}, {lr})")
+    check_training_settings(epochs, batch_size, lr)
     train_idx, val_idx = split_indices(len(s), val_fraction, seed)
     s_tr, c_tr = s[train_idx], c[train_idx]
     coef_mean = c_tr.mean(0) if standardize_outputs else np.zeros(c.shape[1], np.float32)
@@ -253,6 +262,11 @@ def _fit(net, xs, ys, xv, yv, *, epochs, batch_size, lr, generator, progress) ->
         with torch.no_grad():
             val_loss = float(torch.mean((net.forward_normalised(xv) - yv) ** 2)) if len(xv) else math.nan
         record = {"epoch": epoch, "train_loss": total / len(xs), "val_loss": val_loss}
+        if not math.isfinite(record["train_loss"]) or not all(bool(p.isfinite().all()) for p in net.parameters()):
+            raise InputError(
+                f"training diverged at epoch {epoch} (loss {record['train_loss']:.3g}); lower --lr "
+                f"(it was {lr:g}; the paper's is 1e-4) and train again"
+            )
         history.append(record)
         if progress is not None:
             progress(epoch, epochs, record)

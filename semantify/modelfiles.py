@@ -208,12 +208,6 @@ def file_hash(*paths: str | Path, length: int = 16) -> str:
 
 
 def _read(path: Path, size: int = -1) -> bytes:
-    try:
-        with open(path, "rb") as fh:
-            return fh.read(size)
-    except FileNotFoundError:
-        raise ModelFileError(f"{path} does not exist") from None
-    except IsADirectoryError:
-        raise ModelFileError(f"{path} is a folder, not a model file") from None
-    except OSError as exc:
-        raise ModelFileError(f"cannot read {path}: {exc.strerror or exc}") from None
+    from semantify.schema import read_bytes
+
+    return read_bytes(path, ModelFileError, "model file", size)

@@ -69,7 +69,8 @@ def dataset_facts(bundle: Any) -> dict[str, Any]:
     """What the bundle records of its dataset (``views``, ``size``, ``renderer``, ``camera``), if anything:
     ``mapper.json`` under ``"dataset"`` (or at its top level), else the manifest of the dataset
     at ``mapper.json``'s ``dataset.path`` when it is still there."""
-    import json
+    from semantify.errors import BundleError, SemantifyError
+    from semantify.schema import DATASET_FACTS, read_json, validate
 
     meta = getattr(bundle, "meta", {}) or {}
     facts: dict[str, Any] = {}
@@ -78,13 +79,19 @@ def dataset_facts(bundle: Any) -> dict[str, Any]:
     sources: list[Any] = [meta, dataset]
     if manifest_path is not None and manifest_path.is_file():  # the dataset is still where it was made
         try:
-            sources.insert(1, json.loads(manifest_path.read_text(encoding="utf-8")))
-        except (OSError, ValueError):
-            pass
+            manifest = read_json(manifest_path, BundleError, "")
+            sources.insert(1, validate(_facts_of(manifest), DATASET_FACTS, str(manifest_path), BundleError, ""))
+        except SemantifyError:
+            pass  # a damaged manifest: the bundle's own record is used
     for source in sources:
         if isinstance(source, dict):
-            facts.update({k: source[k] for k in ("views", "size", "renderer", "camera") if source.get(k)})
-    return facts
+            facts.update(_facts_of(source))
+    where = f"{getattr(bundle, 'path', 'the bundle')}/mapper.json"
+    return validate(facts, DATASET_FACTS, where, BundleError, "retrain the bundle")
+
+
+def _facts_of(source: Any) -> dict[str, Any]:
+    return {k: source[k] for k in ("views", "size", "renderer", "camera") if source.get(k)} if isinstance(source, dict) else {}
 
 
 def facts_views(facts: dict[str, Any]) -> list:

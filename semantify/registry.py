@@ -13,7 +13,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
-from semantify.errors import DuplicateNameError, UnknownNameError
+from semantify.errors import DuplicateNameError, InputError, UnknownNameError
 
 
 @dataclass(frozen=True)
@@ -74,8 +74,11 @@ class Registry:
         return f"unknown {self.kind} {name!r}{hint}; available: {available}"
 
     def create(self, name: str, /, **options: Any) -> Any:
-        """Call the factory registered as ``name`` with ``options``."""
-        return self.entry(name).factory(**options)
+        """Call the factory registered as ``name`` with ``options``; an option the factory does
+        not take is an :class:`InputError` listing those it takes (``--gender`` for the toy)."""
+        entry = self.entry(name)
+        check_options(self.kind, name, entry.factory, options)
+        return entry.factory(**options)
 
     def names(self, pattern: str | None = None) -> list[str]:
         """Sorted names, optionally filtered by a glob such as ``"smpl*"``."""
@@ -92,3 +95,21 @@ class Registry:
 
     def __len__(self) -> int:
         return len(self._entries)
+
+
+def check_options(kind: str, name: str, factory: Callable[..., Any], options: dict[str, Any]) -> None:
+    """Raise :class:`InputError` for options ``factory``'s signature has no parameter for."""
+    import inspect
+
+    try:
+        params = inspect.signature(factory).parameters.values()
+    except (TypeError, ValueError):  # a builtin or C callable: let it decide
+        return
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params):
+        return  # it takes anything (and may reject what it does not know itself)
+    known = [p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+    unknown = [k for k in options if k not in known]
+    if unknown:
+        flag = "--" + unknown[0].replace("_", "-")
+        takes = ", ".join(k for k in known if k != "model_path") or "none"
+        raise InputError(f"{kind} {name!r} has no option {unknown[0]!r} ({flag}); its options: {takes}")

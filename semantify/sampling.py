@@ -13,6 +13,10 @@ import numpy as np
 
 def sample_rngs(indices: Sequence[int] | np.ndarray, seed: int) -> list[np.random.Generator]:
     """One generator per sample index, keyed on ``(seed, index)``."""
+    from semantify.errors import InputError
+
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or int(seed) < 0:
+        raise InputError(f"the seed must be a whole number of at least 0, not {seed!r}; pass e.g. --seed 0")
     return [np.random.default_rng(np.random.SeedSequence([int(seed), int(i)])) for i in indices]
 
 

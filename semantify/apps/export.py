@@ -153,13 +153,15 @@ def write_mesh(
     colors: np.ndarray | None = None,
     overwrite: bool = False,
 ) -> Path:
-    """Write a mesh (format from the suffix: .obj, .ply, .glb) atomically."""
+    """Write a mesh (format from the suffix: .obj, .ply, .glb) atomically; NaN vertices are an error."""
     fmt = mesh_format(path)
+    if not np.isfinite(np.asarray(vertices, np.float64)).all():
+        raise InputError(f"the mesh for {str(path)!r} has NaN or infinite vertices (a damaged bundle?); nothing was written")
     return write_bytes(Path(path), mesh_bytes(vertices, faces, fmt, colors), overwrite)
 
 
 def write_json(path: str | Path, document: Mapping[str, Any], overwrite: bool = False) -> Path:
-    """Write a JSON document atomically (an existing file only with ``overwrite``)."""
+    """Write a JSON document atomically (an existing file only with ``overwrite``; NaN is an error)."""
     return _write_json(path, document, overwrite)
 
 
@@ -230,6 +232,8 @@ def export_mesh(
     mesh_format(out)
     params_path = parameters_path(out)
     for p in (out, params_path):
+        if p.is_dir():  # --force replaces files, never a folder
+            raise InputError(f"{str(p)!r} is a folder; give --out a file name, e.g. {str(out / 'body.glb')!r}")
         if p.exists() and not overwrite:
             raise InputError(f"{str(p)!r} already exists; choose another name or pass --force to replace it")
     full, coefficients = resolve_coefficients(bundle, values, raw)

@@ -6,7 +6,6 @@ show progress and print what happened.
 
 from __future__ import annotations
 
-import json
 from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
@@ -52,6 +51,7 @@ from semantify.fitting import (
     run_selection,
     run_training,
 )
+from semantify.mapper import check_training_settings
 
 if TYPE_CHECKING:  # pragma: no cover
     from semantify.selection import SelectionResult
@@ -171,7 +171,7 @@ def select_command(
     threshold: ThresholdOpt = SELECTION_DEFAULTS["threshold"],
     k_range: KRangeOpt = SELECTION_DEFAULTS["k_range"],
     wordnet: WordnetOpt = SELECTION_DEFAULTS["use_wordnet"],
-    seed: Annotated[int, typer.Option("--seed", help="Seed of K-means.")] = 0,
+    seed: Annotated[int, typer.Option("--seed", min=0, max=2**32 - 1, help="Seed of K-means.")] = 0,
     out: Annotated[Path | None, typer.Option("--out", "-o", help="Folder for selection.json and the plots (default: DATASET/selection).")] = None,
     model_path: ModelPathOpt = None,
 ) -> None:
@@ -197,7 +197,7 @@ def train_command(
     batch_size: Annotated[int, typer.Option("--batch-size", "--train-batch-size", min=1, help="Training batch size.", rich_help_panel=PANEL_TRAIN)] = PAPER_BATCH_SIZE,
     lr: LrOpt = PAPER_LR,
     hidden: HiddenOpt = "800,500",
-    seed: Annotated[int, typer.Option("--seed", help="Seed of the split and the weights.")] = 0,
+    seed: Annotated[int, typer.Option("--seed", min=0, max=2**32 - 1, help="Seed of the split and the weights.")] = 0,
     model_path: ModelPathOpt = None,
     overwrite: OverwriteOpt = False,
 ) -> None:
@@ -206,12 +206,12 @@ def train_command(
 
     ds = open_dataset(dataset, model_path=model_path)
     dset = resolve_descriptors(ds, descriptors)
-    report = Path(descriptors).expanduser()
-    selection = report if read_selection_report(report) is not None else None
-    templates = dset.templates
-    if selection is not None:
-        templates = tuple(json.loads(report.read_text(encoding="utf-8")).get("templates", ()))
+    report_path = Path(descriptors).expanduser()
+    report = read_selection_report(report_path)
+    selection = report_path if report is not None else None
+    templates = dset.templates if report is None else tuple(report.get("templates", ()))
     check_vocabulary(ds, dset.descriptors)  # a word the scorer cannot score fails before the bar starts
+    check_training_settings(epochs, batch_size, lr)
     bar, progress = _train_progress(epochs)
     with bar:
         path, metrics = run_training(ds, dset.descriptors, out, templates=templates, epochs=epochs,

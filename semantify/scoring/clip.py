@@ -19,7 +19,6 @@ Offline and not cached, one :class:`~semantify.errors.ScorerError` says how to p
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 import socket
 from collections.abc import Sequence
@@ -115,10 +114,9 @@ class ClipScorer(Scorer):
             path = Path(arg).expanduser()
             if not path.is_file():
                 raise ScorerError(f"CLIP model config {path} does not exist; pass an open_clip model name or a config JSON")
-            try:
-                cfg = json.loads(path.read_text(encoding="utf-8"))
-            except (OSError, json.JSONDecodeError) as exc:
-                raise ScorerError(f"CLIP model config {path} cannot be read ({exc}); pass a valid open_clip config JSON") from None
+            from semantify.schema import read_json
+
+            cfg = read_json(path, ScorerError, "pass a valid open_clip model config JSON", "CLIP model config")
             if isinstance(cfg, dict) and "model_cfg" in cfg:
                 raise ScorerError(
                     f"{path} is a Hugging Face open_clip_config.json; pass the model config inside it "
