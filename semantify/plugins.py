@@ -173,6 +173,12 @@ class Plugins:
                         self._record_error(name, exc)
                     else:
                         raise
+        failed = [i for i in self.info.values() if i.error is not None]
+        if failed:
+            parts = [f"plugin {i.name!r} failed to load ({i.error.splitlines()[-1][:120]})" for i in failed[:3]]
+            note = "; ".join(parts) + (f" and {len(failed) - 3} more" if len(failed) > 3 else "")
+            for reg in registries.values():
+                reg.broken_plugins = note + " (see `semantify plugins`)"
         return registries
 
     def registry(self, kind: str) -> Registry:
@@ -223,21 +229,9 @@ def accepted_options(kind: str, name: str) -> list[str] | None:
 
 
 def _parameters(kind: str, name: str) -> dict[str, Any] | None:
-    import inspect
+    from semantify.registry import parameters
 
-    entry = registry(kind).entry(name)
-    if "options" in entry.extra:
-        return {str(o): None for o in entry.extra["options"]}
-    for eval_str in (True, False):  # annotations as types when they can be evaluated, else as text
-        try:
-            params = inspect.signature(entry.factory, eval_str=eval_str).parameters.values()
-            break
-        except (TypeError, ValueError, NameError, SyntaxError):
-            continue
-    else:
-        return None
-    named = {p.name: p for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
-    return named or None
+    return parameters(registry(kind).entry(name))
 
 
 def coerce_options(kind: str, name: str, raw: Mapping[str, str], option: str = "--model-option") -> dict[str, Any]:

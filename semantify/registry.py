@@ -34,6 +34,8 @@ class Registry:
     def __init__(self, kind: str):
         self.kind = kind
         self._entries: dict[str, Entry] = {}
+        #: set by the plugin manager: which plugins failed to load (they may have provided the name)
+        self.broken_plugins = ""
 
     def add(
         self,
@@ -68,16 +70,21 @@ class Registry:
 
     def unknown_message(self, name: str) -> str:
         names = self.names()
-        close = difflib.get_close_matches(name, names, n=1)
-        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        by_plugin = [e.name for e in self if e.plugin == name or e.plugin.rsplit(".", 1)[-1] == name]
+        if by_plugin:  # a plugin's name given where one of its models' is wanted
+            hint = f" (it is a plugin; its {self.kind}s: {', '.join(by_plugin)}: did you mean {by_plugin[0]!r}?)"
+        else:
+            close = difflib.get_close_matches(name, names, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
         available = ", ".join(names) if names else "none"
-        return f"unknown {self.kind} {name!r}{hint}; available: {available}"
+        broken = f"; {self.broken_plugins}" if self.broken_plugins else ""
+        return f"unknown {self.kind} {name!r}{hint}; available: {available}{broken}"
 
     def create(self, name: str, /, **options: Any) -> Any:
         """Call the factory registered as ``name`` with ``options``; an option the factory does
         not take is an :class:`InputError` listing those it takes (``--gender`` for the toy)."""
         entry = self.entry(name)
-        check_options(self.kind, name, entry.factory, options)
+        check_options(self.kind, name, entry.factory, options, entry)
         return entry.factory(**options)
 
     def names(self, pattern: str | None = None) -> list[str]:
@@ -97,17 +104,43 @@ class Registry:
         return len(self._entries)
 
 
-def check_options(kind: str, name: str, factory: Callable[..., Any], options: dict[str, Any]) -> None:
-    """Raise :class:`InputError` for options ``factory``'s signature has no parameter for."""
+def parameters(entry: Entry) -> dict[str, Any] | None:
+    """The constructor options ``entry``'s factory takes (``{name: inspect.Parameter or None}``):
+    what its plugin registered (``register(name, factory, options=(...))``), else the named
+    parameters of its signature; ``None`` when that cannot be told."""
+    import inspect
+
+    if "options" in entry.extra:
+        return {str(o): None for o in entry.extra["options"]}
+    for eval_str in (True, False):  # annotations as types when they can be evaluated, else as text
+        try:
+            params = inspect.signature(entry.factory, eval_str=eval_str).parameters.values()
+            break
+        except (TypeError, ValueError, NameError, SyntaxError):
+            continue
+    else:
+        return None
+    named = {p.name: p for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
+    return named or None
+
+
+def takes_any_option(factory: Callable[..., Any]) -> bool:
+    """Whether ``factory`` has a ``**options`` parameter (it then rejects what it does not know itself)."""
     import inspect
 
     try:
-        params = inspect.signature(factory).parameters.values()
-    except (TypeError, ValueError):  # a builtin or C callable: let it decide
+        return any(p.kind is inspect.Parameter.VAR_KEYWORD for p in inspect.signature(factory).parameters.values())
+    except (TypeError, ValueError):
+        return True
+
+
+def check_options(kind: str, name: str, factory: Callable[..., Any], options: dict[str, Any],
+                  entry: Entry | None = None) -> None:
+    """Raise :class:`InputError` for options the factory takes no parameter for."""
+    entry = entry or Entry(kind, name, factory, "?")
+    known = parameters(entry)
+    if known is None or ("options" not in entry.extra and takes_any_option(factory)):
         return
-    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params):
-        return  # it takes anything (and may reject what it does not know itself)
-    known = [p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
     unknown = [k for k in options if k not in known]
     if unknown:
         flag = "--" + unknown[0].replace("_", "-")

@@ -432,3 +432,41 @@ def test_mutated_selection_and_descriptor_files_give_one_line_errors(tmp_path):
     words.write_text(json.dumps({"name": "w", "descriptors": ["fat", "thin", "tall"], "antonyms": [["fat", "thin"]],
                                  "templates": ["a {} body"], "variant": {"gender": "male"}}))
     assert fuzz(words, lambda: read_descriptor_file(words), np.random.default_rng(4))["refused"] > 10
+
+
+def test_mutated_photos_give_an_input_error_or_an_image(tmp_path):
+    """Photos (image-to-shape, the sliders' upload) are files from users too."""
+    import io
+
+    from PIL import Image
+
+    from semantify.apps.image_to_shape import load_image
+
+    rng = np.random.default_rng(5)
+    originals = []
+    for fmt in ("PNG", "JPEG"):
+        buf = io.BytesIO()
+        Image.fromarray(rng.integers(0, 255, (24, 32, 3), dtype=np.uint8)).save(buf, format=fmt)
+        originals.append(buf.getvalue())
+    for raw in originals:
+        for _ in range(80):
+            try:
+                assert load_image(mutate_bytes(raw, rng), name="photo").ndim == 3
+            except InputError as exc:
+                assert "\n" not in str(exc)
+
+
+def test_a_small_png_declaring_a_huge_image_is_refused_before_decoding():
+    import io
+    import struct
+    import zlib
+
+    from semantify.apps.image_to_shape import load_image
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    png = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", 60000, 60000, 8, 2, 0, 0, 0)) \
+        + chunk(b"IDAT", zlib.compress(b"\x00" * 1000)) + chunk(b"IEND", b"")
+    with pytest.raises(InputError, match="pixels"):
+        load_image(io.BytesIO(png).getvalue(), name="bomb.png")

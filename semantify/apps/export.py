@@ -97,6 +97,17 @@ def check_descriptors(bundle: Any, values: Mapping[str, float] | None) -> dict[s
     return values
 
 
+def check_in_range(bundle: Any, values: Mapping[str, float] | None, option: str = "--set") -> None:
+    """An :class:`InputError` for a descriptor value outside the bundle's slider range."""
+    for name, value in check_descriptors(bundle, values).items():
+        lo, hi = bundle.ranges[name]
+        if not lo <= float(value) <= hi:
+            raise InputError(
+                f"{option} {name}={value:g} is outside the slider's range {lo:.4g} .. {hi:.4g} (the scores it was "
+                "trained on); give a value in it, or pass --extrapolate to use it anyway"
+            )
+
+
 def resolve_coefficients(
     bundle: Any,
     values: Mapping[str, float] | None = None,
@@ -225,11 +236,17 @@ def export_mesh(
     raw: Mapping[str | int, float] | None = None,
     pose: Any = None,
     overwrite: bool = False,
+    extrapolate: bool = False,
 ) -> ExportResult:
     """Write the mesh for ``values`` (+ ``raw`` overrides, ``pose``) to ``out`` and its
-    parameters to ``out`` with a ``.json`` suffix. Returns what was written."""
+    parameters to ``out`` with a ``.json`` suffix. Returns what was written.
+
+    A value outside its slider's range (the scores the mapper was trained on) is an error
+    unless ``extrapolate``: ``height=28`` in metres is not a CLIP score."""
     out = Path(out).expanduser()
     mesh_format(out)
+    if not extrapolate:
+        check_in_range(bundle, values)
     params_path = parameters_path(out)
     for p in (out, params_path):
         if p.is_dir():  # --force replaces files, never a folder

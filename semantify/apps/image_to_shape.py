@@ -37,6 +37,8 @@ from semantify.recover import (  # noqa: F401 - re-exported: they lived here bef
 from semantify.render import DEFAULT_RENDERER
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp", ".tif", ".tiff")
+#: a photo is at most this many pixels (a 12,000 x 8,000 scan), checked before it is decoded
+MAX_IMAGE_PIXELS = 100_000_000
 
 
 # --------------------------------------------------------------------------------------------
@@ -52,6 +54,9 @@ def load_image(source: str | Path | bytes, name: str | None = None) -> np.ndarra
     try:
         handle = io.BytesIO(source) if isinstance(source, bytes) else Path(source).expanduser().open("rb")
         with handle, Image.open(handle) as img:
+            if img.width * img.height > MAX_IMAGE_PIXELS:  # before decoding: a small file can declare a huge image
+                raise InputError(f"image {label!r} is {img.width} x {img.height} pixels, more than semantify reads "
+                                 f"({MAX_IMAGE_PIXELS:,}); scale it down")
             img.load()
             if img.mode in ("RGBA", "LA", "P"):
                 rgba = img.convert("RGBA")
@@ -62,8 +67,14 @@ def load_image(source: str | Path | bytes, name: str | None = None) -> np.ndarra
         raise InputError(f"image {label!r} does not exist") from None
     except IsADirectoryError:
         raise InputError(f"image {label!r} is a folder; give image files (PNG, JPEG)") from None
+    except InputError:
+        raise
+    except Image.DecompressionBombError:
+        raise InputError(f"image {label!r} declares more than {MAX_IMAGE_PIXELS:,} pixels; scale it down") from None
     except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
         raise InputError(f"cannot read image {label!r} ({type(exc).__name__}); give a PNG or JPEG file") from None
+    except Exception as exc:  # noqa: BLE001 - a damaged file trips PIL's decoders in many ways
+        raise InputError(f"image {label!r} is damaged ({type(exc).__name__}); give a PNG or JPEG file") from None
     if array.ndim != 3 or min(array.shape[:2]) < 2:
         raise InputError(f"image {label!r} is empty; give a PNG or JPEG file")
     return array

@@ -88,6 +88,16 @@ def generate_kwargs(
     return {"plugin": plugin, "space": space, "model_path": model_path, "model_options": options, **rest}
 
 
+def table_console():
+    """A rich console for tables: the terminal's width, or unlimited when the output is piped or
+    redirected (rich would cut cells to 80 columns, and a script reading it would get "semantify-a…")."""
+    import sys
+
+    from rich.console import Console
+
+    return Console() if sys.stdout.isatty() else Console(width=100_000)
+
+
 @contextmanager
 def sample_progress(description: str = "generating"):
     """A rich progress bar with samples per second; yields a ``progress(done, total)`` callback."""
@@ -120,6 +130,8 @@ def sample_progress(description: str = "generating"):
 
     def progress(done: int, total: int) -> None:
         if "task" not in state:  # start drawing only once work begins (errors come first, alone)
+            if done >= total:  # everything is on disk already (a reused dataset): nothing to show
+                return
             bar.start()
             state["task"] = bar.add_task(description, total=total, completed=done, first=done, t0=time.monotonic())
         else:

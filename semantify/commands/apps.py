@@ -79,14 +79,15 @@ def image_to_shape_command(
         typer.echo(json.dumps([{"image": str(r.image), **r.fit.to_json(),
                                 "files": {k: str(v) for k, v in r.files.items()}} for r in results], indent=2))
         return
-    from rich.console import Console
     from rich.table import Table
+
+    from semantify.commands._options import table_console
 
     table = Table("image", *b.descriptors, "files")
     for r in results:
         table.add_row(r.image.name, *(f"{r.fit.scores[d]:.3g}" for d in b.descriptors),
                       ", ".join(p.name for p in r.files.values()))
-    Console().print(table)
+    table_console().print(table)
     typer.echo(f"wrote {len(results)} result(s) to {out}")
 
 
@@ -99,6 +100,7 @@ def export_command(
     pose: Annotated[str | None, typer.Option(help="A named pose of the model (e.g. a-pose).")] = None,
     force: Annotated[bool, typer.Option("--force", help="Replace existing files.")] = False,
     model_path: ModelPathOpt = None,
+    extrapolate: Annotated[bool, typer.Option("--extrapolate", help="Accept --set values outside the slider ranges.")] = False,
 ) -> None:
     """Write the mesh the sliders show for some descriptor values, with its parameters JSON."""
     from semantify.apps.export import export_mesh, parse_assignments
@@ -106,7 +108,7 @@ def export_command(
     values = parse_assignments(set_ or [], "--set")
     raw_values = parse_assignments(raw or [], "--raw")
     b = _load(bundle, model_path)
-    result = export_mesh(b, out, values=values, raw=raw_values, pose=pose, overwrite=force)
+    result = export_mesh(b, out, values=values, raw=raw_values, pose=pose, overwrite=force, extrapolate=extrapolate)
     typer.echo(f"wrote {result.mesh_path} ({len(result.vertices)} vertices) and {result.parameters_path}")
 
 
@@ -124,9 +126,9 @@ def evaluate_command(
     model_path: ModelPathOpt = None,
 ) -> None:
     """Coverage and overlap per descriptor, expressiveness against raw coefficients, render-and-recover."""
-    from rich.console import Console
     from rich.progress import Progress
 
+    from semantify.commands._options import table_console
     from semantify.evaluation import evaluate_bundle
     from semantify.evaluation_files import summary_rows, write_report
     from semantify.folders import check_replaceable
@@ -150,7 +152,7 @@ def evaluate_command(
         return
     from rich.table import Table
 
-    console = Console()
+    console = table_console()
     c = report.coverage
     table = Table("descriptor", "covered", "exclusive", "mean IoU with others",
                   title=f"coverage / overlap (theta {c.theta:g}, {c.num_vertices} vertices)")

@@ -57,15 +57,16 @@ def plugins_command(
     if as_json:
         typer.echo(json.dumps({"plugins": rows}, indent=2))
         return
-    from rich.console import Console
     from rich.table import Table
+
+    from semantify.commands._options import table_console
 
     table = Table("kind", "name", "plugin", "distribution", "version", "status")
     for r in rows:
         status = "[green]ok[/]" if r["status"] == "ok" else f"[red]{r['error']}[/]"
         plugin = r["plugin"].removeprefix("semantify.default_plugins.")
         table.add_row(r["kind"], r["name"], plugin, r["distribution"], r["version"], status)
-    Console().print(table)
+    table_console().print(table)
 
 
 def descriptors_command(
@@ -84,14 +85,15 @@ def descriptors_command(
         if as_json:
             typer.echo(json.dumps([{"name": e.name, "plugin": e.plugin, "summary": e.summary} for e in entries], indent=2))
             return
-        from rich.console import Console
         from rich.table import Table
+
+        from semantify.commands._options import table_console
 
         table = Table("name", "descriptors", "models", "description")
         for e in entries:
             ds = semantify.get_descriptor_set(e.name)
             table.add_row(e.name, str(len(ds)), ", ".join(ds.models), ds.description)
-        Console().print(table)
+        table_console().print(table)
         return
     ds = semantify.get_descriptor_set(name)
     if as_json:

@@ -112,11 +112,12 @@ def _selection_spinner():
 
 
 def _print_selection(result: SelectionResult, where: Path | None = None) -> None:
-    from rich.console import Console
     from rich.table import Table
 
+    from semantify.commands._options import table_console
+
     rep = result.report
-    console = Console()
+    console = table_console()
     table = Table("descriptor", "cluster", "votes", "variance", "kept", "why", title="descriptor selection")
     for c in rep["candidates"]:
         table.add_row(

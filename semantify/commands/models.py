@@ -61,8 +61,9 @@ def models_command(
         folders = [{"path": str(p), "source": s} for p, s in search_dirs(model_path)]
         typer.echo(json.dumps({"search_folders": folders, "models": rows}, indent=2))
         return
-    from rich.console import Console
     from rich.table import Table
+
+    from semantify.commands._options import table_console
 
     table = Table("model", "variant", "status", "where / what is missing")
     for r in rows:
@@ -80,7 +81,7 @@ def models_command(
         else:
             status, where = r["status"], ""
         table.add_row(r["model"], variant, status, where)
-    console = Console()
+    console = table_console()
     console.print(table)
     console.print("looked in: " + "; ".join(f"{p} ({s})" for p, s in search_dirs(model_path)))
 

@@ -82,6 +82,14 @@ def file_id(path: str | Path) -> str:
     return "sha256:" + h.hexdigest()[:16]
 
 
+def _absolute_if_file(arg: str) -> str:
+    """A relative path to a file (a model config, a weights file) as an absolute one; names and tags as given."""
+    path = Path(arg).expanduser()
+    if (arg.endswith(".json") or path.is_file()) and not path.is_absolute():
+        return str(path.absolute())
+    return arg
+
+
 class ClipScorer(Scorer):
     """open_clip image and text towers; score = logit scale x cosine similarity."""
 
@@ -99,8 +107,8 @@ class ClipScorer(Scorer):
     ):
         import torch
 
-        self.model_arg = str(model)
-        self.weights_arg = str(weights)
+        self.model_arg = _absolute_if_file(str(model))  # a dataset made here must work from another folder
+        self.weights_arg = _absolute_if_file(str(weights))
         self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
         self.batch_size = int(batch_size)
         self._load(quick_gelu)
