@@ -254,28 +254,32 @@ def coerce_options(kind: str, name: str, raw: Mapping[str, str], option: str = "
     return out
 
 
-def _coerce(text: str, param: Any, where: str) -> Any:
+def _option_type(param: Any) -> tuple[type | None, bool]:
+    """``(bool/int/float/str, optional)`` a constructor parameter is annotated with or defaults
+    to; the type is None when neither tells."""
     import inspect
     import types
     import typing
 
-    target, optional = str, False
-    if param is not None:
-        ann, default = param.annotation, param.default
-        if isinstance(ann, str):  # not evaluable: read the names in it
-            names = [a.strip() for a in ann.split("|")]
-            optional = "None" in names
-            lookup = {"int": int, "float": float, "bool": bool, "str": str}
-            target = next((lookup[n] for n in names if n in lookup), str)
-        elif ann is not inspect.Parameter.empty:
-            args = typing.get_args(ann) if isinstance(ann, types.UnionType) or typing.get_origin(ann) is typing.Union else ()
-            optional = type(None) in args
-            choices = [a for a in args if a is not type(None)] or [ann]
-            target = next((a for a in choices if a in (bool, int, float, str)), str)
-        elif default is not inspect.Parameter.empty and default is not None:
-            target = type(default) if type(default) in (bool, int, float, str) else str
-        else:
-            optional = default is None
+    if param is None:
+        return None, False
+    ann, default = param.annotation, param.default
+    if isinstance(ann, str):  # not evaluable: read the names in it
+        names = [a.strip() for a in ann.split("|")]
+        lookup = {"int": int, "float": float, "bool": bool, "str": str}
+        return next((lookup[n] for n in names if n in lookup), None), "None" in names
+    if ann is not inspect.Parameter.empty:
+        args = typing.get_args(ann) if isinstance(ann, types.UnionType) or typing.get_origin(ann) is typing.Union else ()
+        choices = [a for a in args if a is not type(None)] or [ann]
+        return next((a for a in choices if a in (bool, int, float, str)), None), type(None) in args
+    if default is not inspect.Parameter.empty and default is not None:
+        return (type(default) if type(default) in (bool, int, float, str) else None), False
+    return None, default is None
+
+
+def _coerce(text: str, param: Any, where: str) -> Any:
+    target, optional = _option_type(param)
+    target = target or str
     value = str(text).strip()
     if optional and value.lower() in ("none", "null"):
         return None
@@ -303,11 +307,32 @@ def rebuild(kind: str, reference: Mapping[str, Any], /, *, model: Any = None, **
     for a scorer, ``model`` (a model, or a function that builds it, called only when needed) is
     given to a scorer that overrides :meth:`~semantify.interfaces.Scorer.bind`.
     """
-    options = {**dict(reference.get("options") or {}), **{k: v for k, v in overrides.items() if v is not None}}
+    stored = dict(reference.get("options") or {})
+    check_stored_options(kind, str(reference["name"]), stored)
+    options = {**stored, **{k: v for k, v in overrides.items() if v is not None}}
     part = build(kind, str(reference["name"]), **options)
     if model is not None and _binds(part):
         part.bind(model() if callable(model) else model)
     return part
+
+
+def check_stored_options(kind: str, name: str, options: Mapping[str, Any]) -> None:
+    """Options read from a file (a manifest, a bundle) must have the types the constructor's
+    parameters say (``rings: "abc"`` is an :class:`InputError` naming it, not a traceback)."""
+    if name not in registry(kind):
+        return  # the unknown name is reported, with the alternatives, when it is built
+    params = _parameters(kind, name) or {}
+    for key, value in options.items():
+        target, optional = _option_type(params.get(key))
+        if target is None or (value is None and optional):
+            continue
+        ok = isinstance(value, bool) if target is bool else (
+            isinstance(value, (int, float)) and not isinstance(value, bool) and (target is float or float(value).is_integer())
+            if target in (int, float) else isinstance(value, str))
+        if not ok:
+            what = {bool: "true or false", int: "a whole number", float: "a number", str: "text"}[target]
+            raise InputError(f"the stored {kind} {name!r} has option {key}={value!r}, which must be {what}; "
+                             "the file that records it is damaged")
 
 
 def _binds(part: Any) -> bool:

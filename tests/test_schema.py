@@ -470,3 +470,75 @@ def test_a_small_png_declaring_a_huge_image_is_refused_before_decoding():
         + chunk(b"IDAT", zlib.compress(b"\x00" * 1000)) + chunk(b"IEND", b"")
     with pytest.raises(InputError, match="pixels"):
         load_image(io.BytesIO(png).getvalue(), name="bomb.png")
+
+
+def test_mutated_shards_give_a_dataset_error_or_the_samples(toy_dataset, tmp_path):
+    from semantify.dataset import open_dataset
+
+    ds = copy_of(toy_dataset, tmp_path)
+    shard = ds / "shard-00001.npz"
+    raw = shard.read_bytes()
+    rng = np.random.default_rng(6)
+    refused = 0
+    for n in range(60):
+        b = bytearray(raw)
+        if n % 3 == 0:
+            b = b[: int(rng.integers(len(b)))]
+        else:
+            for i in rng.integers(0, len(b), size=int(rng.integers(1, 6))):
+                b[i] = int(rng.integers(256))
+        shard.write_bytes(bytes(b))
+        try:
+            d = open_dataset(ds)
+            assert d.coefficients.shape[1] == 4 and len(d.indices) == len(d.embeddings)
+        except DatasetError as exc:
+            assert "\n" not in str(exc) and "shard-00001.npz" in str(exc)
+            refused += 1
+    assert refused > 10
+
+
+def test_mutated_bundle_weights_give_a_bundle_error_or_a_working_bundle(tiny_bundle, tmp_path):
+    from semantify.mapper import load_bundle
+
+    b = copy_of(tiny_bundle, tmp_path)
+    weights = b / "mapper.safetensors"
+    raw = weights.read_bytes()
+    rng = np.random.default_rng(7)
+    refused = 0
+    for n in range(60):
+        b_ = bytearray(raw)
+        if n % 3 == 0:
+            b_ = b_[: int(rng.integers(len(b_)))]
+        else:
+            at = int(rng.integers(0, 200 if n % 2 else len(b_)))  # the header, or anywhere
+            b_[at] = int(rng.integers(256))
+        weights.write_bytes(bytes(b_))
+        try:
+            assert np.isfinite(load_bundle(b).predict({})).all()
+        except BundleError as exc:
+            assert "\n" not in str(exc)
+            refused += 1
+    assert refused > 10
+
+
+def test_mutated_descriptor_text_files_give_one_line_errors(tmp_path):
+    from semantify.descriptors import read_descriptor_file
+
+    path = tmp_path / "words.txt"
+    raw = "fat\nthin  # opposite\n\ntall\nlong legs\n".encode()
+    rng = np.random.default_rng(8)
+    for _ in range(80):
+        path.write_bytes(mutate_bytes(raw, rng) if rng.random() < 0.5 else bytes(
+            rng.integers(0, 256, size=int(rng.integers(1, 40)), dtype=np.uint8)))
+        try:
+            assert read_descriptor_file(path).descriptors
+        except DescriptorSetError as exc:
+            assert "\n" not in str(exc)
+
+
+@pytest.mark.parametrize("options,expected", [({"rings": "abc"}, "rings='abc', which must be a whole number"),
+                                              ({"rings": 10**9}, "rings must be from 4 to 512")])
+def test_stored_model_options_of_the_wrong_type_or_size_are_one_line(tiny_bundle, tmp_path, options, expected):
+    b = copy_of(tiny_bundle, tmp_path)
+    edit_json(b / "mapper.json", lambda m: m["model"].__setitem__("options", options))
+    assert_one_line(run_cli("export", str(b), "--out", str(tmp_path / "x.obj")), expected)

@@ -19,6 +19,7 @@ from functools import cached_property
 
 import numpy as np
 
+from semantify.errors import InputError
 from semantify.hookspecs import hookimpl
 from semantify.interfaces import CoefficientSpace, MorphableModel
 from semantify.sampling import ClippedNormal
@@ -106,6 +107,9 @@ class ToyModel(MorphableModel):
     def __init__(self, rings: int = 48, segments: int = 40, model_path: str | None = None):
         # model_path is accepted (and unused) so the toy takes the options every model takes
         self._rings, self._segments = int(rings), int(segments)
+        for option, value in (("rings", self._rings), ("segments", self._segments)):
+            if not 4 <= value <= 512:  # the mesh has rings x segments vertices
+                raise InputError(f"the toy model's {option} must be from 4 to 512, not {value}")
         verts, self._faces = capsule(self._rings, self._segments)
         self.v_template = verts.astype(np.float32)
         dirs = {}
