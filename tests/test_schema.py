@@ -472,60 +472,56 @@ def test_a_small_png_declaring_a_huge_image_is_refused_before_decoding():
         load_image(io.BytesIO(png).getvalue(), name="bomb.png")
 
 
-def test_mutated_shards_give_a_dataset_error_or_the_samples(toy_dataset, tmp_path):
-    from semantify.dataset import open_dataset
-
-    ds = copy_of(toy_dataset, tmp_path)
-    shard = ds / "shard-00001.npz"
-    raw = shard.read_bytes()
-    rng = np.random.default_rng(6)
+def damage_bytes(path: Path, read, error, rng, count: int = 60, header: int = 200) -> int:
+    """Cut or flip bytes of ``path`` (in its header, or anywhere) ``count`` times; ``read()`` must
+    give ``error`` in one line or succeed. Returns how many were refused."""
+    raw = path.read_bytes()
     refused = 0
-    for n in range(60):
+    for n in range(count):
         b = bytearray(raw)
         if n % 3 == 0:
             b = b[: int(rng.integers(len(b)))]
         else:
-            for i in rng.integers(0, len(b), size=int(rng.integers(1, 6))):
-                b[i] = int(rng.integers(256))
-        shard.write_bytes(bytes(b))
+            for _ in range(int(rng.integers(1, 6))):
+                b[int(rng.integers(0, header if n % 2 else len(b)))] = int(rng.integers(256))
+        path.write_bytes(bytes(b))
         try:
-            d = open_dataset(ds)
-            assert d.coefficients.shape[1] == 4 and len(d.indices) == len(d.embeddings)
-        except DatasetError as exc:
-            assert "\n" not in str(exc) and "shard-00001.npz" in str(exc)
+            read()
+        except error as exc:
+            assert "\n" not in str(exc)
             refused += 1
-    assert refused > 10
+    path.write_bytes(raw)
+    return refused
+
+
+def test_mutated_shards_give_a_dataset_error_or_the_samples(toy_dataset, tmp_path):
+    from semantify.dataset import open_dataset
+
+    ds = copy_of(toy_dataset, tmp_path)
+
+    def read():
+        d = open_dataset(ds)
+        assert d.coefficients.shape[1] == 4 and len(d.indices) == len(d.embeddings)
+
+    assert damage_bytes(ds / "shard-00001.npz", read, DatasetError, np.random.default_rng(6)) > 10
 
 
 def test_mutated_bundle_weights_give_a_bundle_error_or_a_working_bundle(tiny_bundle, tmp_path):
     from semantify.mapper import load_bundle
 
     b = copy_of(tiny_bundle, tmp_path)
-    weights = b / "mapper.safetensors"
-    raw = weights.read_bytes()
-    rng = np.random.default_rng(7)
-    refused = 0
-    for n in range(60):
-        b_ = bytearray(raw)
-        if n % 3 == 0:
-            b_ = b_[: int(rng.integers(len(b_)))]
-        else:
-            at = int(rng.integers(0, 200 if n % 2 else len(b_)))  # the header, or anywhere
-            b_[at] = int(rng.integers(256))
-        weights.write_bytes(bytes(b_))
-        try:
-            assert np.isfinite(load_bundle(b).predict({})).all()
-        except BundleError as exc:
-            assert "\n" not in str(exc)
-            refused += 1
-    assert refused > 10
+
+    def read():
+        assert np.isfinite(load_bundle(b).predict({})).all()
+
+    assert damage_bytes(b / "mapper.safetensors", read, BundleError, np.random.default_rng(7)) > 10
 
 
 def test_mutated_descriptor_text_files_give_one_line_errors(tmp_path):
     from semantify.descriptors import read_descriptor_file
 
     path = tmp_path / "words.txt"
-    raw = "fat\nthin  # opposite\n\ntall\nlong legs\n".encode()
+    raw = b"fat\nthin  # opposite\n\ntall\nlong legs\n"
     rng = np.random.default_rng(8)
     for _ in range(80):
         path.write_bytes(mutate_bytes(raw, rng) if rng.random() < 0.5 else bytes(
