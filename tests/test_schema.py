@@ -376,17 +376,24 @@ def mutate_bytes(raw: bytes, rng) -> bytes:
     return bytes(b[:i]) + b"[" * 3000 + bytes(b[i:])
 
 
-def fuzz(path: Path, read, rng, count: int = 60) -> dict[str, int]:
+def fuzz(path: Path, read, rng, count: int = 60, error: type[Exception] = SemantifyError, damage=None) -> dict[str, int]:
+    """Write ``count`` damaged versions of ``path`` (``damage(raw, n, rng)``; by default JSON
+    values swapped for odd ones, or damaged bytes); ``read()`` must succeed or raise ``error``
+    in one line, never anything else. Restores the file; returns the outcomes."""
     original = path.read_bytes()
-    data = json.loads(original)
+    if damage is None:
+        data = json.loads(original)
+
+        def damage(raw, n, rng):
+            return json.dumps(mutate_json(data, rng)).encode() if n % 4 else mutate_bytes(raw, rng)
+
     outcome = {"read": 0, "refused": 0}
     for n in range(count):
-        mutated = json.dumps(mutate_json(data, rng)).encode() if n % 4 else mutate_bytes(original, rng)
-        path.write_bytes(mutated)
+        path.write_bytes(damage(original, n, rng))
         try:
             read()
             outcome["read"] += 1
-        except SemantifyError as exc:
+        except error as exc:
             assert "\n" not in str(exc)
             outcome["refused"] += 1
     path.write_bytes(original)
@@ -472,26 +479,14 @@ def test_a_small_png_declaring_a_huge_image_is_refused_before_decoding():
         load_image(io.BytesIO(png).getvalue(), name="bomb.png")
 
 
-def damage_bytes(path: Path, read, error, rng, count: int = 60, header: int = 200) -> int:
-    """Cut or flip bytes of ``path`` (in its header, or anywhere) ``count`` times; ``read()`` must
-    give ``error`` in one line or succeed. Returns how many were refused."""
-    raw = path.read_bytes()
-    refused = 0
-    for n in range(count):
-        b = bytearray(raw)
-        if n % 3 == 0:
-            b = b[: int(rng.integers(len(b)))]
-        else:
-            for _ in range(int(rng.integers(1, 6))):
-                b[int(rng.integers(0, header if n % 2 else len(b)))] = int(rng.integers(256))
-        path.write_bytes(bytes(b))
-        try:
-            read()
-        except error as exc:
-            assert "\n" not in str(exc)
-            refused += 1
-    path.write_bytes(raw)
-    return refused
+def cut_or_flip(raw: bytes, n: int, rng, header: int = 200) -> bytes:
+    """A cut, or a few flipped bytes in the header (first ``header`` bytes) or anywhere."""
+    b = bytearray(raw)
+    if n % 3 == 0:
+        return bytes(b[: int(rng.integers(len(b)))])
+    for _ in range(int(rng.integers(1, 6))):
+        b[int(rng.integers(0, header if n % 2 else len(b)))] = int(rng.integers(256))
+    return bytes(b)
 
 
 def test_mutated_shards_give_a_dataset_error_or_the_samples(toy_dataset, tmp_path):
@@ -503,7 +498,7 @@ def test_mutated_shards_give_a_dataset_error_or_the_samples(toy_dataset, tmp_pat
         d = open_dataset(ds)
         assert d.coefficients.shape[1] == 4 and len(d.indices) == len(d.embeddings)
 
-    assert damage_bytes(ds / "shard-00001.npz", read, DatasetError, np.random.default_rng(6)) > 10
+    assert fuzz(ds / "shard-00001.npz", read, np.random.default_rng(6), error=DatasetError, damage=cut_or_flip)["refused"] > 10
 
 
 def test_mutated_bundle_weights_give_a_bundle_error_or_a_working_bundle(tiny_bundle, tmp_path):
@@ -514,7 +509,8 @@ def test_mutated_bundle_weights_give_a_bundle_error_or_a_working_bundle(tiny_bun
     def read():
         assert np.isfinite(load_bundle(b).predict({})).all()
 
-    assert damage_bytes(b / "mapper.safetensors", read, BundleError, np.random.default_rng(7)) > 10
+    assert fuzz(b / "mapper.safetensors", read, np.random.default_rng(7), error=BundleError,
+                damage=cut_or_flip)["refused"] > 10
 
 
 def test_mutated_descriptor_text_files_give_one_line_errors(tmp_path):
