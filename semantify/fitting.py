@@ -206,6 +206,18 @@ def evaluate(dataset: Dataset, train_result: Any, scores: Any, model: Any = None
     }
 
 
+def check_bundle_out(out: str | Path, overwrite: bool, note: str = "") -> Path:
+    """The bundle folder ``out``, if it may be written: absent, or with ``overwrite`` a bundle
+    semantify wrote (never a dataset or a user's folder: see ``semantify.folders``)."""
+    from semantify.folders import check_replaceable
+
+    out = Path(out).expanduser()
+    if out.exists() and not overwrite:
+        raise BundleError(f"{str(out)!r} already exists; choose another --out or pass --overwrite to replace it{note}")
+    check_replaceable(out, "bundle")
+    return out
+
+
 def run_training(
     dataset: Dataset,
     descriptors: Sequence[str],
@@ -228,17 +240,13 @@ def run_training(
     its plots. Returns the bundle path and the evaluation (see :func:`evaluate`).
     """
     from semantify.bundle import save_bundle
-    from semantify.folders import check_replaceable
     from semantify.mapper import train_mapper
 
     check_dataset(dataset)
     words = check_vocabulary(dataset, list(dict.fromkeys(descriptors)))
     if not words:
         raise InputError("no descriptors to train on; give --descriptors")
-    out = Path(out).expanduser()
-    if out.exists() and not overwrite:  # fail before training, not after
-        raise BundleError(f"{str(out)!r} already exists; choose another --out or pass --overwrite to replace it")
-    check_replaceable(out, "bundle")  # --overwrite replaces a bundle, never a dataset or a user's folder
+    out = check_bundle_out(out, overwrite)  # fail before training, not after
     scores = dataset_scores(dataset, words, templates)
     model = dataset.model(model_path)
     t0 = time.perf_counter()
@@ -330,16 +338,12 @@ def fit_model(
     :param paper_defaults: train with the paper's 50 epochs, batch 1500, lr 1e-4 instead
     :param overwrite: replace ``out/bundle``; the dataset is always reused when its settings match
     """
-    from semantify.folders import check_replaceable
     from semantify.generation import generate
     from semantify.mapper import check_training_settings
 
     progress = progress or FitProgress()
     out = Path(out).expanduser()
-    bundle_dir = out / "bundle"
-    if bundle_dir.exists() and not overwrite:  # fail before hours of generation, not after
-        raise BundleError(f"{bundle_dir} already exists; pass --overwrite to replace it (the dataset is reused)")
-    check_replaceable(bundle_dir, "bundle")  # --overwrite replaces a bundle, never a user's folder
+    bundle_dir = check_bundle_out(out / "bundle", overwrite, "; the dataset is reused")  # before hours of generation
     if paper_defaults:
         epochs, batch_size, lr = PAPER_EPOCHS, PAPER_BATCH_SIZE, PAPER_LR
     check_training_settings(epochs, batch_size, lr)

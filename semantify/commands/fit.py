@@ -44,6 +44,7 @@ from semantify.fitting import (
     PAPER_LR,
     SELECTION_DEFAULTS,
     FitProgress,
+    check_bundle_out,
     check_vocabulary,
     fit_model,
     read_selection_report,
@@ -213,6 +214,7 @@ def train_command(
     templates = dset.templates if report is None else tuple(report.get("templates", ()))
     check_vocabulary(ds, dset.descriptors)  # a word the scorer cannot score fails before the bar starts
     check_training_settings(epochs, batch_size, lr)
+    check_bundle_out(out, overwrite)  # a refused --out fails before the bar starts
     bar, progress = _train_progress(epochs)
     with bar:
         path, metrics = run_training(ds, dset.descriptors, out, templates=templates, epochs=epochs,
