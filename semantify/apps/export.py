@@ -97,6 +97,17 @@ def check_descriptors(bundle: Any, values: Mapping[str, float] | None) -> dict[s
     return values
 
 
+def check_in_range(bundle: Any, values: Mapping[str, float] | None, option: str = "--set") -> None:
+    """An :class:`InputError` for a descriptor value outside the bundle's slider range."""
+    for name, value in check_descriptors(bundle, values).items():
+        lo, hi = bundle.ranges[name]
+        if not lo <= float(value) <= hi:
+            raise InputError(
+                f"{option} {name}={value:g} is outside the slider's range {lo:.4g} .. {hi:.4g} (the scores it was "
+                "trained on); give a value in it, or pass --extrapolate to use it anyway"
+            )
+
+
 def resolve_coefficients(
     bundle: Any,
     values: Mapping[str, float] | None = None,
@@ -153,13 +164,15 @@ def write_mesh(
     colors: np.ndarray | None = None,
     overwrite: bool = False,
 ) -> Path:
-    """Write a mesh (format from the suffix: .obj, .ply, .glb) atomically."""
+    """Write a mesh (format from the suffix: .obj, .ply, .glb) atomically; NaN vertices are an error."""
     fmt = mesh_format(path)
+    if not np.isfinite(np.asarray(vertices, np.float64)).all():
+        raise InputError(f"the mesh for {str(path)!r} has NaN or infinite vertices (a damaged bundle?); nothing was written")
     return write_bytes(Path(path), mesh_bytes(vertices, faces, fmt, colors), overwrite)
 
 
 def write_json(path: str | Path, document: Mapping[str, Any], overwrite: bool = False) -> Path:
-    """Write a JSON document atomically (an existing file only with ``overwrite``)."""
+    """Write a JSON document atomically (an existing file only with ``overwrite``; NaN is an error)."""
     return _write_json(path, document, overwrite)
 
 
@@ -223,13 +236,21 @@ def export_mesh(
     raw: Mapping[str | int, float] | None = None,
     pose: Any = None,
     overwrite: bool = False,
+    extrapolate: bool = False,
 ) -> ExportResult:
     """Write the mesh for ``values`` (+ ``raw`` overrides, ``pose``) to ``out`` and its
-    parameters to ``out`` with a ``.json`` suffix. Returns what was written."""
+    parameters to ``out`` with a ``.json`` suffix. Returns what was written.
+
+    A value outside its slider's range (the scores the mapper was trained on) is an error
+    unless ``extrapolate``: ``height=28`` in metres is not a CLIP score."""
     out = Path(out).expanduser()
     mesh_format(out)
+    if not extrapolate:
+        check_in_range(bundle, values)
     params_path = parameters_path(out)
     for p in (out, params_path):
+        if p.is_dir():  # --force replaces files, never a folder
+            raise InputError(f"{str(p)!r} is a folder; give --out a file name, e.g. {str(out / 'body.glb')!r}")
         if p.exists() and not overwrite:
             raise InputError(f"{str(p)!r} already exists; choose another name or pass --force to replace it")
     full, coefficients = resolve_coefficients(bundle, values, raw)

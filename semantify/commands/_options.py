@@ -25,11 +25,11 @@ GenderOpt = Annotated[str | None, typer.Option("--gender", help="Model variant, 
 ModelPathOpt = Annotated[str | None, typer.Option("--model-path", help="Folder or file with the model's official files.", rich_help_panel=PANEL_MODEL)]
 ModelOptionOpt = Annotated[list[str] | None, typer.Option("--model-option", help="A constructor option of the model, KEY=VALUE (repeatable), e.g. family=dog or num_betas=20.", rich_help_panel=PANEL_MODEL)]
 
-SamplesOpt = Annotated[int, typer.Option("--samples", "-n", min=1, help="How many coefficient samples to draw.", rich_help_panel=PANEL_DATA)]
+SamplesOpt = Annotated[int, typer.Option("--samples", "-n", min=1, max=10**9, help="How many coefficient samples to draw.", rich_help_panel=PANEL_DATA)]
 ViewsOpt = Annotated[str, typer.Option("--views", help="Comma-separated views: front, side, back, three-quarter, left, top, or AZ:EL degrees.", rich_help_panel=PANEL_DATA)]
 RendererOpt = Annotated[str | None, typer.Option("--renderer", help="soft (pure torch, default) or pyrender (offscreen OpenGL).", rich_help_panel=PANEL_DATA)]
-SizeOpt = Annotated[int, typer.Option("--size", min=16, help="Render size in pixels (square).", rich_help_panel=PANEL_DATA)]
-SeedOpt = Annotated[int, typer.Option("--seed", help="Sample i depends only on (seed, i).", rich_help_panel=PANEL_DATA)]
+SizeOpt = Annotated[int, typer.Option("--size", min=16, max=2048, help="Render size in pixels (square).", rich_help_panel=PANEL_DATA)]
+SeedOpt = Annotated[int, typer.Option("--seed", min=0, help="Sample i depends only on (seed, i).", rich_help_panel=PANEL_DATA)]
 ShardOpt = Annotated[str | None, typer.Option("--shard", help="Make part I of N (0-based, e.g. 0/4); join the parts with `semantify merge`.", rich_help_panel=PANEL_DATA)]
 BatchSizeOpt = Annotated[int, typer.Option("--batch-size", min=1, help="Samples rendered and encoded together.", rich_help_panel=PANEL_DATA)]
 SaveImagesOpt = Annotated[bool, typer.Option("--save-images", help="Keep every render as a PNG under OUT/images.", rich_help_panel=PANEL_DATA)]
@@ -88,6 +88,16 @@ def generate_kwargs(
     return {"plugin": plugin, "space": space, "model_path": model_path, "model_options": options, **rest}
 
 
+def table_console():
+    """A rich console for tables: the terminal's width, or unlimited when the output is piped or
+    redirected (rich would cut cells to 80 columns, and a script reading it would get "semantify-a…")."""
+    import sys
+
+    from rich.console import Console
+
+    return Console() if sys.stdout.isatty() else Console(width=100_000)
+
+
 @contextmanager
 def sample_progress(description: str = "generating"):
     """A rich progress bar with samples per second; yields a ``progress(done, total)`` callback."""
@@ -120,6 +130,8 @@ def sample_progress(description: str = "generating"):
 
     def progress(done: int, total: int) -> None:
         if "task" not in state:  # start drawing only once work begins (errors come first, alone)
+            if done >= total:  # everything is on disk already (a reused dataset): nothing to show
+                return
             bar.start()
             state["task"] = bar.add_task(description, total=total, completed=done, first=done, t0=time.monotonic())
         else:

@@ -36,12 +36,17 @@ def sliders_command(
     image: Annotated[
         Path | None, typer.Option("--image", help="Start from this photo's zero-shot fit (CLIP bundles).")
     ] = None,
+    allow_origin: Annotated[
+        list[str] | None, typer.Option("--allow-origin", help="Let pages of this origin use the sliders too, e.g. "
+                                       "http://lab:8080 (repeatable; * for any). Default: only the app's own page.")
+    ] = None,
 ) -> None:
     """Open the web sliders: one slider per descriptor, the mesh updates as you move them."""
     from semantify.apps.sliders import serve
 
     app = serve(bundles, host=host, port=port, model_path=model_path, pose=pose, save_dir=save_dir,
-                layout="one at a time" if one_at_a_time else "side by side", image=image)
+                layout="one at a time" if one_at_a_time else "side by side", image=image,
+                allow_origins=allow_origin or ())
     typer.echo(f"sliders for {', '.join(app.names)} at {app.url}  (Ctrl-C to stop)")
     app.serve_forever()
 
@@ -74,14 +79,15 @@ def image_to_shape_command(
         typer.echo(json.dumps([{"image": str(r.image), **r.fit.to_json(),
                                 "files": {k: str(v) for k, v in r.files.items()}} for r in results], indent=2))
         return
-    from rich.console import Console
     from rich.table import Table
+
+    from semantify.commands._options import table_console
 
     table = Table("image", *b.descriptors, "files")
     for r in results:
         table.add_row(r.image.name, *(f"{r.fit.scores[d]:.3g}" for d in b.descriptors),
                       ", ".join(p.name for p in r.files.values()))
-    Console().print(table)
+    table_console().print(table)
     typer.echo(f"wrote {len(results)} result(s) to {out}")
 
 
@@ -100,6 +106,7 @@ def export_command(
     seed: Annotated[int, typer.Option("--seed", help="With --shape-keys: seed of the slider settings.")] = 0,
     force: Annotated[bool, typer.Option("--force", help="Replace existing files.")] = False,
     model_path: ModelPathOpt = None,
+    extrapolate: Annotated[bool, typer.Option("--extrapolate", help="Accept --set values outside the slider ranges.")] = False,
 ) -> None:
     """Write the mesh the sliders show for some descriptor values, with its parameters JSON;
     or, with --shape-keys, a GLB whose morph targets are the sliders."""
@@ -117,7 +124,7 @@ def export_command(
     values = parse_assignments(set_ or [], "--set")
     raw_values = parse_assignments(raw or [], "--raw")
     b = _load(bundle, model_path)
-    result = export_mesh(b, out, values=values, raw=raw_values, pose=pose, overwrite=force)
+    result = export_mesh(b, out, values=values, raw=raw_values, pose=pose, overwrite=force, extrapolate=extrapolate)
     typer.echo(f"wrote {result.mesh_path} ({len(result.vertices)} vertices) and {result.parameters_path}")
 
 
@@ -154,17 +161,20 @@ def evaluate_command(
     steps: Annotated[int, typer.Option(help="Most optimisation steps per target.")] = 1000,
     recover: Annotated[bool | None, typer.Option("--recover/--no-recover",
                                                  help="Render-and-recover [default: CLIP bundles only].")] = None,
-    seed: Annotated[int, typer.Option(help="Seed of the held-out targets.")] = 0,
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the held-out targets.")] = 0,
     as_json: Annotated[bool, typer.Option("--json", help="Print the JSON report instead of tables.")] = False,
     model_path: ModelPathOpt = None,
 ) -> None:
     """Coverage and overlap per descriptor, expressiveness against raw coefficients, render-and-recover."""
-    from rich.console import Console
     from rich.progress import Progress
 
+    from semantify.commands._options import table_console
     from semantify.evaluation import evaluate_bundle
     from semantify.evaluation_files import summary_rows, write_report
+    from semantify.folders import check_replaceable
 
+    out = out if out is not None else Path(bundle) / "evaluation"
+    check_replaceable(out, "evaluation", "evaluate --out")  # before the evaluation runs, not after
     b = _load(bundle, model_path)
     with Progress(transient=True, disable=as_json) as bar:
         tasks: dict[str, int] = {}
@@ -176,13 +186,13 @@ def evaluate_command(
 
         report = evaluate_bundle(b, theta=theta, targets=targets, steps=steps, seed=seed, recover=recover,
                                  progress=progress)
-        write_report(report, out if out is not None else Path(bundle) / "evaluation", model=b.model)
+        write_report(report, out, model=b.model)
     if as_json:
         typer.echo(json.dumps(report.to_json(), indent=2))
         return
     from rich.table import Table
 
-    console = Console()
+    console = table_console()
     c = report.coverage
     table = Table("descriptor", "covered", "exclusive", "mean IoU with others",
                   title=f"coverage / overlap (theta {c.theta:g}, {c.num_vertices} vertices)")

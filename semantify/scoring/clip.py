@@ -23,7 +23,6 @@ where open_clip caches it on a connected machine, and how to pass it.
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import socket
@@ -148,6 +147,14 @@ def _short_text(model, tokens, length: int):
     return x
 
 
+def _absolute_if_file(arg: str) -> str:
+    """A relative path to a file (a model config, a weights file) as an absolute one; names and tags as given."""
+    path = Path(arg).expanduser()
+    if (arg.endswith(".json") or path.is_file()) and not path.is_absolute():
+        return str(path.absolute())
+    return arg
+
+
 class ClipScorer(Scorer):
     """open_clip image and text towers; score = logit scale x cosine similarity."""
 
@@ -165,8 +172,8 @@ class ClipScorer(Scorer):
     ):
         import torch
 
-        self.model_arg = str(model)
-        self.weights_arg = str(weights)
+        self.model_arg = _absolute_if_file(str(model))  # a dataset made here must work from another folder
+        self.weights_arg = _absolute_if_file(str(weights))
         self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
         self.batch_size = int(batch_size)
         #: messages about a doubtful pairing (also issued with :func:`warnings.warn`)
@@ -184,10 +191,9 @@ class ClipScorer(Scorer):
             path = Path(arg).expanduser()
             if not path.is_file():
                 raise ScorerError(f"CLIP model config {path} does not exist; pass an open_clip model name or a config JSON")
-            try:
-                cfg = json.loads(path.read_text(encoding="utf-8"))
-            except (OSError, json.JSONDecodeError) as exc:
-                raise ScorerError(f"CLIP model config {path} cannot be read ({exc}); pass a valid open_clip config JSON") from None
+            from semantify.schema import read_json
+
+            cfg = read_json(path, ScorerError, "pass a valid open_clip model config JSON", "CLIP model config")
             if isinstance(cfg, dict) and "model_cfg" in cfg:
                 raise ScorerError(
                     f"{path} is a Hugging Face open_clip_config.json; pass the folder holding it with --clip-weights "
