@@ -32,7 +32,8 @@ if TYPE_CHECKING:  # pragma: no cover
     from semantify.interfaces import MorphableModel, Scorer
 
 FORMAT = "semantify-bundle"
-FORMAT_VERSION = 1
+#: 2: the mapper's output is bounded (``bounds`` in mapper.json); version-1 bundles still load
+FORMAT_VERSION = 2
 WEIGHTS_FILE = "mapper.safetensors"
 META_FILE = "mapper.json"
 SELECTION_FILE = "selection.json"
@@ -83,6 +84,9 @@ def save_bundle(
     extra: Mapping[str, Any] | None = None,
     plots: Mapping[str, str | Path] | None = None,
     overwrite: bool = False,
+    ranges: Mapping[str, Sequence[float]] | None = None,
+    random_pool: np.ndarray | None = None,
+    units: Mapping[str, str] | None = None,
 ) -> Path:
     """Write a bundle folder atomically (a temporary folder beside it, then a rename).
 
@@ -92,6 +96,10 @@ def save_bundle(
     :param extra: more JSON-able facts for ``mapper.json`` (e.g. the training summary, errors)
     :param plots: ``{"file name.png": source path}`` copied into the bundle
     :param overwrite: replace an existing bundle; otherwise an existing folder raises BundleError
+    :param ranges: slider ranges to use instead of the scores' percentiles (e.g. the part of
+        them each slider can sweep alone); the percentiles are kept as ``data_ranges``
+    :param random_pool: ``(R, K)`` real samples' scores the random button picks from
+    :param units: descriptor -> unit of its scores (``"m"``, ``"m^3"``), shown in the apps
     """
     train = mapper if isinstance(mapper, TrainResult) else None
     m = train.mapper if train is not None else mapper
@@ -100,7 +108,14 @@ def save_bundle(
     final = Path(path).expanduser()
     if final.exists() and not overwrite:
         raise BundleError(f"{str(final)!r} already exists; choose another folder or pass --overwrite to replace it")
-    meta = bundle_meta(m, descriptors, s, model_reference, space, scorer_reference, templates)
+    meta = bundle_meta(m, descriptors, s, model_reference, space, scorer_reference, templates, ranges)
+    if random_pool is not None and len(random_pool):
+        pool = np.asarray(random_pool, np.float64)
+        if pool.ndim != 2 or pool.shape[1] != len(descriptors):
+            raise InputError(f"the random pool must be (R, {len(descriptors)}) scores, got shape {pool.shape}")
+        meta["random_pool"] = [[float(v) for v in row] for row in pool]
+    if units:
+        meta["units"] = {d: str(units[d]) for d in descriptors if units.get(d)}
     if train is not None:
         meta["training"] = _jsonable(train.summary())
     if extra:
@@ -138,13 +153,24 @@ def bundle_meta(
     space: str,
     scorer_reference: Mapping[str, Any] | None,
     templates: Sequence[str] = (),
+    ranges: Mapping[str, Sequence[float]] | None = None,
 ) -> dict[str, Any]:
-    """``mapper.json`` without the training summary and extras: the network's shape and
-    normalisation, the slider ranges and defaults (from ``scores``), what to rebuild."""
+    """``mapper.json`` without the training summary and extras: the network's shape,
+    normalisation and bounds, the slider ranges (``ranges`` where given, else the percentiles
+    of ``scores``, which are kept as ``data_ranges``) and defaults, what to rebuild."""
     from semantify.version import __version__
 
-    ranges, defaults = score_ranges(scores, descriptors)
-    return {
+    data_ranges, defaults = score_ranges(scores, descriptors)
+    slider_ranges = dict(data_ranges)
+    for d, r in (ranges or {}).items():
+        if d not in slider_ranges:
+            raise InputError(f"a range is given for {d!r}, which is not among the descriptors {descriptors}")
+        lo, hi = float(r[0]), float(r[1])
+        if not (math.isfinite(lo) and math.isfinite(hi) and hi > lo):
+            raise InputError(f"the range of {d!r} must be two finite numbers, low below high; got {r}")
+        slider_ranges[d] = (lo, hi)
+        defaults[d] = float(min(max(defaults[d], lo), hi))
+    meta = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "semantify_version": __version__,
@@ -155,13 +181,51 @@ def bundle_meta(
         "hidden": list(m.hidden),
         "standardize_outputs": bool(m.standardize_outputs),
         "normalisation": m.normalisation(),
-        "ranges": {d: list(r) for d, r in ranges.items()},
+        "ranges": {d: list(r) for d, r in slider_ranges.items()},
+        "data_ranges": {d: list(r) for d, r in data_ranges.items()},
         "range_percentiles": list(RANGE_PERCENTILES),
         "defaults": defaults,
         "model": _jsonable(dict(model_reference)),
         "scorer": _jsonable(dict(scorer_reference)) if scorer_reference is not None else None,
         "weights_file": WEIGHTS_FILE,
     }
+    if m.bounds is not None:
+        meta["bounds"] = {"low": [float(v) for v in m.bounds[0]], "high": [float(v) for v in m.bounds[1]],
+                          "output": "bounded"}
+    return meta
+
+
+def stored_bounds(meta: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray, str] | None:
+    """``(low, high, output)`` of a bundle's coefficients: its ``bounds``, or for a version-1
+    bundle (trained before bounds) the support of the sampler its dataset recorded, cut
+    (``"clamp"``); None when neither is known."""
+    dim = int(meta["coefficient_dim"])
+    b = meta.get("bounds")
+    if isinstance(b, Mapping):
+        try:
+            low, high = np.asarray(b["low"], np.float32), np.asarray(b["high"], np.float32)
+        except (KeyError, TypeError, ValueError):
+            return None
+        if low.shape == high.shape == (dim,):
+            return low, high, str(b.get("output", "bounded"))
+        return None
+    dataset = meta.get("dataset")
+    sampler = dataset.get("sampler") if isinstance(dataset, Mapping) else None
+    if not isinstance(sampler, Mapping):
+        return None
+    kind = sampler.get("kind")
+    try:
+        if kind == "uniform":
+            low = np.broadcast_to(np.asarray(sampler["low"], np.float32), (dim,)).copy()
+            high = np.broadcast_to(np.asarray(sampler["high"], np.float32), (dim,)).copy()
+        elif kind == "clipped_normal":
+            k = float(sampler["k"])
+            low, high = np.full(dim, -k, np.float32), np.full(dim, k, np.float32)
+        else:
+            return None
+    except (KeyError, TypeError, ValueError):
+        return None
+    return (low, high, "clamp") if np.all(high > low) else None
 
 
 class Bundle:
@@ -185,6 +249,16 @@ class Bundle:
         self.model_reference: dict[str, Any] = dict(meta["model"])
         self.scorer_reference: dict[str, Any] | None = meta.get("scorer")
         self.templates: tuple[str, ...] = tuple(meta.get("templates", ()))
+        self.data_ranges: dict[str, tuple[float, float]] = {
+            d: (float(a), float(b)) for d, (a, b) in (meta.get("data_ranges") or meta["ranges"]).items()}
+        bounds = stored_bounds(meta)
+        #: the coefficients' ``(low, high)``: the mapper's output never leaves them (None: unknown)
+        self.bounds: tuple[np.ndarray, np.ndarray] | None = None if bounds is None else bounds[:2]
+        pool = meta.get("random_pool")
+        #: ``(R, K)`` real samples' scores inside the slider ranges, for the random button
+        self.random_pool: np.ndarray | None = np.asarray(pool, np.float64) if pool else None
+        #: descriptor -> unit of its scores (``"m"``, ``"m^3"``), where it has one
+        self.units: dict[str, str] = {str(k): str(v) for k, v in (meta.get("units") or {}).items()}
 
     def __repr__(self) -> str:
         return f"Bundle({str(self.path)!r}, model={self.model_reference.get('name')!r}, descriptors={self.descriptors})"
@@ -318,7 +392,12 @@ def load_bundle(path: str | Path, model_path: str | Path | None = None) -> Bundl
         state = load_file(str(weights))
     except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
         raise BundleError(f"{weights} is damaged ({exc}); retrain the bundle") from None
-    network = build_network(len(descriptors), dim, hidden)
+    bounds = stored_bounds(meta)
+    try:
+        network = build_network(len(descriptors), dim, hidden, bounds=None if bounds is None else bounds[:2],
+                                output="bounded" if bounds is None else bounds[2])
+    except InputError as exc:
+        raise BundleError(f"{meta_path} has bad coefficient bounds ({exc}); retrain the bundle") from None
     try:
         network.load_state_dict(state, strict=True)
     except RuntimeError as exc:

@@ -49,7 +49,7 @@ DEFAULT_SHARD_SIZE = 250
 DEFAULT_BATCH_SIZE = 32
 SHARD_RE = re.compile(r"^shard-(\d{5})\.npz$")
 #: manifest keys that may differ between runs that can be mixed (they are filled in later)
-_UNCHECKED = ("embedding_dim",)
+_UNCHECKED = ("embedding_dim", "units")
 #: manifest keys that follow from others (reported only when nothing they follow from differs)
 _DERIVED = ("coefficient_names", "embedding_views", "vocabulary", "camera", "capabilities")
 #: manifest keys newer than format 1: a manifest written before them resumes and merges as before

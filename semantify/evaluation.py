@@ -20,6 +20,10 @@ the target, within the slider ranges; the error is the mean vertex distance in m
 the steps are those until the error stopped improving. The baseline optimises the raw
 coefficients within their slider ranges (the sampler's bounds) in the same way.
 
+**Slider fidelity** (:mod:`semantify.fidelity`). Each slider swept over its range, the meshes
+scored again by the bundle's own scorer: own slope, cross-effects, steps the right way, and
+whether coefficients stay inside the model's bounds.
+
 **Render-and-recover** (CLIP bundles). Held-out shapes are rendered, the renders go through
 zero-shot image-to-shape, and the recovered mesh is compared with the rendered one. The
 error of the neutral mesh is given beside it, as the score to beat.
@@ -289,6 +293,7 @@ class EvaluationReport:
     coverage: CoverageResult
     expressiveness: dict[str, Any] = field(default_factory=dict)
     render_and_recover: dict[str, Any] | None = None
+    fidelity: dict[str, Any] | None = None
     files: dict[str, str] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
     #: ``(K, V)`` normalised displacements, for the heatmap (not written to the JSON)
@@ -305,6 +310,7 @@ class EvaluationReport:
             "coverage": self.coverage.to_json(),
             "expressiveness": self.expressiveness,
             "render_and_recover": self.render_and_recover,
+            "fidelity": self.fidelity,
             "files": self.files,
             "notes": self.notes,
         }
@@ -330,10 +336,15 @@ def evaluate_bundle(
     recover_targets: int = 8,
     renderer: Any = None,
     pose: Any = None,
+    fidelity: bool = True,
+    fidelity_steps: int = 21,
+    fidelity_shapes: int = 3,
     progress: Callable[[str, int, int], None] | None = None,
 ) -> EvaluationReport:
-    """Coverage/overlap, expressiveness (+ raw baseline) and, for CLIP bundles, render-and-recover.
+    """Coverage/overlap, expressiveness (+ raw baseline), slider fidelity and, for CLIP bundles,
+    render-and-recover.
 
+    :param fidelity: sweep the sliders and score their meshes again (:mod:`semantify.fidelity`)
     :param recover: run render-and-recover; ``None`` = only for bundles whose scorer reads images
     :param renderer: a renderer name or instance for render-and-recover (``None``: the dataset's)
     :param progress: ``progress(stage, done, total)``
@@ -355,6 +366,15 @@ def evaluate_bundle(
     )
     if targets > 0:
         report.expressiveness = expressiveness(bundle, targets, steps=steps, lr=lr, seed=seed, pose=pose, tick=tick)
+    if fidelity:
+        from semantify.errors import SemantifyError
+        from semantify.fidelity import bundle_fidelity
+
+        try:
+            report.fidelity = bundle_fidelity(bundle, steps=fidelity_steps, shapes=fidelity_shapes, seed=seed,
+                                              renderer=renderer, progress=tick("slider fidelity"))
+        except SemantifyError as exc:
+            report.notes.append(f"slider fidelity skipped: {exc}")
     if recover is None:
         recover = is_image_bundle(bundle)
     if recover and recover_targets > 0:

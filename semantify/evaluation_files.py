@@ -76,7 +76,8 @@ def write_heatmap(
 
 
 def write_report(report: EvaluationReport, out: str | Path, model: Any = None, renderer: Any = None) -> EvaluationReport:
-    """Write ``evaluation.json`` and ``coverage.png`` into ``out`` (replacing earlier ones)."""
+    """Write ``evaluation.json``, ``coverage.png`` and (with a fidelity report) ``fidelity.png``
+    into ``out`` (replacing earlier ones)."""
     from semantify.atomic import write_json
     from semantify.errors import SemantifyError
 
@@ -90,6 +91,12 @@ def write_report(report: EvaluationReport, out: str | Path, model: Any = None, r
             report.files["heatmap"] = str(png)
         except SemantifyError as exc:
             report.notes.append(f"no heatmap: {exc}")
+    if report.fidelity is not None:
+        from semantify.fidelity import write_curves
+
+        title = (f"slider response of {report.model.get('name', 'model')} + {report.scorer.get('name', 'scorer')} "
+                 "at the defaults (dashed: what each slider asks for)")
+        report.files["fidelity"] = str(write_curves(report.fidelity, out / "fidelity.png", title=title))
     report.files["json"] = str(out / "evaluation.json")
     write_json(out / "evaluation.json", report.to_json(), overwrite=True)
     return report

@@ -30,6 +30,10 @@ SELECTION_DEFAULTS: dict[str, Any] = {
     "k_range": f"{DEFAULT_K_RANGE[0]}..{DEFAULT_K_RANGE[1]}",
     "use_wordnet": True,
 }
+#: selection methods: descriptors the model can move independently (default), or the paper's
+SELECTION_METHODS = ("controllable", "paper")
+#: real samples' scores kept in a bundle for the sliders' random button
+RANDOM_POOL = 256
 
 
 # --------------------------------------------------------------------------------------------
@@ -153,6 +157,7 @@ def run_selection(
     k_range: str | tuple[int, int] = SELECTION_DEFAULTS["k_range"],
     seed: int = 0,
     use_wordnet: bool = SELECTION_DEFAULTS["use_wordnet"],
+    method: str = "controllable",
     progress: Callable[[str], None] | None = None,
 ) -> SelectionResult:
     """Descriptor selection on a dataset (scores averaged over views, embeddings of every view).
@@ -160,9 +165,13 @@ def run_selection(
     ``include`` words that are not candidates are added to them (when the scorer can score them).
     A closed-vocabulary scorer (measurements in mixed units) votes on z-scores and ranks by
     relative variance; CLIP votes on raw scores and ranks by variance, as the paper.
+    ``method="controllable"`` (the default) then keeps the descriptors the model can move
+    independently (:mod:`semantify.controllability`); ``"paper"`` stops at the paper's pick.
     """
     from semantify.selection import select_descriptors
 
+    if method not in SELECTION_METHODS:
+        raise InputError(f"selection method {method!r} is unknown; use one of {', '.join(SELECTION_METHODS)}")
     check_dataset(dataset)
     words = check_vocabulary(dataset, descriptor_set.descriptors)
     include = check_vocabulary(dataset, include)
@@ -175,10 +184,50 @@ def run_selection(
         synonyms=descriptor_set.synonyms, antonyms=descriptor_set.antonyms, use_wordnet=use_wordnet,
         standardise_votes=closed, rank_by="relative" if closed else "variance", seed=seed, progress=progress,
     )
+    if method == "controllable":
+        from semantify.controllability import apply_to_selection
+
+        result = apply_to_selection(result, scores, dataset.coefficients, model_bounds(dataset.model(), dataset.space),
+                                    num_descriptors=num_descriptors, include=include, seed=seed, progress=progress)
+    else:
+        result.report["method"] = "paper"
     result.report["dataset"] = str(dataset.path)
     result.report["descriptor_set"] = descriptor_set.name
     result.report["templates"] = list(descriptor_set.templates)
     return result
+
+
+def model_bounds(model: Any, space: str) -> tuple[Any, Any]:
+    """The coefficient bounds the model declares for ``space`` (or its sampler's)."""
+    return model.spaces[space].coefficient_bounds()
+
+
+def dataset_units(dataset: Dataset, words: Sequence[str]) -> dict[str, str]:
+    """The unit of each word's scores: the manifest's, else (older datasets) an image-free
+    closed-vocabulary scorer's own."""
+    units = dataset.manifest.get("units")
+    if units is None and dataset.vocabulary is not None:
+        try:
+            units = dict(getattr(dataset.scorer(), "units", {}) or {})
+        except Exception:  # noqa: BLE001 - units are a nicety; a scorer that cannot be built has none
+            units = {}
+    return {w: str(units[w]) for w in words if units and units.get(w)}
+
+
+def random_pool(scores: Any, ranges: dict[str, tuple[float, float]], words: Sequence[str], seed: int,
+                count: int = RANDOM_POOL) -> Any:
+    """Up to ``count`` real samples' scores inside every slider range (seeded choice)."""
+    import numpy as np
+
+    s = np.asarray(scores, np.float64)
+    lo = np.array([ranges[w][0] for w in words])
+    hi = np.array([ranges[w][1] for w in words])
+    inside = np.flatnonzero(np.all((s >= lo) & (s <= hi), axis=1))
+    if len(inside) == 0:
+        return None
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 13]))
+    pick = np.sort(rng.choice(inside, size=min(count, len(inside)), replace=False))
+    return s[pick]
 
 
 def evaluate(dataset: Dataset, train_result: Any, scores: Any, model: Any = None) -> dict[str, float]:
@@ -218,14 +267,20 @@ def run_training(
     selection: SelectionResult | str | Path | None = None,
     overwrite: bool = False,
     model_path: str | None = None,
+    consistency: bool = True,
     progress: Callable[[int, int, dict[str, float]], None] | None = None,
+    status: Callable[[str], None] | None = None,
 ) -> tuple[Path, dict[str, Any]]:
     """Train the mapper on a dataset's scores of ``descriptors`` and write a bundle to ``out``.
 
     ``selection`` (a result, or the path of a ``selection.json``) is stored in the bundle with
-    its plots. Returns the bundle path and the evaluation (see :func:`evaluate`).
+    its plots. With ``consistency`` (the default) the slider ranges are the data's 1st..99th
+    percentiles cut to what each slider reaches alone, and the mapper is trained so that its
+    meshes score what was asked (:mod:`semantify.consistency`); without it, plain regression
+    on the percentiles (the paper). Either way its output stays inside the model's bounds.
+    Returns the bundle path and the evaluation (see :func:`evaluate`).
     """
-    from semantify.bundle import save_bundle
+    from semantify.bundle import save_bundle, score_ranges
     from semantify.mapper import train_mapper
 
     check_dataset(dataset)
@@ -237,11 +292,27 @@ def run_training(
         raise BundleError(f"{str(out)!r} already exists; choose another --out or pass --overwrite to replace it")
     scores = dataset_scores(dataset, words, templates)
     model = dataset.model(model_path)
+    bounds = model_bounds(model, dataset.space)
     t0 = time.perf_counter()
-    result = train_mapper(
-        scores, dataset.coefficients, hidden=hidden, epochs=epochs, batch_size=batch_size, lr=lr,
-        seed=seed, progress=progress,
-    )
+    options = {"hidden": hidden, "epochs": epochs, "batch_size": batch_size, "lr": lr, "progress": progress}
+    ranges: dict[str, tuple[float, float]] | None = None
+    honest: dict[str, Any] = {"consistency": bool(consistency)}
+    if consistency:
+        from semantify.consistency import score_model_for, train_consistent
+        from semantify.controllability import slider_ranges
+
+        surrogate = score_model_for(selection, words, dataset.coefficients, scores, seed, status)
+        if status is not None:
+            status("finding the part of each range its slider reaches alone")
+        low, high, reach = slider_ranges(surrogate.network, scores, bounds, seed=seed)
+        ranges = {w: (float(low[i]), float(high[i])) for i, w in enumerate(words)}
+        honest["reach"] = {w: float(reach[i]) for i, w in enumerate(words)}
+        if status is not None:
+            status("training")
+        result, _ = train_consistent(scores, dataset.coefficients, words, low, high, bounds, surrogate=surrogate,
+                                     seed=seed, **options)
+    else:
+        result = train_mapper(scores, dataset.coefficients, bounds=bounds, seed=seed, **options)
     seconds = time.perf_counter() - t0
     metrics = evaluate(dataset, result, scores, model)
     plots: dict[str, Path] = {}
@@ -259,9 +330,11 @@ def run_training(
         path = save_bundle(
             out, mapper=result, descriptors=words, scores=scores, model_reference=dataset.manifest["model"],
             space=dataset.space, scorer_reference=dataset.manifest["scorer"], templates=templates,
-            selection=report, plots=plots, overwrite=overwrite,
+            selection=report, plots=plots, overwrite=overwrite, ranges=ranges,
+            random_pool=random_pool(scores, ranges or score_ranges(scores, words)[0], words, seed),
+            units=dataset_units(dataset, words),
             extra={"evaluation": metrics, "dataset": dataset_facts(dataset), "capabilities": dataset.capabilities,
-                   "training_seconds": round(seconds, 2)},
+                   "training_seconds": round(seconds, 2), "honest": honest},
         )
     return path, metrics
 
@@ -284,6 +357,9 @@ class FitProgress:
 
     def training(self, epoch: int, epochs: int, record: dict[str, float]) -> None:
         """An epoch of training is done."""
+
+    def preparing(self, message: str) -> None:
+        """A step before training's epochs has started (the score model, the slider ranges)."""
 
 
 @dataclass
@@ -314,6 +390,8 @@ def fit_model(
     lr: float = FIT_LR,
     hidden: Sequence[int] = (800, 500),
     paper_defaults: bool = False,
+    method: str = "controllable",
+    consistency: bool = True,
     overwrite: bool = False,
     progress: FitProgress | None = None,
 ) -> FitModelResult:
@@ -324,6 +402,8 @@ def fit_model(
         and training's
     :param descriptors: the candidates (see :func:`resolve_descriptors`); default: the dataset's
     :param paper_defaults: train with the paper's 50 epochs, batch 1500, lr 1e-4 instead
+    :param method: ``"controllable"`` selection (the default) or the ``"paper"``'s
+    :param consistency: consistency training over honest ranges (the default), or plain regression
     :param overwrite: replace ``out/bundle``; the dataset is always reused when its settings match
     """
     from semantify.generation import generate
@@ -340,7 +420,7 @@ def fit_model(
     descriptor_set = resolve_descriptors(dataset, descriptors)
     selection = run_selection(
         dataset, descriptor_set, num_descriptors=num_descriptors, include=include, threshold=threshold,
-        k_range=k_range, seed=seed, use_wordnet=use_wordnet, progress=progress.selecting,
+        k_range=k_range, seed=seed, use_wordnet=use_wordnet, method=method, progress=progress.selecting,
     )
     progress.selected(selection)
     if paper_defaults:
@@ -348,7 +428,8 @@ def fit_model(
     path, metrics = run_training(
         dataset, selection.selected, bundle_dir, templates=descriptor_set.templates, epochs=epochs,
         batch_size=batch_size, lr=lr, hidden=hidden, seed=seed, selection=selection, overwrite=overwrite,
-        model_path=generate_options.get("model_path"), progress=progress.training,
+        model_path=generate_options.get("model_path"), consistency=consistency, progress=progress.training,
+        status=progress.preparing,
     )
     return FitModelResult(dataset, descriptor_set, selection, path, metrics, dataset_seconds,
                           time.perf_counter() - t0)

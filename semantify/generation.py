@@ -87,6 +87,7 @@ def build_manifest(
         "size": int(size),
         "scorer": scorer.reference(),
         "vocabulary": list(scorer.vocabulary) if scorer.vocabulary is not None else None,
+        "units": dict(scorer.units) or None,
         "seed": int(seed),
         "samples": int(samples),
         "shard_size": int(shard_size),

@@ -42,6 +42,9 @@ class CoefficientSpace:
     :param labels: optional names, one per coefficient (e.g. Anny's ``weight``, ``height``)
     :param neutral: the value used when the space is not given; zeros by default
     :param description: one line for ``semantify models``
+    :param bounds: ``(low, high)`` per coefficient where the model is valid (Anny's phenotypes
+        live in [0, 1]); ``None`` takes the sampler's bounds (a PCA model's +-k sigma). The
+        mapper's predictions never leave them (see :meth:`coefficient_bounds`).
     """
 
     name: str
@@ -50,6 +53,7 @@ class CoefficientSpace:
     labels: tuple[str, ...] | None = None
     neutral: tuple[float, ...] | None = None
     description: str = ""
+    bounds: tuple[tuple[float, ...], tuple[float, ...]] | None = None
 
     def __post_init__(self):
         if self.dim < 1:
@@ -58,6 +62,18 @@ class CoefficientSpace:
             raise ValueError(f"space {self.name!r}: {len(self.labels)} labels for {self.dim} coefficients")
         if self.neutral is not None and len(self.neutral) != self.dim:
             raise ValueError(f"space {self.name!r}: neutral has {len(self.neutral)} values, not {self.dim}")
+        if self.bounds is not None:
+            low, high = (np.asarray(b, np.float64).reshape(-1) for b in self.bounds)
+            if len(low) != self.dim or len(high) != self.dim or not np.all(high > low):
+                raise ValueError(f"space {self.name!r}: bounds must be (low, high) of {self.dim} values with high > low")
+
+    def coefficient_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(low, high)`` float32 arrays: the declared bounds, else the sampler's."""
+        if self.bounds is not None:
+            low, high = self.bounds
+            return np.asarray(low, np.float32).reshape(self.dim), np.asarray(high, np.float32).reshape(self.dim)
+        low, high = self.sampler.bounds()
+        return np.asarray(low, np.float32).reshape(self.dim), np.asarray(high, np.float32).reshape(self.dim)
 
     def neutral_array(self) -> np.ndarray:
         if self.neutral is None:
@@ -259,12 +275,16 @@ class Scorer(ABC):
     (its embeddings then have one "view"); that capability decides whether datasets render,
     whether photos can be fitted and whether render-and-recover runs, never the scorer's name
     (see :mod:`semantify.capabilities`). A scorer with a fixed vocabulary lists it in
-    :attr:`vocabulary`; ``None`` means any text can be scored.
+    :attr:`vocabulary`; ``None`` means any text can be scored. Scores with a unit (metres)
+    name it in :attr:`units`.
     """
 
     name: str = "scorer"
     needs_images: bool = True
     vocabulary: tuple[str, ...] | None = None
+    #: the unit of each descriptor's scores, where they have one (``{"volume": "m^3"}``); the
+    #: apps show it beside the descriptor
+    units: Mapping[str, str] = {}
 
     @abstractmethod
     def embed_samples(

@@ -41,13 +41,25 @@ def build_network(
     score_std: np.ndarray | None = None,
     coef_mean: np.ndarray | None = None,
     coef_std: np.ndarray | None = None,
+    bounds: tuple[np.ndarray, np.ndarray] | None = None,
+    output: str = "bounded",
 ):
-    """A torch module ``(B, K) scores -> (B, D) coefficients`` with the normalisation built in."""
+    """A torch module ``(B, K) scores -> (B, D) coefficients`` with the normalisation built in.
+
+    With ``bounds`` (the model's valid coefficients) the output never leaves them:
+    ``output="bounded"`` squashes smoothly (``centre + half * tanh((c - centre) / half)``: the
+    identity near the centre, flat at the bounds, so training still has gradients), and
+    ``"clamp"`` cuts (for bundles trained before bounds existed). The bounds are not weights:
+    they travel in ``mapper.json``.
+    """
     import torch
     from torch import nn
 
+    if output not in ("bounded", "clamp"):
+        raise InputError(f"mapper output must be 'bounded' or 'clamp', not {output!r}")
+
     class MapperNet(nn.Module):
-        """Standardise scores, MLP with ReLU, un-standardise coefficients."""
+        """Standardise scores, MLP with ReLU, un-standardise coefficients, keep them in bounds."""
 
         def __init__(self):
             super().__init__()
@@ -67,13 +79,28 @@ def build_network(
             self.register_buffer("score_std", buf(score_std, num_descriptors, 1.0))
             self.register_buffer("coef_mean", buf(coef_mean, coefficient_dim, 0.0))
             self.register_buffer("coef_std", buf(coef_std, coefficient_dim, 1.0))
+            self.output = output if bounds is not None else None
+            if bounds is not None:
+                low, high = (buf(b, coefficient_dim, 0.0) for b in bounds)
+                if not bool(torch.all(high > low)):
+                    raise InputError("coefficient bounds must have every high above its low")
+                self.register_buffer("coef_low", low, persistent=False)
+                self.register_buffer("coef_high", high, persistent=False)
 
         def forward_normalised(self, scores: torch.Tensor) -> torch.Tensor:
             """Standardised coefficients (what the loss sees)."""
-            return self.net((scores - self.score_mean) / self.score_std)
+            if self.output is None:
+                return self.net((scores - self.score_mean) / self.score_std)
+            return (self.forward(scores) - self.coef_mean) / self.coef_std
 
         def forward(self, scores: torch.Tensor) -> torch.Tensor:
-            return self.forward_normalised(scores) * self.coef_std + self.coef_mean
+            c = self.net((scores - self.score_mean) / self.score_std) * self.coef_std + self.coef_mean
+            if self.output == "bounded":
+                centre, half = (self.coef_high + self.coef_low) / 2, (self.coef_high - self.coef_low) / 2
+                return centre + half * torch.tanh((c - centre) / half)
+            if self.output == "clamp":
+                return torch.maximum(torch.minimum(c, self.coef_high), self.coef_low)
+            return c
 
     return MapperNet()
 
@@ -92,6 +119,7 @@ class Mapper:
     coefficient_dim: int
     hidden: tuple[int, ...] = (800, 500)
     standardize_outputs: bool = True
+    bounds: tuple[np.ndarray, np.ndarray] | None = None
 
     def predict(self, scores: np.ndarray) -> np.ndarray:
         """``(B, K)`` scores -> ``(B, D)`` float32 coefficients (no gradients)."""
@@ -191,11 +219,16 @@ def train_mapper(
     val_fraction: float = 0.2,
     seed: int = 0,
     standardize_outputs: bool = True,
+    bounds: tuple[np.ndarray, np.ndarray] | None = None,
+    extra_loss: Callable[[Any], Any] | None = None,
     progress: Progress | None = None,
 ) -> TrainResult:
     """Train the mapper on ``(N, K)`` scores and ``(N, D)`` coefficients (seeded, CPU).
 
-    ``progress(epoch, epochs, {"train_loss":..., "val_loss":...})`` is called after each epoch.
+    ``bounds``: the model's coefficient bounds, which the output never leaves (see
+    :func:`build_network`). ``extra_loss(net)`` is added to every batch's loss (the consistency
+    loss of :mod:`semantify.consistency`). ``progress(epoch, epochs, {"train_loss":...,
+    "val_loss":...})`` is called after each epoch.
     """
     import torch
 
@@ -209,12 +242,13 @@ def train_mapper(
 
     torch.manual_seed(int(seed))
     gen = torch.Generator().manual_seed(int(seed))
-    net = build_network(s.shape[1], c.shape[1], hidden, s_tr.mean(0), _safe_std(s_tr), coef_mean, coef_std)
+    net = build_network(s.shape[1], c.shape[1], hidden, s_tr.mean(0), _safe_std(s_tr), coef_mean, coef_std, bounds)
     xs, ys = torch.from_numpy(s_tr), torch.from_numpy((c_tr - coef_mean) / coef_std)
     xv = torch.from_numpy(s[val_idx])
     yv = torch.from_numpy((c[val_idx] - coef_mean) / coef_std)
-    history = _fit(net, xs, ys, xv, yv, epochs=epochs, batch_size=batch_size, lr=lr, generator=gen, progress=progress)
-    mapper = Mapper(net, s.shape[1], c.shape[1], tuple(int(h) for h in hidden), standardize_outputs)
+    history = _fit(net, xs, ys, xv, yv, epochs=epochs, batch_size=batch_size, lr=lr, generator=gen, progress=progress,
+                   extra_loss=extra_loss)
+    mapper = Mapper(net, s.shape[1], c.shape[1], tuple(int(h) for h in hidden), standardize_outputs, bounds)
     val_mse, base_mse = _validation_errors(mapper, s, c, val_idx, c_tr.mean(0))
     settings = {
         "hidden": list(mapper.hidden),
@@ -224,7 +258,8 @@ def train_mapper(
         "val_fraction": float(val_fraction),
         "seed": int(seed),
         "standardize_outputs": bool(standardize_outputs),
-        "loss": "mse",
+        "bounded": bounds is not None,
+        "loss": "mse" if extra_loss is None else "mse + consistency",
         "optimizer": "adam",
     }
     return TrainResult(
@@ -232,8 +267,8 @@ def train_mapper(
     )
 
 
-def _fit(net, xs, ys, xv, yv, *, epochs, batch_size, lr, generator, progress) -> list[dict[str, float]]:
-    """Adam on the standardised coefficients' MSE; one history record per epoch."""
+def _fit(net, xs, ys, xv, yv, *, epochs, batch_size, lr, generator, progress, extra_loss=None) -> list[dict[str, float]]:
+    """Adam on the standardised coefficients' MSE (+ ``extra_loss(net)``); one history record per epoch."""
     import torch
 
     opt = torch.optim.Adam(net.parameters(), lr=float(lr))
@@ -245,6 +280,8 @@ def _fit(net, xs, ys, xv, yv, *, epochs, batch_size, lr, generator, progress) ->
         for start in range(0, len(xs), batch_size):
             batch = order[start : start + batch_size]
             loss = torch.mean((net.forward_normalised(xs[batch]) - ys[batch]) ** 2)
+            if extra_loss is not None:
+                loss = loss + extra_loss(net)
             opt.zero_grad()
             loss.backward()
             opt.step()

@@ -107,8 +107,16 @@ def resolve_coefficients(
     values = check_descriptors(bundle, values)
     full = {name: float(values.get(name, bundle.defaults[name])) for name in bundle.descriptors}
     coefficients = np.asarray(bundle.predict(full), np.float32).reshape(-1).copy()
+    bounds = getattr(bundle, "bounds", None)
     for name, value in (raw or {}).items():
-        coefficients[coefficient_index(bundle, name)] = float(value)
+        index = coefficient_index(bundle, name)
+        if bounds is not None and not float(bounds[0][index]) <= float(value) <= float(bounds[1][index]):
+            label = coefficient_names(bundle)[index]
+            raise InputError(
+                f"--raw {label}={float(value):g} is outside the model's valid range for {label!r} "
+                f"({float(bounds[0][index]):g} .. {float(bounds[1][index]):g}); give a value inside it"
+            )
+        coefficients[index] = float(value)
     return full, coefficients
 
 

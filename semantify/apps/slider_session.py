@@ -18,6 +18,13 @@ import numpy as np
 from semantify.errors import InputError
 
 
+def bundle_title(bundle: Any) -> str:
+    """What a bundle's panel is called: its model and scorer (``anny + measure``)."""
+    model = (getattr(bundle, "model_reference", None) or {}).get("name") or "model"
+    scorer = (getattr(bundle, "scorer_reference", None) or {}).get("name")
+    return f"{model} + {scorer}" if scorer else str(model)
+
+
 class SliderSession:
     """The sliders of one bundle: values -> coefficients -> vertices, with no GUI.
 
@@ -38,8 +45,13 @@ class SliderSession:
         self.defaults = {d: float(bundle.defaults[d]) for d in self.descriptors}
         space = self.model.spaces[self.space]
         self.coefficient_names = space.coefficient_names()
-        low, high = space.sampler.bounds()
+        low, high = bundle.bounds if getattr(bundle, "bounds", None) is not None else space.coefficient_bounds()
+        #: the raw sliders' ranges: the model's bounds, which the mapper never leaves either
         self.raw_ranges = [(float(a), float(b)) for a, b in zip(low, high, strict=True)]
+        self.units: dict[str, str] = dict(getattr(bundle, "units", {}) or {})
+        self.title = bundle_title(bundle)
+        pool = getattr(bundle, "random_pool", None)
+        self._pool = None if pool is None or not len(pool) else np.asarray(pool, np.float64)
         self.faces = np.asarray(self.model.faces)
         self._sampler = space.sampler
         self._rng = np.random.default_rng(seed)
@@ -106,8 +118,13 @@ class SliderSession:
         return self.vertices
 
     def randomize(self) -> np.ndarray:
-        """Each descriptor uniform in its slider range."""
-        self.values = {d: float(self._rng.uniform(*self.ranges[d])) for d in self.descriptors}
+        """A plausible body: the scores of one of the real samples the bundle keeps (each
+        descriptor uniform in its range, for bundles that keep none)."""
+        if self._pool is not None:
+            row = self._pool[int(self._rng.integers(0, len(self._pool)))]
+            self.values = {d: self.clamp(d, float(row[i])) for i, d in enumerate(self.descriptors)}
+        else:
+            self.values = {d: float(self._rng.uniform(*self.ranges[d])) for d in self.descriptors}
         self._predict()
         return self.vertices
 
@@ -118,9 +135,12 @@ class SliderSession:
         return coefficient_index(self.bundle, name)
 
     def set_raw(self, name: str | int, value: float, fit: bool = True) -> np.ndarray:
-        """Set one raw coefficient; the descriptor values follow (a short fit) when ``fit``."""
+        """Set one raw coefficient (clamped to the model's bounds); the descriptor values follow
+        (a short fit) when ``fit``."""
         self.coefficients = self.coefficients.copy()
-        self.coefficients[self.coefficient_index(name)] = float(value)
+        index = self.coefficient_index(name)
+        lo, hi = self.raw_ranges[index]
+        self.coefficients[index] = float(min(max(float(value), lo), hi))
         self._vertices_from_coefficients()
         if fit:
             self.fit_values_to_mesh()
@@ -130,7 +150,8 @@ class SliderSession:
         c = np.asarray(coefficients, np.float32).reshape(-1)
         if c.shape[0] != len(self.coefficient_names):
             raise InputError(f"{len(c)} coefficients given; the {self.space!r} space has {len(self.coefficient_names)}")
-        self.coefficients = c.copy()
+        low, high = np.array(self.raw_ranges, np.float32).T
+        self.coefficients = np.clip(c, low, high).astype(np.float32)
         self._vertices_from_coefficients()
         if fit:
             self.fit_values_to_mesh()

@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from semantify.apps.slider_session import SliderSession
+from semantify.apps.slider_session import SliderSession, bundle_title  # noqa: F401 - bundle_title: re-exported
 from semantify.errors import InputError
 
 MESH_COLOR = (205, 170, 150)
@@ -78,6 +78,30 @@ def _nice_step(lo: float, hi: float, count: int = 200) -> float:
 
 def _decimals(step: float) -> int:
     return max(0, -math.floor(math.log10(step))) if step > 0 else 2
+
+
+def pretty_unit(unit: str) -> str:
+    """``"m^3"`` -> ``"m³"``."""
+    return unit.replace("^2", "\u00b2").replace("^3", "\u00b3")
+
+
+def slider_label(name: str, unit: str | None) -> str:
+    """``volume (m³)``; a descriptor without a unit is its own label."""
+    return f"{name} ({pretty_unit(unit)})" if unit else name
+
+
+#: characters the number box beside a viser slider shows without clipping (its width is fixed)
+NUMBER_BOX_CHARS = 6
+
+
+def box_precision(lo: float, hi: float, step: float) -> int:
+    """Decimals for a slider's number box: one finer than the step, but never so many that the
+    widest value of the range overflows the box (``NUMBER_BOX_CHARS``)."""
+    wanted = _decimals(step) + 1
+    widest = max(abs(lo), abs(hi))
+    integer_digits = len(str(int(widest))) + (1 if min(lo, hi) < 0 else 0)
+    room = NUMBER_BOX_CHARS - integer_digits - 1  # the decimal point
+    return max(0, min(wanted, room))
 
 
 def unique_names(bundles: Sequence[Any]) -> list[str]:
@@ -322,26 +346,32 @@ class SlidersApp:
         for name in self.names:
             s = self.sessions[name]
             c = self._controls[name]
-            c.folder = gui.add_folder(name, visible=self._visible(name))
+            titles = [self.sessions[n].title for n in self.names]
+            title = s.title if titles.count(s.title) == 1 else f"{s.title} ({name})"
+            c.folder = gui.add_folder(title, visible=self._visible(name))
             with c.folder:
                 tabs = gui.add_tab_group()
                 with tabs.add_tab("descriptors"):
                     for d in s.descriptors:
                         lo, hi = s.ranges[d]
-                        handle = gui.add_slider(d, min=lo, max=hi, step=_nice_step(lo, hi), initial_value=s.values[d],
-                                                hint=f"{d}: score range {lo:.3g} .. {hi:.3g}")
-                        handle.precision = _decimals(handle.step) + 1
+                        unit = s.units.get(d)
+                        shown = f" {pretty_unit(unit)}" if unit else ""
+                        handle = gui.add_slider(slider_label(d, unit), min=lo, max=hi, step=_nice_step(lo, hi),
+                                                initial_value=s.values[d],
+                                                hint=f"{d}{' in ' + pretty_unit(unit) if unit else ''}: "
+                                                     f"{lo:.4g} .. {hi:.4g}{shown}")
+                        handle.precision = box_precision(lo, hi, handle.step)
                         handle.on_update(lambda _e, n=name: self._changed(n, "values"))
                         c.sliders[d] = handle
                     buttons = gui.add_button_group("", ["reset", "random"])
                     buttons.on_click(lambda e, n=name: self._button(n, e.target.value))
                 with tabs.add_tab("raw coefficients"):
                     for i, label in enumerate(s.coefficient_names):
-                        lo, hi = s.raw_ranges[i]
-                        lo, hi = lo * 1.5, hi * 1.5
+                        lo, hi = s.raw_ranges[i]  # the model's bounds: the mapper never leaves them
                         value = float(min(max(s.coefficients[i], lo), hi))
-                        handle = gui.add_slider(label, min=lo, max=hi, step=_nice_step(lo, hi), initial_value=value)
-                        handle.precision = _decimals(handle.step) + 1
+                        handle = gui.add_slider(label, min=lo, max=hi, step=_nice_step(lo, hi), initial_value=value,
+                                                hint=f"{label}: the model's valid range {lo:.4g} .. {hi:.4g}")
+                        handle.precision = box_precision(lo, hi, handle.step)
                         handle.on_update(lambda _e, n=name: self._changed(n, "raw"))
                         c.raw.append(handle)
                     raw_buttons = gui.add_button_group("", ["reset", "random"])

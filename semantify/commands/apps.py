@@ -115,10 +115,15 @@ def evaluate_command(
     recover: Annotated[bool | None, typer.Option("--recover/--no-recover",
                                                  help="Render-and-recover [default: CLIP bundles only].")] = None,
     seed: Annotated[int, typer.Option(help="Seed of the held-out targets.")] = 0,
+    fidelity: Annotated[bool, typer.Option("--fidelity/--no-fidelity", help="Sweep each slider and score its "
+                                           "meshes again with the bundle's scorer.")] = True,
+    fidelity_steps: Annotated[int, typer.Option(min=2, help="Settings per slider sweep.")] = 21,
+    fidelity_shapes: Annotated[int, typer.Option(min=0, help="Held-out shapes the sweeps also start from.")] = 3,
     as_json: Annotated[bool, typer.Option("--json", help="Print the JSON report instead of tables.")] = False,
     model_path: ModelPathOpt = None,
 ) -> None:
-    """Coverage and overlap per descriptor, expressiveness against raw coefficients, render-and-recover."""
+    """Coverage and overlap per descriptor, expressiveness against raw coefficients, slider fidelity,
+    render-and-recover."""
     from rich.console import Console
     from rich.progress import Progress
 
@@ -135,6 +140,7 @@ def evaluate_command(
             bar.update(tasks[stage], completed=done)
 
         report = evaluate_bundle(b, theta=theta, targets=targets, steps=steps, seed=seed, recover=recover,
+                                 fidelity=fidelity, fidelity_steps=fidelity_steps, fidelity_shapes=fidelity_shapes,
                                  progress=progress)
         write_report(report, out if out is not None else Path(bundle) / "evaluation", model=b.model)
     if as_json:
@@ -161,13 +167,29 @@ def evaluate_command(
             t.add_row(label, str(r["count"]), f"{r['error_mm_mean']:.2f}", f"{r['error_mm_median']:.2f}",
                       f"{r['steps_mean']:.0f}")
         console.print(t)
+    f = report.fidelity
+    if f:
+        t = Table("slider", "own slope", "worst base", "right way", "max |cross|", "out of bounds",
+                  title=f"slider fidelity: {f['steps']} settings per sweep from {len(f['bases'])} bases "
+                        "(the defaults and held-out shapes), meshes scored again")
+        for name, row in f["sliders"].items():
+            t.add_row(name, f"{row['own_slope']:.2f}", f"{row['own_slope_min']:.2f}", f"{row['right_way']:.0%}",
+                      f"{row['max_abs_cross']:.2f}", f"{row['bounds']['outside']:.0%}")
+        console.print(t)
+        sm = f["summary"]
+        console.print(f"targets (own slope >= {sm['targets']['own_slope_min']}, |cross| <= "
+                      f"{sm['targets']['max_abs_cross']}, right way >= {sm['targets']['right_way_min']:.0%}): "
+                      f"{'met' if sm['targets_met'] else 'not met'}; coefficients out of bounds: "
+                      f"{sm['bounds_outside']:.0%}; whole-box consistency error "
+                      f"{f['box']['consistency_error_mean']:.1%} of the ranges")
     rr = report.render_and_recover
     if rr:
         console.print(f"render-and-recover ({rr['targets']} shapes, views {', '.join(rr['views'])}): "
                       f"{rr['error_mm_mean']:.1f} mm (neutral mesh: {rr['neutral_error_mm_mean']:.1f} mm)")
     for note in report.notes:
         console.print(f"note: {note}")
-    console.print(f"wrote {report.files.get('json')}" + (f" and {report.files['heatmap']}" if "heatmap" in report.files else ""))
+    pictures = [report.files[k] for k in ("heatmap", "fidelity") if k in report.files]
+    console.print(f"wrote {report.files.get('json')}" + (f" and {', '.join(pictures)}" if pictures else ""))
 
 
 def register(app: typer.Typer) -> None:

@@ -45,6 +45,7 @@ from semantify.fitting import (
     PAPER_LR,
     SELECTION_DEFAULTS,
     FitProgress,
+    SELECTION_METHODS,
     check_vocabulary,
     fit_model,
     read_selection_report,
@@ -103,6 +104,19 @@ LrOpt = Annotated[float, typer.Option("--lr", min=0.0, help="Adam learning rate.
 HiddenOpt = Annotated[str, typer.Option("--hidden", help="Hidden layer widths.", rich_help_panel=PANEL_TRAIN)]
 PaperOpt = Annotated[bool, typer.Option("--paper-defaults", help="Train with the paper's 50 epochs, batch 1500, lr 1e-4 (overrides the three).", rich_help_panel=PANEL_TRAIN)]
 OverwriteOpt = Annotated[bool, typer.Option("--overwrite", help="Replace an existing bundle.")]
+MethodOpt = Annotated[str, typer.Option("--selection", help="controllable: the descriptors the model can move "
+                      "independently (each slider reaches at least half its range with the others held); "
+                      "paper: the paper's least-correlated pick.", rich_help_panel=PANEL_SELECT)]
+ConsistencyOpt = Annotated[bool, typer.Option("--consistency/--no-consistency", help="Train so that the mapper's meshes, "
+                           "scored again, give back the slider values, over ranges each slider reaches alone "
+                           "(--no-consistency: the paper's plain regression on the data's ranges).",
+                           rich_help_panel=PANEL_TRAIN)]
+
+
+def check_method(method: str) -> str:
+    if method not in SELECTION_METHODS:
+        raise InputError(f"--selection {method!r}: use one of {', '.join(SELECTION_METHODS)}")
+    return method
 
 
 def _selection_spinner():
@@ -128,6 +142,8 @@ def _print_selection(result: SelectionResult, where: Path | None = None) -> None
         f"k={rep['clusters']['k']} clusters, threshold |r| > {rep['threshold']['value']:.2f} "
         f"({rep['threshold']['rule']}); synonyms/antonyms from: {'; '.join(rep['relations']['sources'])}"
     )
+    if rep.get("method") == "controllable":
+        typer.echo(f"the paper's pick would be: {', '.join(rep['paper_selected'])} (--selection paper)")
     typer.echo(f"selected ({len(result.selected)}): {', '.join(result.selected)}")
     if where is not None:
         typer.echo(f"report: {where}")
@@ -143,17 +159,29 @@ def _train_progress(epochs: int):
         TimeRemainingColumn,
     )
 
-    bar = Progress(TextColumn("[bold]training"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[loss]}"),
-                   TimeElapsedColumn(), TimeRemainingColumn())
+    bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                   TextColumn("{task.fields[loss]}"), TimeElapsedColumn(), TimeRemainingColumn())
     task = bar.add_task("training", total=epochs, loss="")
 
     def progress(epoch: int, total: int, record: dict[str, float]) -> None:
-        bar.update(task, completed=epoch, loss=f"val loss {record['val_loss']:.4f}")
+        bar.update(task, completed=epoch, description="training", loss=f"val loss {record['val_loss']:.4f}")
 
-    return bar, progress
+    def status(message: str) -> None:
+        bar.update(task, description=message)
+
+    return bar, progress, status
 
 
 def _print_metrics(path: Path, metrics: dict[str, Any]) -> None:
+    from semantify.mapper import load_bundle
+
+    bundle = load_bundle(path)
+    reach = (bundle.meta.get("honest") or {}).get("reach") or {}
+    for d in bundle.descriptors:
+        lo, hi = bundle.ranges[d]
+        unit = f" {bundle.units[d]}" if d in bundle.units else ""
+        note = f" ({reach[d]:.0%} of the data's range: the part it reaches with the others held)" if d in reach else ""
+        typer.echo(f"slider {d}: {lo:.4g} .. {hi:.4g}{unit}{note}")
     if metrics:
         typer.echo(
             f"validation ({metrics['val_samples']} samples): coefficient RMSE {metrics['coefficient_rmse']:.4f} "
@@ -174,16 +202,19 @@ def select_command(
     seed: Annotated[int, typer.Option("--seed", help="Seed of K-means.")] = 0,
     out: Annotated[Path | None, typer.Option("--out", "-o", help="Folder for selection.json and the plots (default: DATASET/selection).")] = None,
     model_path: ModelPathOpt = None,
+    method: MethodOpt = "controllable",
 ) -> None:
-    """Choose a few descriptors that cover the dataset's shapes and are least entangled (the paper's algorithm)."""
+    """Choose a few descriptors that cover the dataset's shapes and that the model can move independently
+    (--selection paper: the paper's least-entangled pick)."""
     from semantify.dataset import open_dataset
 
+    check_method(method)
     ds = open_dataset(dataset, model_path=model_path)
     dset = resolve_descriptors(ds, descriptors)
     with _selection_spinner() as status:
         result = run_selection(ds, dset, num_descriptors=num_descriptors, include=include or (),
                                threshold=parse_threshold(threshold), k_range=k_range, seed=seed,
-                               use_wordnet=wordnet, progress=lambda m: status.update(m))
+                               use_wordnet=wordnet, method=method, progress=lambda m: status.update(m))
         files = result.write(out or Path(dataset) / "selection")
     _print_selection(result, files["selection.json"])
     typer.echo(f"train on it: semantify train {dataset} --descriptors {files['selection.json']} --out BUNDLE")
@@ -200,8 +231,10 @@ def train_command(
     seed: Annotated[int, typer.Option("--seed", help="Seed of the split and the weights.")] = 0,
     model_path: ModelPathOpt = None,
     overwrite: OverwriteOpt = False,
+    consistency: ConsistencyOpt = True,
 ) -> None:
-    """Train the mapper (descriptor scores -> coefficients) and write a bundle. Paper defaults."""
+    """Train the mapper (descriptor scores -> coefficients) on the descriptors given, and write a bundle.
+    The paper's epochs, batch size and learning rate by default."""
     from semantify.dataset import open_dataset
 
     ds = open_dataset(dataset, model_path=model_path)
@@ -212,12 +245,12 @@ def train_command(
     if selection is not None:
         templates = tuple(json.loads(report.read_text(encoding="utf-8")).get("templates", ()))
     check_vocabulary(ds, dset.descriptors)  # a word the scorer cannot score fails before the bar starts
-    bar, progress = _train_progress(epochs)
+    bar, progress, status = _train_progress(epochs)
     with bar:
         path, metrics = run_training(ds, dset.descriptors, out, templates=templates, epochs=epochs,
                                      batch_size=batch_size, lr=lr, hidden=parse_hidden(hidden), seed=seed,
                                      selection=selection, overwrite=overwrite, model_path=model_path,
-                                     progress=progress)
+                                     consistency=consistency, progress=progress, status=status)
     _print_metrics(path, metrics)
 
 
@@ -246,6 +279,11 @@ class _FitBars(FitProgress):
         self.close()
         _print_selection(result)
 
+    def preparing(self, message: str) -> None:
+        if self._stage == "training":  # the epochs have started: nothing else to show
+            return
+        self._enter("preparing", _spinner(message)).update(message)
+
     def training(self, epoch: int, epochs: int, record: dict[str, float]) -> None:
         self._enter("training", _train_bar(epochs))(epoch, epochs, record)
 
@@ -256,9 +294,15 @@ class _FitBars(FitProgress):
 
 @contextmanager
 def _train_bar(epochs: int):
-    bar, progress = _train_progress(epochs)
+    bar, progress, _ = _train_progress(epochs)
     with bar:
         yield progress
+
+
+def _spinner(message: str):
+    from rich.console import Console
+
+    return Console(stderr=True).status(message)
 
 
 def fit_model_command(
@@ -291,6 +335,8 @@ def fit_model_command(
     lr: LrOpt = FIT_LR,
     hidden: HiddenOpt = "800,500",
     paper_defaults: PaperOpt = False,
+    method: MethodOpt = "controllable",
+    consistency: ConsistencyOpt = True,
     overwrite: OverwriteOpt = False,
 ) -> None:
     """Generate a dataset, select descriptors and train the mapper, in one command.
@@ -299,6 +345,7 @@ def fit_model_command(
     dataset without rendering again. Training defaults here converge (150 epochs, batch 256,
     lr 1e-3); --paper-defaults uses the paper's 50 epochs, batch 1500, lr 1e-4.
     """
+    check_method(method)
     generate_options = generate_kwargs(
         plugin=plugin, space=space, gender=gender, model_option=model_option, model_path=model_path,
         samples=samples, views=views, renderer=renderer, scorer=scorer, clip_model=clip_model,
@@ -311,7 +358,7 @@ def fit_model_command(
             out, generate_options, descriptors=descriptors, num_descriptors=num_descriptors, include=include or (),
             threshold=parse_threshold(threshold), k_range=k_range, use_wordnet=wordnet, epochs=epochs,
             batch_size=train_batch_size, lr=lr, hidden=parse_hidden(hidden), paper_defaults=paper_defaults,
-            overwrite=overwrite, progress=bars,
+            method=method, consistency=consistency, overwrite=overwrite, progress=bars,
         )
     finally:
         bars.close()

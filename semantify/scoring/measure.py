@@ -180,6 +180,7 @@ class MeasureScorer(Scorer):
     name = "measure"
     needs_images = False
     vocabulary = tuple(MEASURES)
+    units = {name: unit for name, (unit, _) in MEASURES.items()}
     scale = 1.0
 
     def __init__(self):
@@ -227,3 +228,37 @@ class MeasureScorer(Scorer):
     @property
     def options(self) -> dict[str, Any]:
         return {}
+
+
+#: the measures :func:`measure_torch` computes differentiably (a girth's cut is not differentiable)
+DIFFERENTIABLE = ("height", "width", "depth", "volume", "surface area")
+
+
+def measure_torch(vertices: Any, faces: np.ndarray, names: Sequence[str], up: Sequence[float] = (0.0, 1.0, 0.0),
+                  front: Sequence[float] = (0.0, 0.0, 1.0)) -> Any:
+    """``(B, len(names))`` measures of ``(B, V, 3)`` torch vertices, differentiable in them, equal
+    to :func:`measure_meshes` for the measures in :data:`DIFFERENTIABLE`."""
+    import torch
+
+    unknown = [n for n in names if n not in DIFFERENTIABLE]
+    if unknown:
+        raise ScorerError(f"{unknown[0]!r} cannot be measured differentiably; these can: {', '.join(DIFFERENTIABLE)}")
+    frame = torch.as_tensor(axes(up, front), dtype=vertices.dtype)
+    coords = vertices @ frame.T  # right, up, front
+    extent = coords.amax(1) - coords.amin(1)
+    f = torch.as_tensor(np.asarray(faces, np.int64))
+    tri = vertices[:, f]  # (B, F, 3, 3)
+    cross = torch.linalg.cross(tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0], dim=-1)
+    columns = []
+    for name in names:
+        if name == "height":
+            columns.append(extent[:, 1])
+        elif name == "width":
+            columns.append(extent[:, 0])
+        elif name == "depth":
+            columns.append(extent[:, 2])
+        elif name == "volume":
+            columns.append((tri[:, :, 0] * torch.linalg.cross(tri[:, :, 1], tri[:, :, 2], dim=-1)).sum((1, 2)).abs() / 6.0)
+        else:
+            columns.append(0.5 * torch.linalg.norm(cross, dim=-1).sum(1))
+    return torch.stack(columns, 1)

@@ -99,7 +99,8 @@ class AnnyModel(MorphableModel):
     def spaces(self) -> dict[str, CoefficientSpace]:
         return {"phenotype": CoefficientSpace(
             "phenotype", len(LABELS), Uniform(len(LABELS), 0.0, 1.0), LABELS, (0.5,) * len(LABELS),
-            description="gender, age, muscle, weight, height, proportions in [0, 1]")}
+            description="gender, age, muscle, weight, height, proportions in [0, 1]",
+            bounds=((0.0,) * len(LABELS), (1.0,) * len(LABELS)))}
 
     @property
     def options(self) -> dict[str, Any]:
@@ -117,7 +118,13 @@ class AnnyModel(MorphableModel):
         x = coefficients["phenotype"]
         outs = []
         grad = torch.is_grad_enabled() and x.requires_grad
-        with torch.set_grad_enabled(grad):
+        # Anny (through roma) caches tensors on its first call; made under inference_mode they
+        # would be inference tensors, and every later call under autograd would fail with
+        # "Inference tensors cannot be saved for backward". So Anny never runs in inference
+        # mode: without gradients it runs under no_grad, which is as fast.
+        with torch.inference_mode(False), torch.set_grad_enabled(grad):
+            if x.is_inference():
+                x = x.clone()
             for start in range(0, x.shape[0], self.batch_size):
                 chunk = x[start:start + self.batch_size].to(torch.float32)
                 outs.append(self._model(phenotype_kwargs=chunk)["vertices"].to(torch.float32))

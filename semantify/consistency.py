@@ -1,0 +1,146 @@
+"""Consistency training: the mapper's meshes, scored again, give back the values asked for.
+
+Plain regression (the paper) fits the mapper to the dataset's samples only. When the
+descriptors correlate, the samples lie along a narrow band of the slider box, and one slider
+moved with the others held leaves that band: there the network extrapolates, and the mesh it
+makes scores something else (on Anny, a smaller volume at the same girths made a larger body).
+
+The consistency loss asks, on settings drawn uniformly over the whole slider box, that the
+scores of the predicted coefficients equal the requested ones (errors in units of each
+slider's range)::
+
+    loss = mse(regression on the samples)
+         + weight * mean(((score(mapper(s)) - s) / range) ** 2)        s ~ U(slider box)
+         + prior * mean(((mapper(s) - mean) / std) ** 2)
+
+``score`` is a :class:`~semantify.surrogate.Surrogate` learnt from the dataset (coefficients ->
+scores) or any differentiable ``(B, D) -> (B, K)`` torch function, e.g. the model's vertices
+through :func:`semantify.scoring.measure.measure_torch`. The regression term and the small
+prior choose, among the coefficients that score right, the typical ones, and the mapper's
+bounded output keeps every coefficient inside the model's bounds.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from semantify.errors import InputError
+
+#: weight of the consistency term against the regression term
+WEIGHT = 20.0
+#: weight of the typicality prior (standardised coefficients, squared)
+PRIOR = 0.01
+#: slider settings drawn per training batch
+BOX_BATCH = 256
+
+
+def consistency_term(
+    score_fn: Callable[[Any], Any],
+    low: np.ndarray,
+    high: np.ndarray,
+    *,
+    weight: float = WEIGHT,
+    prior: float = PRIOR,
+    batch: int = BOX_BATCH,
+    coef_mean: np.ndarray | None = None,
+    coef_std: np.ndarray | None = None,
+    seed: int = 0,
+) -> Callable[[Any], Any]:
+    """``extra_loss(net)`` for :func:`semantify.mapper.train_mapper` (see the module docstring)."""
+    import torch
+
+    lo = torch.as_tensor(np.asarray(low, np.float32))
+    span = torch.clamp(torch.as_tensor(np.asarray(high, np.float32)) - lo, min=1e-12)
+    mean = None if coef_mean is None else torch.as_tensor(np.asarray(coef_mean, np.float32))
+    std = None if coef_std is None else torch.as_tensor(np.asarray(coef_std, np.float32))
+    gen = torch.Generator().manual_seed(int(seed) + 101)
+    if not weight >= 0 or not prior >= 0 or batch < 1:
+        raise InputError(f"consistency weight and prior must be >= 0 and the batch positive (got {weight}, {prior}, {batch})")
+
+    def extra_loss(net):
+        s = lo + span * torch.rand(int(batch), lo.shape[0], generator=gen)
+        c = net(s)
+        loss = weight * torch.mean(((score_fn(c) - s) / span) ** 2)
+        if prior > 0 and mean is not None and std is not None:
+            loss = loss + prior * torch.mean(((c - mean) / std) ** 2)
+        return loss
+
+    return extra_loss
+
+
+def train_consistent(
+    scores: np.ndarray,
+    coefficients: np.ndarray,
+    descriptors: Sequence[str],
+    low: np.ndarray,
+    high: np.ndarray,
+    bounds: tuple[np.ndarray, np.ndarray],
+    *,
+    score_fn: Callable[[Any], Any] | None = None,
+    weight: float = WEIGHT,
+    prior: float = PRIOR,
+    box_batch: int = BOX_BATCH,
+    surrogate: Any = None,
+    seed: int = 0,
+    **train_options: Any,
+):
+    """Train the mapper with the consistency loss over the box ``[low, high]``.
+
+    Without ``score_fn`` a surrogate is learnt from ``(coefficients, scores)`` (or ``surrogate``
+    is used). Returns the :class:`~semantify.mapper.TrainResult`, with the consistency settings
+    and the surrogate's hold-out error in its settings, and the surrogate (or None).
+    """
+    from semantify.mapper import _safe_std, train_mapper, split_indices
+    from semantify.surrogate import fit_surrogate
+
+    s = np.asarray(scores, np.float32)
+    c = np.asarray(coefficients, np.float32)
+    if score_fn is None:
+        if surrogate is None:
+            surrogate = fit_surrogate(c, s, descriptors, seed=seed)
+        score_fn = surrogate.network
+    val_fraction = float(train_options.get("val_fraction", 0.2))
+    train_idx, _ = split_indices(len(s), val_fraction, seed)
+    extra = consistency_term(score_fn, low, high, weight=weight, prior=prior, batch=box_batch,
+                             coef_mean=c[train_idx].mean(0), coef_std=_safe_std(c[train_idx]), seed=seed)
+    result = train_mapper(s, c, bounds=bounds, extra_loss=extra, seed=seed, **train_options)
+    result.settings["consistency"] = {
+        "weight": float(weight),
+        "prior": float(prior),
+        "box_batch": int(box_batch),
+        "box": {"low": [float(v) for v in low], "high": [float(v) for v in high]},
+        "score_model": "surrogate" if surrogate is not None else "given",
+        "surrogate_holdout_error": dict(surrogate.holdout_error) if surrogate is not None else None,
+    }
+    return result, surrogate
+
+
+def mesh_score_fn(model: Any, space: str, descriptors: Sequence[str]) -> Callable[[Any], Any]:
+    """The exact score function for ``measure`` descriptors that can be measured differentiably:
+    the model's vertices, then :func:`~semantify.scoring.measure.measure_torch` (no surrogate)."""
+    from semantify.scoring.measure import measure_torch, normalise_name
+
+    names = [normalise_name(d) for d in descriptors]
+    faces = np.asarray(model.faces)
+
+    def score(coefficients):
+        return measure_torch(model.vertices(**{space: coefficients}), faces, names, model.up, model.front)
+
+    return score
+
+
+def score_model_for(selection: Any, words: Sequence[str], coefficients: np.ndarray, scores: np.ndarray, seed: int,
+                    status: Callable[[str], None] | None = None) -> Any:
+    """The selection's score model restricted to ``words`` when it has them all (the
+    controllable selection learnt one for every candidate), else a new one."""
+    from semantify.surrogate import fit_surrogate
+
+    known = getattr(selection, "surrogate", None)
+    if known is not None and all(w in known.descriptors for w in words):
+        return known.restricted(words)
+    if status is not None:
+        status("learning how the scores follow the coefficients")
+    return fit_surrogate(coefficients, scores, words, seed=seed)
