@@ -80,8 +80,8 @@ def write_heatmap(
 
 
 def write_report(report: EvaluationReport, out: str | Path, model: Any = None, renderer: Any = None) -> EvaluationReport:
-    """Write ``evaluation.json`` and ``coverage.png`` into ``out`` (replacing earlier ones; ``out``
-    must be new, empty, or an evaluation folder)."""
+    """Write ``evaluation.json``, ``coverage.png`` and (with a fidelity report) ``fidelity.png``
+    into ``out`` (replacing earlier ones; ``out`` must be new, empty, or an evaluation folder)."""
     from semantify.folders import check_replaceable, folder_lock
 
     out = Path(out).expanduser()
@@ -107,6 +107,12 @@ def _write_report(report: EvaluationReport, out: Path, model: Any, renderer: Any
             report.files["heatmap"] = str(png)
         except SemantifyError as exc:
             report.notes.append(f"no heatmap: {exc}")
+    if report.fidelity is not None:
+        from semantify.fidelity import write_curves
+
+        title = (f"slider response of {report.model.get('name', 'model')} + {report.scorer.get('name', 'scorer')} "
+                 "at the defaults (dashed: what each slider asks for)")
+        report.files["fidelity"] = str(write_curves(report.fidelity, out / "fidelity.png", title=title))
     report.files["json"] = str(out / "evaluation.json")
     write_json(out / "evaluation.json", jsonable(report.to_json()), overwrite=True)  # no value: null
     return report
