@@ -244,7 +244,6 @@ def rescorer(bundle: Any, scorer: Any = None, renderer: Any = None) -> Rescore:
     A scorer that reads meshes (``needs_images`` false) gets the vertices; one that reads images
     gets renders made as the dataset's (its views, size, renderer and framing, when recorded).
     """
-    from semantify.evaluation import batch_vertices
 
     scorer = scorer if scorer is not None else bundle.scorer()
     model = bundle.model
@@ -254,13 +253,13 @@ def rescorer(bundle: Any, scorer: Any = None, renderer: Any = None) -> Rescore:
         faces = np.asarray(model.faces)
 
         def rescore(coefficients: np.ndarray) -> np.ndarray:
-            v = batch_vertices(model, bundle.space, np.asarray(coefficients, np.float32))
+            v = model.vertices_array(**{bundle.space: np.asarray(coefficients, np.float32)})
             emb = scorer.embed_samples(vertices=v, faces=faces)
             return np.asarray(scorer.scores(emb, descriptors, templates), np.float64)
 
         return rescore
 
-    from semantify.apps.image_to_shape import (
+    from semantify.recover import (
         dataset_facts,
         facts_margin,
         facts_renderer,
@@ -276,7 +275,7 @@ def rescorer(bundle: Any, scorer: Any = None, renderer: Any = None) -> Rescore:
     margin = facts_margin(facts)
 
     def rescore_images(coefficients: np.ndarray) -> np.ndarray:
-        v = batch_vertices(model, bundle.space, np.asarray(coefficients, np.float32))
+        v = model.vertices_array(**{bundle.space: np.asarray(coefficients, np.float32)})
         images = render_meshes(model, v, views, size, renderer, margin=margin)
         emb = scorer.embed_samples(images=images)
         return np.asarray(scorer.scores(emb, descriptors, templates), np.float64)
@@ -296,7 +295,7 @@ def bundle_fidelity(
     progress: Callable[[int, int], None] | None = None,
 ) -> dict[str, Any]:
     """:func:`measure_fidelity` of a bundle through its own scorer (see the module docstring)."""
-    from semantify.evaluation import held_out_coefficients
+    from semantify.sampling import held_out_coefficients
 
     rescore = rescorer(bundle, scorer, renderer)
     names = list(bundle.descriptors)

@@ -155,3 +155,14 @@ def _safe_cholesky(cov: np.ndarray) -> np.ndarray:
             jitter = max(jitter * 10, 1e-9 * max(float(np.trace(cov)) / len(cov), 1e-12))
     w, v = np.linalg.eigh(cov)
     return v * np.sqrt(np.clip(w, 0, None))
+
+
+#: held-out shapes (evaluation, slider fidelity) are drawn at sample indices from here on,
+#: which no dataset of a realistic size uses
+HELD_OUT_OFFSET = 10_000_000
+
+
+def held_out_coefficients(model: Any, space: str, count: int, seed: int = 0) -> np.ndarray:
+    """``(count, D)`` coefficients drawn by the space's sampler at indices no dataset uses."""
+    sampler = model.spaces[space].sampler
+    return sampler.sample(np.arange(HELD_OUT_OFFSET, HELD_OUT_OFFSET + count), seed)
