@@ -153,9 +153,13 @@ def folder_lock(folder: str | Path) -> Iterator[Path]:
     if path in _HELD:  # already held by this process (a library call inside a command): nothing to do
         yield path
         return
-    path.parent.mkdir(parents=True, exist_ok=True)
     while True:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        except OSError as exc:
+            raise InputError(f"cannot create the lock file {path} ({exc.strerror or exc}); "
+                             f"check that {path.parent} is writable, or choose another --out") from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
