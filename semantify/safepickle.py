@@ -60,14 +60,14 @@ _DTYPE_CODE = re.compile(r"[?bBhHiIlLqQpPefdg]|[biuf][1-9][0-9]?")
 # --------------------------------------------------------------------------------------------
 # Stand-ins the unpickler builds (the only objects BUILD may set state on)
 # --------------------------------------------------------------------------------------------
-class _Rebuilt:
+class Rebuilt:
     """Base of the objects the reader itself makes while unpickling."""
 
     def __setstate__(self, state: Any) -> None:  # pragma: no cover - every subclass overrides
         raise TypeError("no state expected")
 
 
-class _Stub(_Rebuilt):
+class _Stub(Rebuilt):
     """A stand-in for a chumpy or scipy object: it only keeps the state the pickle gives it."""
 
     kind = "object"
@@ -88,7 +88,7 @@ def _stub_class(kind: str, qualname: str) -> type[_Stub]:
     return type(f"_{kind}_{qualname.replace('.', '_')}", (_Stub,), {"kind": kind, "qualname": qualname})
 
 
-class _Dtype(_Rebuilt):
+class _Dtype(Rebuilt):
     """What ``numpy.dtype(code, align, copy)`` gives: a plain numeric dtype, or "object"."""
 
     def __init__(self, code: Any, *_ignored: Any):
@@ -123,7 +123,7 @@ class _Dtype(_Rebuilt):
         return self.dtype is None
 
 
-class _Array(_Rebuilt):
+class _Array(Rebuilt):
     """What ``numpy.core.multiarray._reconstruct`` gives; BUILD gives it shape, dtype and data."""
 
     def __init__(self):
@@ -154,7 +154,7 @@ class _Array(_Rebuilt):
         self.value = array_from_bytes(raw, dtype.dtype, shape, "F" if fortran else "C")
 
 
-class _Callable:
+class Allowed:
     """An allow-listed global: the pickle may call it (REDUCE) but never set state on it."""
 
     __slots__ = ("name", "func")
@@ -225,39 +225,101 @@ def _plain(kind: type) -> Any:
     return build
 
 
-_NDARRAY = _Callable("numpy.ndarray", _refuse_ndarray)
+_NDARRAY = Allowed("numpy.ndarray", _refuse_ndarray)
 _GLOBALS: dict[tuple[str, str], Any] = {
     ("numpy", "ndarray"): _NDARRAY,
-    ("numpy", "dtype"): _Callable("numpy.dtype", _Dtype),
-    ("copy_reg", "_reconstructor"): _Callable("copy_reg._reconstructor", _reconstructor),
-    ("copyreg", "_reconstructor"): _Callable("copyreg._reconstructor", _reconstructor),
-    ("_codecs", "encode"): _Callable("_codecs.encode", _codecs_encode),
-    ("collections", "OrderedDict"): _Callable("collections.OrderedDict", _plain(OrderedDict)),
+    ("numpy", "dtype"): Allowed("numpy.dtype", _Dtype),
+    ("copy_reg", "_reconstructor"): Allowed("copy_reg._reconstructor", _reconstructor),
+    ("copyreg", "_reconstructor"): Allowed("copyreg._reconstructor", _reconstructor),
+    ("_codecs", "encode"): Allowed("_codecs.encode", _codecs_encode),
+    ("collections", "OrderedDict"): Allowed("collections.OrderedDict", _plain(OrderedDict)),
 }
 for _module in ("numpy.core.multiarray", "numpy._core.multiarray"):
-    _GLOBALS[(_module, "_reconstruct")] = _Callable("numpy._reconstruct", _reconstruct)
-    _GLOBALS[(_module, "scalar")] = _Callable("numpy.scalar", _numpy_scalar)
+    _GLOBALS[(_module, "_reconstruct")] = Allowed("numpy._reconstruct", _reconstruct)
+    _GLOBALS[(_module, "scalar")] = Allowed("numpy.scalar", _numpy_scalar)
 for _module in ("numpy.core.numeric", "numpy._core.numeric"):
-    _GLOBALS[(_module, "_frombuffer")] = _Callable("numpy._frombuffer", _frombuffer)
+    _GLOBALS[(_module, "_frombuffer")] = Allowed("numpy._frombuffer", _frombuffer)
 for _module in ("__builtin__", "builtins"):
     for _name, _kind in (("set", set), ("frozenset", frozenset), ("complex", complex), ("object", object)):
-        _GLOBALS[(_module, _name)] = _Callable(f"builtins.{_name}", _plain(_kind))
+        _GLOBALS[(_module, _name)] = Allowed(f"builtins.{_name}", _plain(_kind))
 
 
 # --------------------------------------------------------------------------------------------
 # The restricted unpickler
 # --------------------------------------------------------------------------------------------
-class _SafeUnpickler(pickle._Unpickler):  # the Python implementation: its opcodes can be limited
-    """Resolves only allow-listed globals to stand-ins; calls and BUILD only on those."""
+class RestrictedUnpickler(pickle._Unpickler):  # the Python implementation: its opcodes can be limited
+    """An unpickler that calls only :class:`Allowed` globals (and :class:`Rebuilt` classes it made),
+    sets state (BUILD) only on :class:`Rebuilt` objects, and keeps its memo in a dictionary.
+
+    Subclasses give :meth:`find_class` (what each global the file asks for becomes) and
+    :meth:`refuse` (the error, naming the file, for anything else). Model files and CLIP's
+    TorchScript archives are read with it.
+    """
 
     dispatch = dict(pickle._Unpickler.dispatch)
 
-    def __init__(self, file, source: str):
-        super().__init__(file, encoding="latin1")
+    def __init__(self, file, source: str, encoding: str = "ASCII"):
+        super().__init__(file, encoding=encoding)
         self.source = source
+
+    def refuse(self, what: str) -> Exception:  # pragma: no cover - every subclass overrides
+        return UnsafeModelFileError(f"refused to load {self.source}: its pickle {what}; nothing from it was run")
+
+    def persistent_load(self, pid):
+        raise self.refuse("uses persistent ids")
+
+    def _call(self, func: Any, args: Any) -> Any:
+        if not isinstance(args, tuple):
+            raise self.refuse("makes a call whose arguments are not a tuple")
+        if isinstance(func, Allowed) or (isinstance(func, type) and issubclass(func, Rebuilt)):
+            return func(*args)
+        raise self.refuse(f"calls a {type(func).__name__} it did not get from the allow-list")
+
+    def load_reduce(self):
+        args = self.stack.pop()
+        self.stack[-1] = self._call(self.stack[-1], args)
+
+    def _instantiate(self, klass, args):  # INST and OBJ
+        self.append(self._call(klass, tuple(args)))
+
+    def load_newobj(self):
+        self.stack.pop()  # the arguments: a stand-in takes none
+        cls = self.stack.pop()
+        if not (isinstance(cls, type) and issubclass(cls, Rebuilt)):
+            raise self.refuse(f"builds a {getattr(cls, 'name', type(cls).__name__)} with NEWOBJ")
+        self.append(cls())
+
+    def load_newobj_ex(self):
+        self.stack.pop()  # kwargs
+        self.load_newobj()
+
+    def load_build(self):
+        state = self.stack.pop()
+        inst = self.stack[-1]
+        if not isinstance(inst, Rebuilt):
+            what = getattr(inst, "name", None) or type(inst).__name__
+            raise self.refuse(f"sets state on {what} (BUILD), which the reader did not build")
+        inst.__setstate__(state)
+
+    def _no_extensions(self):
+        raise self.refuse("uses the copyreg extension registry")
+
+    dispatch[pickle.REDUCE[0]] = load_reduce
+    dispatch[pickle.NEWOBJ[0]] = load_newobj
+    dispatch[pickle.NEWOBJ_EX[0]] = load_newobj_ex
+    dispatch[pickle.BUILD[0]] = load_build
+    for _op in (pickle.EXT1, pickle.EXT2, pickle.EXT4):
+        dispatch[_op[0]] = _no_extensions
+
+
+class _SafeUnpickler(RestrictedUnpickler):
+    """Model files: globals resolve to the numpy, scipy and chumpy stand-ins above, nothing else."""
+
+    def __init__(self, file, source: str):
+        super().__init__(file, source, encoding="latin1")
         self._stubs: dict[tuple[str, str], type[_Stub]] = {}
 
-    def _refuse(self, what: str) -> UnsafeModelFileError:
+    def refuse(self, what: str) -> UnsafeModelFileError:
         return UnsafeModelFileError(
             f"refused to load {self.source}: its pickle {what}, which a model file never needs (only numpy "
             "arrays, scipy sparse matrices and chumpy Ch/Select are allowed); nothing from it was run. "
@@ -277,58 +339,12 @@ class _SafeUnpickler(pickle._Unpickler):  # the Python implementation: its opcod
                 f"{self.source} holds a chumpy {module}.{name} object, which cannot be read without "
                 "running chumpy (only Ch and Select are supported); use the official, unmodified file"
             )
-        raise self._refuse(f"asks for {module}.{name}")
+        raise self.refuse(f"asks for {module}.{name}")
 
     def _stub(self, kind: str, key: tuple[str, str]) -> type[_Stub]:
         if key not in self._stubs:
             self._stubs[key] = _stub_class(kind, ".".join(key))
         return self._stubs[key]
-
-    def persistent_load(self, pid):
-        raise self._refuse("uses persistent ids")
-
-    def _call(self, func: Any, args: Any) -> Any:
-        if not isinstance(args, tuple):
-            raise ModelFileError(f"{self.source}: a stored call has arguments that are not a tuple; the file is damaged")
-        if isinstance(func, _Callable) or (isinstance(func, type) and issubclass(func, _Stub)):
-            return func(*args)
-        raise self._refuse(f"calls a {type(func).__name__} it did not get from the allow-list")
-
-    def load_reduce(self):
-        args = self.stack.pop()
-        self.stack[-1] = self._call(self.stack[-1], args)
-
-    def _instantiate(self, klass, args):  # INST and OBJ
-        self.append(self._call(klass, tuple(args)))
-
-    def load_newobj(self):
-        self.stack.pop()  # the arguments: a stand-in takes none
-        cls = self.stack.pop()
-        if not (isinstance(cls, type) and issubclass(cls, _Stub)):
-            raise self._refuse(f"builds a {getattr(cls, 'name', type(cls).__name__)} with NEWOBJ")
-        self.append(cls())
-
-    def load_newobj_ex(self):
-        self.stack.pop()  # kwargs
-        self.load_newobj()
-
-    def load_build(self):
-        state = self.stack.pop()
-        inst = self.stack[-1]
-        if not isinstance(inst, _Rebuilt):
-            what = getattr(inst, "name", None) or type(inst).__name__
-            raise self._refuse(f"sets state on {what} (BUILD), which the reader did not build")
-        inst.__setstate__(state)
-
-    def _no_extensions(self):
-        raise self._refuse("uses the copyreg extension registry")
-
-    dispatch[pickle.REDUCE[0]] = load_reduce
-    dispatch[pickle.NEWOBJ[0]] = load_newobj
-    dispatch[pickle.NEWOBJ_EX[0]] = load_newobj_ex
-    dispatch[pickle.BUILD[0]] = load_build
-    for _op in (pickle.EXT1, pickle.EXT2, pickle.EXT4):
-        dispatch[_op[0]] = _no_extensions
 
 
 class _Resolver:
@@ -392,7 +408,7 @@ class _Resolver:
             out, weight = self._stub(obj, depth)
         elif isinstance(obj, _Dtype):
             out, weight = (np.dtype(object) if obj.is_object else obj.dtype), 1
-        elif isinstance(obj, (_Callable, type)):
+        elif isinstance(obj, (Allowed, type)):
             raise ModelFileError(f"{self.source} holds a bare class or function reference; it is not a model file")
         elif isinstance(obj, np.ndarray):
             out, weight = obj, max(int(obj.size), 1)

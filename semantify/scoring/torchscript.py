@@ -13,13 +13,14 @@ archive was traced with (``QuickGELU`` or ``GELU``).
 from __future__ import annotations
 
 import io
-import pickle
 import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from semantify.errors import ScorerError
+from semantify.safepickle import Allowed, Rebuilt, RestrictedUnpickler
 
 #: entries of OpenAI's TorchScript state dicts that are not weights of open_clip's model
 TORCHSCRIPT_EXTRAS = ("input_resolution", "context_length", "vocab_size")
@@ -32,7 +33,7 @@ _STORAGE_DTYPES = {
 _JIT_LIST_BUILDERS = ("build_intlist", "build_tensorlist", "build_doublelist", "build_boollist")
 
 
-class _Record:
+class _Record(Rebuilt):
     """A TorchScript object (a module) as plain data: its class name and its attributes."""
 
     type_name = ""
@@ -57,39 +58,52 @@ class _TensorRef:
 
 
 def _rebuild_tensor(storage, offset, size, stride, *_ignored):
+    if not isinstance(storage, _StorageRef):
+        raise ValueError("a tensor without a storage record")
     return _TensorRef(storage, int(offset), tuple(int(s) for s in size), tuple(int(s) for s in stride))
 
 
-class _ArchiveUnpickler(pickle.Unpickler):
-    """Rebuilds only records, tensor references and builtin containers; refuses anything else."""
+class _ArchiveUnpickler(RestrictedUnpickler):
+    """Rebuilds only records, tensor references and builtin containers; refuses anything else.
+
+    It is :class:`semantify.safepickle.RestrictedUnpickler`: calls only on the builders below,
+    BUILD only on records it made, a memo that cannot be made to allocate."""
+
+    _BUILDERS = {
+        ("torch._utils", "_rebuild_tensor_v2"): Allowed("torch._utils._rebuild_tensor_v2", _rebuild_tensor),
+        ("collections", "OrderedDict"): Allowed("collections.OrderedDict", lambda *items: dict(*items)),
+        ("torch.jit._pickle", "restore_type_tag"): Allowed("torch.jit._pickle.restore_type_tag", lambda value, _type: value),
+        **{("torch.jit._pickle", n): Allowed(f"torch.jit._pickle.{n}", lambda items: list(items)) for n in _JIT_LIST_BUILDERS},
+    }
 
     def __init__(self, data: bytes, source: Path):
-        super().__init__(io.BytesIO(data))
-        self.source = source
+        super().__init__(io.BytesIO(data), str(source))
+        self.path = source
         self.module_types: set[str] = set()
+        self._records: dict[str, type[_Record]] = {}
+
+    def refuse(self, what: str) -> ScorerError:
+        return ScorerError(
+            f"TorchScript archive {self.path}: its pickle {what}, which a CLIP checkpoint does not need; "
+            "nothing from it was run. Pass an open_clip state dict (.safetensors) instead"
+        )
 
     def find_class(self, module: str, name: str):
         if module.startswith("__torch__"):
             self.module_types.add(name)
-            return type(name, (_Record,), {"type_name": f"{module}.{name}"})
-        if (module, name) == ("torch._utils", "_rebuild_tensor_v2"):
-            return _rebuild_tensor
-        if (module, name) == ("collections", "OrderedDict"):
-            return dict
+            key = f"{module}.{name}"
+            if key not in self._records:
+                self._records[key] = type(name, (_Record,), {"type_name": key})
+            return self._records[key]
+        if (module, name) in self._BUILDERS:
+            return self._BUILDERS[(module, name)]
         if module == "torch" and name in _STORAGE_DTYPES:
             return name
-        if module == "torch.jit._pickle" and name in _JIT_LIST_BUILDERS:
-            return list
-        if (module, name) == ("torch.jit._pickle", "restore_type_tag"):
-            return lambda value, _type: value
-        raise ScorerError(
-            f"TorchScript archive {self.source} asks for {module}.{name}, which a CLIP checkpoint does not need; "
-            "nothing from it was run. Pass an open_clip state dict (.safetensors) instead"
-        )
+        raise self.refuse(f"asks for {module}.{name}")
 
     def persistent_load(self, pid):
         if not (isinstance(pid, tuple) and len(pid) >= 3 and pid[0] == "storage" and pid[1] in _STORAGE_DTYPES):
-            raise ScorerError(f"TorchScript archive {self.source} has an unknown storage record; pass an open_clip state dict instead")
+            raise ScorerError(f"TorchScript archive {self.path} has an unknown storage record; pass an open_clip state dict instead")
         return _StorageRef(str(pid[2]), _STORAGE_DTYPES[pid[1]])
 
 
@@ -117,30 +131,34 @@ def read_torchscript(path: Path, tensors: bool = True) -> TorchScriptWeights:
             unpickler = _ArchiveUnpickler(zf.read(roots[0]), path)
             try:
                 root = unpickler.load()
+                refs = _flatten(root)
             except ScorerError:
                 raise
             except Exception as exc:  # noqa: BLE001 - a damaged pickle raises many kinds
                 raise ScorerError(f"TorchScript archive {path} is damaged ({type(exc).__name__}: {exc}); copy it again") from None
-            refs = _flatten(root)
             storages: dict[str, Any] = {}  # views of one storage share its bytes
             state = {k: _materialise(zf, prefix, v, path, storages) for k, v in refs.items()} if tensors else refs
-    except zipfile.BadZipFile:
-        raise ScorerError(f"CLIP weights {path} are a damaged zip file; copy them again") from None
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, NotImplementedError, RuntimeError, zlib.error) as exc:
+        raise ScorerError(f"CLIP weights {path} are a damaged zip file ({type(exc).__name__}); copy them again") from None
+    except OSError as exc:
+        raise ScorerError(f"cannot read CLIP weights {path} ({exc.strerror or exc}); copy them again") from None
     for key in TORCHSCRIPT_EXTRAS:
         state.pop(key, None)
     state = {k: v for k, v in state.items() if not k.endswith("attn_mask")}  # masks are rebuilt, not weights
     return TorchScriptWeights(unpickler.module_types, state)
 
 
-def _flatten(record: Any, prefix: str = "") -> dict[str, _TensorRef]:
+def _flatten(record: Any, prefix: str = "", depth: int = 0) -> dict[str, _TensorRef]:
     out: dict[str, _TensorRef] = {}
     state = record.state if isinstance(record, _Record) else None
+    if depth > 64:
+        raise ValueError("modules nested more than 64 deep")
     if isinstance(state, dict):
         for key, value in state.items():
             if isinstance(value, _TensorRef):
                 out[prefix + str(key)] = value
             elif isinstance(value, _Record):
-                out.update(_flatten(value, f"{prefix}{key}."))
+                out.update(_flatten(value, f"{prefix}{key}.", depth + 1))
     return out
 
 
@@ -150,11 +168,25 @@ def _materialise(zf: zipfile.ZipFile, prefix: str, ref: _TensorRef, path: Path, 
     dtype = getattr(torch, ref.storage.dtype)
     base = storages.get(ref.storage.key)
     if base is None:
+        name = f"{prefix}data/{ref.storage.key}"
         try:
-            raw = bytearray(zf.read(f"{prefix}data/{ref.storage.key}"))
+            info = zf.getinfo(name)
         except KeyError:
             raise ScorerError(f"TorchScript archive {path} lacks storage {ref.storage.key}; copy it again") from None
+        if info.compress_type != zipfile.ZIP_STORED and info.file_size > 1100 * max(info.compress_size, 1):
+            raise ScorerError(f"TorchScript archive {path}: storage {ref.storage.key} expands beyond what it holds")
+        raw = bytearray(zf.read(name))
+        if len(raw) % dtype.itemsize:
+            raise ScorerError(f"TorchScript archive {path}: storage {ref.storage.key} is cut short; copy it again")
         base = storages[ref.storage.key] = torch.frombuffer(raw, dtype=dtype) if raw else torch.empty(0, dtype=dtype)
+    count = 1
+    for n in ref.size:
+        count *= n
+    reach = ref.offset + sum((n - 1) * st for n, st in zip(ref.size, ref.stride, strict=False) if n > 0)
+    if min(ref.size, default=1) < 0 or min(ref.stride, default=0) < 0 or len(ref.size) != len(ref.stride) \
+            or count > base.numel() or (count and not 0 <= ref.offset <= reach < base.numel()):
+        # a view bigger than its storage (stride 0 repeats it) would make a small file allocate gigabytes
+        raise ScorerError(f"TorchScript archive {path} has a tensor outside its storage; copy it again")
     try:
         return torch.as_strided(base, ref.size, ref.stride, ref.offset).clone()
     except RuntimeError:
