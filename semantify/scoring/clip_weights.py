@@ -22,7 +22,6 @@ config that lacks ``quick_gelu`` means GELU, but yields to the folder and the mo
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 import re
 import zipfile
@@ -142,10 +141,9 @@ def _read_hf_config(folder: Path) -> dict[str, Any] | None:
     path = folder / HF_CONFIG
     if not path.is_file():
         return None
-    try:
-        cfg = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ScorerError(f"{path} cannot be read ({exc}); copy it again from the same snapshot or delete it") from None
+    from semantify.schema import read_json
+
+    cfg = read_json(path, ScorerError, "copy it again from the same snapshot or delete it", "open_clip config")
     if not isinstance(cfg, dict) or not isinstance(cfg.get("model_cfg"), dict):
         raise ScorerError(f"{path} has no model_cfg; copy open_clip_config.json again from the same snapshot or delete it")
     return cfg
