@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 #: the worst independent reach (share of its data range) a selected descriptor may have
-MIN_REACH = 0.5
+MIN_REACH = 0.7
 #: the others may drift this much (share of their ranges) while one is swept
 TOLERANCE = 0.03
 #: candidates the surrogate cannot predict within this share of their range are left out
@@ -46,8 +46,8 @@ def independent_reach(
     high: np.ndarray,
     bounds: tuple[np.ndarray, np.ndarray],
     *,
-    starts: int = 6,
-    steps: int = 250,
+    starts: int = 12,
+    steps: int = 500,
     lr: float = 0.1,
     penalty: float = 30.0,
     tolerance: float = TOLERANCE,
@@ -154,21 +154,25 @@ def select_controllable(
     """
     order = {i: r for r, i in enumerate(rank)}
     reasons: dict[int, str] = {}
-    pool = []
-    for i in eligible:
-        if i in forced:
-            continue
-        if noise[i] > max_noise:
-            reasons[i] = (f"unsteady: its score jumps between similar shapes (the score model misses it by "
-                          f"{noise[i]:.1%} of its range, more than {max_noise:.0%})")
-        else:
-            pool.append(i)
+    candidates = [i for i in eligible if i not in forced]
+    # noisy scorers (CLIP) miss every descriptor by more: the limit is relative to the steadiest
+    steadiest = min((float(noise[i]) for i in candidates), default=0.0)
+    limit_noise = max(max_noise, 1.5 * steadiest)
+    pool = [i for i in candidates if noise[i] <= limit_noise]
+    unsteady = sorted((i for i in candidates if noise[i] > limit_noise), key=lambda i: noise[i])
     picked = list(forced)
     reach_of: dict[int, float] = {i: 1.0 for i in picked}
     limit = max_count if max_count is not None else len(names)
     if count is not None:
         limit = min(limit, count)
-    if not picked and pool and limit >= 2:
+    # a requested count is met with the steadiest of the unsteady ones, if it must be
+    wanted = (limit if count is not None else 1) - len(picked)
+    while unsteady and len(pool) < wanted:
+        pool.append(unsteady.pop(0))
+    for i in unsteady:
+        reasons[i] = (f"unsteady: its score jumps between similar shapes (the score model misses it by "
+                      f"{noise[i]:.1%} of its range, more than {limit_noise:.1%})")
+    if not picked and len(pool) >= 2 and limit >= 2:
         # every descriptor alone reaches its whole range: start from the best pair instead
         pairs = [[a, b] for i, a in enumerate(pool) for b in pool[i + 1:]]
         if progress is not None:

@@ -43,9 +43,7 @@ from typing import Any
 import numpy as np
 
 from semantify.errors import InputError
-
-#: indices of held-out samples start here, far beyond any training set (sample i depends only on (seed, i))
-HELD_OUT_OFFSET = 10_000_000
+from semantify.sampling import HELD_OUT_OFFSET, held_out_coefficients  # noqa: F401 - re-exported
 
 
 # --------------------------------------------------------------------------------------------
@@ -235,12 +233,6 @@ def optimise_to_targets(
         error_mm=best.numpy() * 1000.0,
         steps=(last_improved + 1).numpy(),
     )
-
-
-def held_out_coefficients(model: Any, space: str, count: int, seed: int = 0) -> np.ndarray:
-    """``(count, D)`` coefficients drawn by the space's sampler at indices no dataset uses."""
-    sampler = model.spaces[space].sampler
-    return sampler.sample(np.arange(HELD_OUT_OFFSET, HELD_OUT_OFFSET + count), seed)
 
 
 def _torch_vertices(model: Any, space: str, pose: Any = None) -> Callable[[Any], Any]:

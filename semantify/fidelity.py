@@ -241,33 +241,28 @@ def _rescore_in_chunks(rescore: Rescore, coefficients: np.ndarray, progress, chu
 def rescorer(bundle: Any, scorer: Any = None, renderer: Any = None) -> Rescore:
     """``(B, D)`` coefficients of the bundle's space -> ``(B, K)`` scores of its descriptors.
 
-    A scorer that reads meshes (``needs_images`` false) gets the vertices; one that reads images
-    gets renders made as the dataset's (its views, size, renderer and framing, when recorded).
+    A scorer that reads meshes (its ``needs_images`` capability is false) gets the vertices; one
+    that reads images gets renders made as the dataset's (its views, size, renderer and framing,
+    when the bundle records them), through :mod:`semantify.recover`.
     """
-    from semantify.evaluation import batch_vertices
-
     scorer = scorer if scorer is not None else bundle.scorer()
     model = bundle.model
     templates = list(bundle.templates) or None
     descriptors = list(bundle.descriptors)
+
+    def vertices(coefficients: np.ndarray) -> np.ndarray:
+        return model.vertices_array(**{bundle.space: np.asarray(coefficients, np.float32)})
+
     if not getattr(scorer, "needs_images", True):
         faces = np.asarray(model.faces)
 
         def rescore(coefficients: np.ndarray) -> np.ndarray:
-            v = batch_vertices(model, bundle.space, np.asarray(coefficients, np.float32))
-            emb = scorer.embed_samples(vertices=v, faces=faces)
+            emb = scorer.embed_samples(vertices=vertices(coefficients), faces=faces)
             return np.asarray(scorer.scores(emb, descriptors, templates), np.float64)
 
         return rescore
 
-    from semantify.apps.image_to_shape import (
-        dataset_facts,
-        facts_margin,
-        facts_renderer,
-        facts_views,
-        render_meshes,
-        scorer_size,
-    )
+    from semantify.recover import dataset_facts, facts_margin, facts_renderer, facts_views, render_meshes, scorer_size
 
     facts = dataset_facts(bundle)
     views = facts_views(facts)
@@ -276,8 +271,7 @@ def rescorer(bundle: Any, scorer: Any = None, renderer: Any = None) -> Rescore:
     margin = facts_margin(facts)
 
     def rescore_images(coefficients: np.ndarray) -> np.ndarray:
-        v = batch_vertices(model, bundle.space, np.asarray(coefficients, np.float32))
-        images = render_meshes(model, v, views, size, renderer, margin=margin)
+        images = render_meshes(model, vertices(coefficients), views, size, renderer, margin=margin)
         emb = scorer.embed_samples(images=images)
         return np.asarray(scorer.scores(emb, descriptors, templates), np.float64)
 
@@ -296,7 +290,7 @@ def bundle_fidelity(
     progress: Callable[[int, int], None] | None = None,
 ) -> dict[str, Any]:
     """:func:`measure_fidelity` of a bundle through its own scorer (see the module docstring)."""
-    from semantify.evaluation import held_out_coefficients
+    from semantify.sampling import held_out_coefficients
 
     rescore = rescorer(bundle, scorer, renderer)
     names = list(bundle.descriptors)

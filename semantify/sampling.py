@@ -11,6 +11,16 @@ from typing import Any
 import numpy as np
 
 
+#: indices of held-out samples start here, far beyond any training set (sample i depends only on (seed, i))
+HELD_OUT_OFFSET = 10_000_000
+
+
+def held_out_coefficients(model: Any, space: str, count: int, seed: int = 0) -> np.ndarray:
+    """``(count, D)`` coefficients drawn by the space's sampler at indices no dataset uses."""
+    sampler = model.spaces[space].sampler
+    return sampler.sample(np.arange(HELD_OUT_OFFSET, HELD_OUT_OFFSET + count), seed)
+
+
 def sample_rngs(indices: Sequence[int] | np.ndarray, seed: int) -> list[np.random.Generator]:
     """One generator per sample index, keyed on ``(seed, index)``."""
     return [np.random.default_rng(np.random.SeedSequence([int(seed), int(i)])) for i in indices]

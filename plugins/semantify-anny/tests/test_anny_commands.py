@@ -143,7 +143,7 @@ def test_image_to_shape_on_a_measure_bundle_explains_why_not(anny_bundle, tmp_pa
 
 def test_image_to_shape_on_an_anny_clip_bundle(tiny_clip, tmp_path):
     import semantify
-    from semantify.apps.image_to_shape import render_meshes
+    from semantify.recover import render_meshes
 
     run = tmp_path / "clip"
     ok(run_cli("fit-model", "--plugin", "anny", "--scorer", "clip", "--clip-model", tiny_clip.model,
