@@ -45,8 +45,6 @@ import numpy as np
 from semantify.errors import InputError
 from semantify.sampling import HELD_OUT_OFFSET, held_out_coefficients  # noqa: F401 - re-exported
 
-#: indices of held-out samples start here, far beyond any training set (sample i depends only on (seed, i))
-
 
 # --------------------------------------------------------------------------------------------
 # Coverage and overlap (pure maths)

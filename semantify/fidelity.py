@@ -241,20 +241,23 @@ def _rescore_in_chunks(rescore: Rescore, coefficients: np.ndarray, progress, chu
 def rescorer(bundle: Any, scorer: Any = None, renderer: Any = None) -> Rescore:
     """``(B, D)`` coefficients of the bundle's space -> ``(B, K)`` scores of its descriptors.
 
-    A scorer that reads meshes (``needs_images`` false) gets the vertices; one that reads images
-    gets renders made as the dataset's (its views, size, renderer and framing, when recorded).
+    A scorer that reads meshes (its ``needs_images`` capability is false) gets the vertices; one
+    that reads images gets renders made as the dataset's (its views, size, renderer and framing,
+    when the bundle records them), through :mod:`semantify.recover`.
     """
-
     scorer = scorer if scorer is not None else bundle.scorer()
     model = bundle.model
     templates = list(bundle.templates) or None
     descriptors = list(bundle.descriptors)
+
+    def vertices(coefficients: np.ndarray) -> np.ndarray:
+        return model.vertices_array(**{bundle.space: np.asarray(coefficients, np.float32)})
+
     if not getattr(scorer, "needs_images", True):
         faces = np.asarray(model.faces)
 
         def rescore(coefficients: np.ndarray) -> np.ndarray:
-            v = model.vertices_array(**{bundle.space: np.asarray(coefficients, np.float32)})
-            emb = scorer.embed_samples(vertices=v, faces=faces)
+            emb = scorer.embed_samples(vertices=vertices(coefficients), faces=faces)
             return np.asarray(scorer.scores(emb, descriptors, templates), np.float64)
 
         return rescore
@@ -275,8 +278,7 @@ def rescorer(bundle: Any, scorer: Any = None, renderer: Any = None) -> Rescore:
     margin = facts_margin(facts)
 
     def rescore_images(coefficients: np.ndarray) -> np.ndarray:
-        v = model.vertices_array(**{bundle.space: np.asarray(coefficients, np.float32)})
-        images = render_meshes(model, v, views, size, renderer, margin=margin)
+        images = render_meshes(model, vertices(coefficients), views, size, renderer, margin=margin)
         emb = scorer.embed_samples(images=images)
         return np.asarray(scorer.scores(emb, descriptors, templates), np.float64)
 
