@@ -416,6 +416,14 @@ def _bundle_rules(data: dict, at: str) -> None:
         lo, hi = data["ranges"][d]
         if lo > hi:
             raise Invalid(f"ranges.{d}", f"runs from {lo} down to {hi}; the low end must come first")
+    bounds = data.get("bounds")
+    if bounds is not None:
+        dim, low, high = data["coefficient_dim"], bounds["low"], bounds["high"]
+        if not len(low) == len(high) == dim or any(a > b for a, b in zip(low, high, strict=True)):
+            raise Invalid("bounds", f"must give a low <= high for each of the {dim} coefficients")
+    for i, row in enumerate(data.get("random_pool") or ()):
+        if len(row) != len(descriptors):
+            raise Invalid(f"random_pool[{i}]", f"has {len(row)} scores for {len(descriptors)} descriptors")
     weights = data.get("weights_file", "mapper.safetensors")
     if Path(weights).name != weights or weights in (".", ".."):
         raise Invalid("weights_file", f"must be a file name inside the bundle, not {weights!r}")
@@ -447,6 +455,11 @@ def bundle_meta(newest: int, source: str, error: type[SemantifyError], upgrade: 
             "standardize_outputs": Bool(),
             "weights_file": Str(nonempty=True),
             "dataset": Nullable(DATASET_FACTS),
+            "data_ranges": Map(pair),
+            "bounds": Nullable(Obj({"low": List(Num(), max_len=MAX_DIM), "high": List(Num(), max_len=MAX_DIM)},
+                                   {"output": Str(max_len=50)})),
+            "random_pool": Nullable(List(List(Num(), max_len=10_000), max_len=100_000)),
+            "units": Nullable(Map(Str(max_len=50))),
         },
         first=format_version("semantify-bundle", newest, error, source, upgrade), rules=(_bundle_rules,),
     )

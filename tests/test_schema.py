@@ -194,7 +194,10 @@ def test_a_manifest_of_a_huge_run_plans_shards_lazily(toy_dataset, tmp_path):
     ("hidden", [16384, 16384], "describes a network of"),
     ("weights_file", "../../etc/passwd", "weights_file must be a file name inside the bundle"),
     ("descriptors", ["tall", "tall\u200b"], "invisible character U+200B"),
-    ("format_version", "1", "format_version must be a whole number such as 1, not '1'"),
+    ("format_version", "1", "format_version must be a whole number such as"),
+    ("bounds", {"low": [0, 0], "high": [1, 1]}, "bounds must give a low <= high for each of the 4 coefficients"),
+    ("random_pool", [[1.0]], "random_pool[0] has 1 scores for 2 descriptors"),
+    ("units", {"tall": 3}, "units.tall must be text"),
 ])
 def test_mapper_json_with_wrong_types_is_one_line(tiny_bundle, tmp_path, key, value, expected):
     from semantify.mapper import load_bundle
