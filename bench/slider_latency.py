@@ -59,7 +59,9 @@ def main() -> None:
     coefficients = model.spaces["shape"].sampler.sample(np.arange(1500), 0)
     scores = coefficients * 10 + 20
     descriptors = ["tall", "broad shoulders", "wide hips", "big belly"]
-    result = train_mapper(scores, coefficients, epochs=3, batch_size=500, lr=1e-3)
+    # bounded like every bundle fit-model writes: the squashing is part of each update
+    result = train_mapper(scores, coefficients, epochs=3, batch_size=500, lr=1e-3,
+                          bounds=model.spaces["shape"].coefficient_bounds())
     with tempfile.TemporaryDirectory() as tmp:
         path = save_bundle(Path(tmp) / "bench-bundle", mapper=result, descriptors=descriptors, scores=scores,
                            model_reference=model.reference(), space="shape", scorer_reference={"name": "measure"})

@@ -35,6 +35,10 @@ WEIGHT = 20.0
 PRIOR = 0.01
 #: slider settings drawn per training batch
 BOX_BATCH = 256
+#: rounds of scoring the mapper's meshes for real and learning the surrogate again
+ROUNDS = 2
+#: slider settings whose meshes each round scores for real
+ROUND_SETTINGS = 256
 
 
 def consistency_term(
@@ -84,36 +88,95 @@ def train_consistent(
     prior: float = PRIOR,
     box_batch: int = BOX_BATCH,
     surrogate: Any = None,
+    rescore: Callable[[np.ndarray], np.ndarray] | None = None,
+    rounds: int = ROUNDS,
+    round_settings: int = ROUND_SETTINGS,
     seed: int = 0,
+    epochs: int = 50,
+    progress: Callable[[int, int, dict[str, float]], None] | None = None,
     **train_options: Any,
 ):
     """Train the mapper with the consistency loss over the box ``[low, high]``.
 
     Without ``score_fn`` a surrogate is learnt from ``(coefficients, scores)`` (or ``surrogate``
-    is used). Returns the :class:`~semantify.mapper.TrainResult`, with the consistency settings
-    and the surrogate's hold-out error in its settings, and the surrogate (or None).
+    is used). With ``rescore`` (coefficients -> scores measured on real meshes), half of the
+    epochs run first; then, ``rounds`` times, ``round_settings`` settings drawn over the box go
+    through the mapper, their meshes are scored for real, the surrogate learns again with those
+    pairs added (where the mapper goes is where it must be right: the consistency loss otherwise
+    finds the places the surrogate is wrong), and training goes on. Returns the
+    :class:`~semantify.mapper.TrainResult`, with the consistency settings (and the surrogate's
+    error at the mapper's outputs, per round) in its settings, and the surrogate (or None).
     """
-    from semantify.mapper import _safe_std, split_indices, train_mapper
+    import torch
+
+    from semantify.mapper import _fit, _safe_std, _validation_errors, split_indices, train_mapper
     from semantify.surrogate import fit_surrogate
 
     s = np.asarray(scores, np.float32)
     c = np.asarray(coefficients, np.float32)
-    if score_fn is None:
-        if surrogate is None:
-            surrogate = fit_surrogate(c, s, descriptors, seed=seed)
-        score_fn = surrogate.network
+    if score_fn is None and surrogate is None:
+        surrogate = fit_surrogate(c, s, descriptors, seed=seed)
+    given = score_fn is not None
+    rounds = int(rounds) if rescore is not None and not given else 0
     val_fraction = float(train_options.get("val_fraction", 0.2))
     train_idx, _ = split_indices(len(s), val_fraction, seed)
-    extra = consistency_term(score_fn, low, high, weight=weight, prior=prior, batch=box_batch,
-                             coef_mean=c[train_idx].mean(0), coef_std=_safe_std(c[train_idx]), seed=seed)
-    result = train_mapper(s, c, bounds=bounds, extra_loss=extra, seed=seed, **train_options)
+    prior_args = {"coef_mean": c[train_idx].mean(0), "coef_std": _safe_std(c[train_idx])}
+
+    def term(fn, round_: int):
+        return consistency_term(fn, low, high, weight=weight, prior=prior, batch=box_batch, seed=seed + 1000 * round_,
+                                **prior_args)
+
+    first = epochs if rounds == 0 else max(1, epochs // 2)
+    result = train_mapper(s, c, bounds=bounds, extra_loss=term(score_fn or surrogate.network, 0), seed=seed,
+                          epochs=first, progress=progress, **train_options)
+    span = np.maximum(np.asarray(high, np.float64) - np.asarray(low, np.float64), 1e-12)
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 17]))
+    rounds_report = []
+    seen_c, seen_s = [c], [s]
+    done = first
+    for round_ in range(1, rounds + 1):
+        settings = rng.uniform(low, high, size=(int(round_settings), len(span))).astype(np.float32)
+        predicted = result.mapper.predict(settings)
+        measured = np.asarray(rescore(predicted), np.float32)
+        before = np.abs(surrogate.predict(predicted) - measured) / span
+        rounds_report.append({"surrogate_error_at_outputs": float(before.mean()),
+                              "consistency_error": float((np.abs(measured - settings) / span).mean())})
+        repeat = max(1, len(s) // (4 * len(predicted)))  # the new pairs weigh a quarter of the dataset
+        seen_c += [predicted] * repeat
+        seen_s += [measured] * repeat
+        surrogate = fit_surrogate(np.concatenate(seen_c), np.concatenate(seen_s), descriptors, seed=seed + round_)
+        count = (epochs - first) // rounds + (1 if round_ <= (epochs - first) % rounds else 0)
+        if count < 1:
+            continue
+        net = result.mapper.network
+        xs, xv = torch.from_numpy(s[result.train_indices]), torch.from_numpy(s[result.val_indices])
+        mean, std = net.coef_mean.numpy(), net.coef_std.numpy()
+        ys = torch.from_numpy((c[result.train_indices] - mean) / std)
+        yv = torch.from_numpy((c[result.val_indices] - mean) / std)
+        offset = done
+
+        def shifted(epoch, _total, record, offset=offset):
+            if progress is not None:
+                progress(offset + epoch, epochs, record)
+
+        history = _fit(net, xs, ys, xv, yv, epochs=count, batch_size=train_options.get("batch_size", 1500),
+                       lr=train_options.get("lr", 1e-4), generator=torch.Generator().manual_seed(seed + round_),
+                       progress=shifted, extra_loss=term(surrogate.network, round_))
+        result.history += [{**h, "epoch": h["epoch"] + offset} for h in history]
+        done += count
+    if rounds:
+        val_mse, base_mse = _validation_errors(result.mapper, s, c, result.val_indices, c[result.train_indices].mean(0))
+        result.val_mse, result.val_rmse = val_mse, float(np.sqrt(val_mse))
+        result.settings["epochs"] = int(done)
     result.settings["consistency"] = {
         "weight": float(weight),
         "prior": float(prior),
         "box_batch": int(box_batch),
         "box": {"low": [float(v) for v in low], "high": [float(v) for v in high]},
-        "score_model": "surrogate" if surrogate is not None else "given",
+        "score_model": "given" if given else "surrogate",
         "surrogate_holdout_error": dict(surrogate.holdout_error) if surrogate is not None else None,
+        "rescoring_rounds": rounds_report,
+        "round_settings": int(round_settings) if rounds else 0,
     }
     return result, surrogate
 

@@ -239,31 +239,40 @@ def _rescore_in_chunks(rescore: Rescore, coefficients: np.ndarray, progress, chu
 # Re-scoring meshes as the bundle's dataset was scored
 # --------------------------------------------------------------------------------------------
 def rescorer(bundle: Any, scorer: Any = None, renderer: Any = None) -> Rescore:
-    """``(B, D)`` coefficients of the bundle's space -> ``(B, K)`` scores of its descriptors.
+    """``(B, D)`` coefficients of the bundle's space -> ``(B, K)`` scores of its descriptors,
+    measured on the meshes as the bundle's dataset was scored (see :func:`mesh_rescorer`)."""
+    from semantify.recover import dataset_facts
+
+    scorer = scorer if scorer is not None else bundle.scorer()
+    facts = dataset_facts(bundle) if getattr(scorer, "needs_images", True) else {}
+    return mesh_rescorer(bundle.model, bundle.space, scorer, bundle.descriptors, bundle.templates, facts, renderer)
+
+
+def mesh_rescorer(model: Any, space: str, scorer: Any, descriptors: Sequence[str], templates: Sequence[str] = (),
+                  facts: dict[str, Any] | None = None, renderer: Any = None) -> Rescore:
+    """``(B, D)`` coefficients of ``space`` -> ``(B, K)`` scores, measured on their meshes.
 
     A scorer that reads meshes (its ``needs_images`` capability is false) gets the vertices; one
-    that reads images gets renders made as the dataset's (its views, size, renderer and framing,
-    when the bundle records them), through :mod:`semantify.recover`.
+    that reads images gets renders made as the dataset's: ``facts`` holds its ``views``,
+    ``size``, ``renderer`` and ``camera`` (a manifest, or what a bundle records of it; see
+    :mod:`semantify.recover`).
     """
-    scorer = scorer if scorer is not None else bundle.scorer()
-    model = bundle.model
-    templates = list(bundle.templates) or None
-    descriptors = list(bundle.descriptors)
+    words = list(descriptors)
+    prompts = list(templates) or None
 
     def vertices(coefficients: np.ndarray) -> np.ndarray:
-        return model.vertices_array(**{bundle.space: np.asarray(coefficients, np.float32)})
+        return model.vertices_array(**{space: np.asarray(coefficients, np.float32)})
 
     if not getattr(scorer, "needs_images", True):
         faces = np.asarray(model.faces)
 
         def rescore(coefficients: np.ndarray) -> np.ndarray:
             emb = scorer.embed_samples(vertices=vertices(coefficients), faces=faces)
-            return np.asarray(scorer.scores(emb, descriptors, templates), np.float64)
+            return np.asarray(scorer.scores(emb, words, prompts), np.float64)
 
         return rescore
 
     from semantify.recover import (
-        dataset_facts,
         facts_margin,
         facts_renderer,
         facts_views,
@@ -271,7 +280,7 @@ def rescorer(bundle: Any, scorer: Any = None, renderer: Any = None) -> Rescore:
         scorer_size,
     )
 
-    facts = dataset_facts(bundle)
+    facts = dict(facts or {})
     views = facts_views(facts)
     size = int(facts.get("size") or scorer_size(scorer))
     renderer = renderer if renderer is not None else facts_renderer(facts)
@@ -280,7 +289,7 @@ def rescorer(bundle: Any, scorer: Any = None, renderer: Any = None) -> Rescore:
     def rescore_images(coefficients: np.ndarray) -> np.ndarray:
         images = render_meshes(model, vertices(coefficients), views, size, renderer, margin=margin)
         emb = scorer.embed_samples(images=images)
-        return np.asarray(scorer.scores(emb, descriptors, templates), np.float64)
+        return np.asarray(scorer.scores(emb, words, prompts), np.float64)
 
     return rescore_images
 

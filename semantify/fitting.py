@@ -321,8 +321,11 @@ def run_training(
         honest["reach"] = {w: float(reach[i]) for i, w in enumerate(words)}
         if status is not None:
             status("training")
+        from semantify.fidelity import mesh_rescorer
+
+        rescore = mesh_rescorer(model, dataset.space, dataset.scorer(), words, templates, dataset.manifest)
         result, _ = train_consistent(scores, dataset.coefficients, words, low, high, bounds, surrogate=surrogate,
-                                     seed=seed, **options)
+                                     rescore=rescore, seed=seed, **options)
     else:
         result = train_mapper(scores, dataset.coefficients, bounds=bounds, seed=seed, **options)
     seconds = time.perf_counter() - t0

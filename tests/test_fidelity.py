@@ -160,3 +160,16 @@ def test_consistency_training_fixes_a_planted_entangled_case_plain_regression_le
         assert honest["sliders"][name]["max_abs_cross"] <= 0.08, name
     assert honest["box"]["consistency_error_mean"] < 0.5 * plain["box"]["consistency_error_mean"]
     assert honest["summary"]["bounds_outside"] == 0.0
+
+
+def test_fidelity_of_a_clip_bundle_scores_renders_made_as_its_dataset_was(clip_app_bundle):
+    from semantify.bundle import load_bundle
+    from semantify.fidelity import bundle_fidelity
+
+    bundle = load_bundle(clip_app_bundle.path)
+    assert bundle.reads_images
+    report = bundle_fidelity(bundle, steps=3, shapes=1, box=4)
+    assert set(report["sliders"]) == set(clip_app_bundle.descriptors)
+    measured = np.array(report["sliders"]["tall"]["measured"]["tall"])
+    assert np.isfinite(measured).all() and np.ptp(measured) > 0  # the renders changed, and so did CLIP's scores
+    assert report["scorer"]["name"] == "clip" and len(report["bases"]) == 2

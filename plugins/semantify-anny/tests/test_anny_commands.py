@@ -123,7 +123,7 @@ def test_export_an_anny_body_and_refuse_a_coefficient_outside_its_bounds(anny_bu
     lo, hi = bundle.ranges[name]
     ok(run_cli("export", anny_bundle, "--set", f"{name}={hi}", "--out", tmp_path / "body.obj"))
     params = json.loads((tmp_path / "body.json").read_text())
-    assert all(0.0 <= c <= 1.0 for c in params["coefficients"])
+    assert all(0.0 <= c <= 1.0 for c in params["coefficients"]["phenotype"])
     np.testing.assert_allclose(read_mesh_vertices(tmp_path / "body.obj"), bundle.vertices({name: hi}), atol=1e-5)
     bad = run_cli("export", anny_bundle, "--raw", "age=1.5", "--out", tmp_path / "bad.obj")
     assert bad.returncode == 2 and "outside the model's valid range for 'age'" in bad.stderr
