@@ -64,3 +64,8 @@ class BundleError(SemantifyError):
 
 class InputError(SemantifyError):
     """A bad value from the user (an option, an image, a slider name)."""
+
+
+class EngineError(SemantifyError):
+    """A compute engine cannot start (Ray not installed, no cluster at the address, too few
+    resources) or one of its workers failed for a reason retries cannot fix."""

@@ -10,7 +10,7 @@ from __future__ import annotations
 import re
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -38,6 +38,9 @@ from semantify.folders import folder_lock
 from semantify.interfaces import DEFAULT_MARGIN, MorphableModel, Renderer, Scorer, View
 from semantify.render import DEFAULT_RENDERER
 from semantify.scoring import DEFAULT_SCORER
+
+if TYPE_CHECKING:  # pragma: no cover
+    from semantify.engines import Engine
 
 #: samples drawn on the contact sheet (the first of the run)
 CONTACT_SAMPLES = 16
@@ -114,6 +117,8 @@ def generate_dataset(
     save_images: bool = False,
     progress: Progress | None = None,
     shard_size: int = DEFAULT_SHARD_SIZE,
+    engine: Engine | str | None = None,
+    model_path: str | None = None,
 ) -> Dataset:
     """Sample ``samples`` coefficient vectors of ``space``, render them, embed them; write ``out``.
 
@@ -122,6 +127,11 @@ def generate_dataset(
     :param scorer: a Scorer (or a registered name); ``scorer.bind(model)`` is called first
     :param shard: ``(i, n)``: make only shard files ``k`` with ``k % n == i`` (merge them later)
     :param progress: ``progress(done, total)`` in samples, after each batch
+    :param engine: what computes the shards: ``"local"`` (default, this process) or an engine
+        from :func:`semantify.engines.get_engine` (``"ray"``: a Ray cluster); this process writes
+        every file either way, and the files are the same
+    :param model_path: where the workers of a distributed engine find the model's files
+        (default: their own ``SEMANTIFY_MODEL_DIR`` or user data folder)
     :returns: the dataset (the samples of this run's shards)
     """
     from semantify.plugins import build
@@ -166,7 +176,8 @@ def generate_dataset(
         with folder_lock(out):  # one run per folder: a second one is told which process writes it
             manifest = _prepare_folder(out, manifest)
             _run(out, model, space, view_list, renderer, picture_renderer, scorer, manifest,
-                 batch_size=batch_size, save_images=save_images, progress=progress)
+                 batch_size=batch_size, save_images=save_images, progress=progress, engine=engine,
+                 model_path=model_path)
     finally:
         if own_renderer and renderer is not None:
             renderer.close()
@@ -190,38 +201,31 @@ def camera_margin(
 
 class _ContactSheet:
     """``contact_sheet.png``: the first samples of the run as rendered, so a user sees what was
-    scored. Collected while the first shard is made, or drawn again when a resumed run finds that
-    shard done but no sheet."""
+    scored. Drawn from the first shard's images when the run makes that shard, or drawn again
+    when a resumed run finds that shard done but no sheet."""
 
     def __init__(self, path: Path, first: range):
         self.path, self.shard = path, first
         self.indices = [int(i) for i in first[:CONTACT_SAMPLES]]
         self.needed = bool(self.indices) and not path.exists()
-        self._wanted = set(self.indices)
-        self._images: dict[int, np.ndarray] = {}
 
-    def wants(self, indices: np.ndarray) -> bool:
-        return self.needed and any(int(i) in self._wanted for i in indices)
-
-    def collect(self, indices: np.ndarray, images: np.ndarray) -> None:
-        for j, index in enumerate(indices):
-            if int(index) in self._wanted:
-                self._images[int(index)] = images[j]
-
-    def write(self, images: np.ndarray | None = None) -> None:
+    def write(self, images: np.ndarray) -> None:
         from semantify.render import contact_sheet, save_png
 
-        if images is None:
-            images = np.stack([self._images[i] for i in self.indices])
         save_png(self.path, contact_sheet(images, [f"#{i}" for i in self.indices]))
         self.needed = False
 
 
 def _run(out, model, space, views, renderer, picture_renderer, scorer, manifest, *, batch_size,
-         save_images, progress) -> None:
-    """Make the shard files of this run that are not there yet (a resumed run skips the others)."""
-    from semantify.render import model_cameras
+         save_images, progress, engine=None, model_path=None) -> None:
+    """Make the shard files of this run that are not there yet (a resumed run skips the others).
 
+    ``engine`` computes the shards' batches (:mod:`semantify.engines`); this process writes
+    every file, so a run on a cluster leaves the same folder as a local one."""
+    from semantify.engines import Job, get_engine
+    from semantify.render import model_cameras, save_png
+
+    engine = get_engine(engine)
     plan = shard_plan(manifest["samples"], manifest["shard_size"], _check_shard(manifest["shard"]))
     total = plan.samples
     shard_size = manifest["shard_size"]
@@ -230,64 +234,45 @@ def _run(out, model, space, views, renderer, picture_renderer, scorer, manifest,
     done = sum(len(plan.range_of(k)) for k in present)
     if progress is not None:
         progress(done, total)
-    sampler, seed = model.spaces[space].sampler, manifest["seed"]
-    cameras = model_cameras(model, views, margin=manifest["camera"]["margin"])
-
-    def draw(vertices):
-        return picture_renderer.render(vertices, model.faces, cameras, manifest["size"], model.vertex_colors)
+    seed = manifest["seed"]
 
     sheet = _ContactSheet(out / CONTACT_SHEET, plan[0] if plan else range(0))
     if sheet.needed and sheet.shard.start // shard_size in present:  # resumed after its shard was done: draw again
-        sheet.write(draw(model.vertices_array(**{space: sampler.sample(np.asarray(sheet.indices), seed)})))
+        cameras = model_cameras(model, views, margin=manifest["camera"]["margin"])
+        verts = model.vertices_array(**{space: model.spaces[space].sampler.sample(np.asarray(sheet.indices), seed)})
+        sheet.write(picture_renderer.render(verts, model.faces, cameras, manifest["size"], model.vertex_colors))
     images_dir = out / IMAGES if save_images else None
     if images_dir is not None:
         images_dir.mkdir(exist_ok=True)
-    for r in todo:
-        indices = np.arange(r.start, r.stop, dtype=np.int64)
-        coeffs = sampler.sample(indices, seed).astype(np.float32)
-        embeddings = []
-        for b0 in range(0, len(indices), batch_size):
-            batch = slice(b0, b0 + batch_size)
-            embeddings.append(_embed_batch(model, space, coeffs[batch], indices[batch], scorer, draw,
-                                           sheet if r == sheet.shard else None, images_dir, views))
-            done += len(indices[batch])
-            if progress is not None:
-                progress(done, total)
-        emb_all = np.concatenate(embeddings)
+    job = Job(
+        model=model.reference(), space=space, seed=seed, views=manifest["views"],
+        margin=manifest["camera"]["margin"], size=manifest["size"], renderer=picture_renderer.reference(),
+        scorer=scorer.reference(), batch_size=batch_size, needs_images=scorer.needs_images, model_path=model_path,
+        image_rows=None if save_images else frozenset(sheet.indices if sheet.needed else ()),
+    )
+
+    def on_samples(n: int) -> None:
+        nonlocal done
+        done += n
+        if progress is not None:
+            progress(done, total)
+
+    for result in engine.run(job, todo, on_samples, parts=(model, picture_renderer, scorer)):
+        r = result.shard
+        if images_dir is not None:
+            for index, images in result.images.items():
+                for k, view in enumerate(views):
+                    save_png(images_dir / f"{index:06d}-{_safe(view.name)}.png", images[k])
         if manifest.get("embedding_dim") is None:
-            manifest["embedding_dim"] = int(emb_all.shape[-1])
+            manifest["embedding_dim"] = int(result.embeddings.shape[-1])
             write_json_atomic(out / MANIFEST, manifest)
         if sheet.needed and r == sheet.shard:
-            sheet.write()
+            sheet.write(np.stack([result.images[i] for i in sheet.indices]))
         write_npz_atomic(
             out / shard_name(r.start // shard_size),
-            {"coefficients": coeffs, "embeddings": emb_all, "indices": indices},
+            {"coefficients": result.coefficients, "embeddings": result.embeddings,
+             "indices": np.arange(r.start, r.stop, dtype=np.int64)},
         )
-
-
-def _embed_batch(model, space, coefficients, indices, scorer, draw, sheet, images_dir, views) -> np.ndarray:
-    """One batch: vertices, renders when anything needs them, the scorer's embeddings."""
-    import torch
-
-    from semantify.render import save_png
-
-    with torch.no_grad():
-        verts = model.vertices(**{space: coefficients})
-    wants_sheet = sheet is not None and sheet.wants(indices)
-    images = None
-    if scorer.needs_images or images_dir is not None or wants_sheet:
-        images = draw(verts)
-    if scorer.needs_images:
-        emb = scorer.embed_samples(images=images)
-    else:
-        emb = scorer.embed_samples(vertices=verts, faces=model.faces)
-    if images_dir is not None:
-        for j, index in enumerate(indices):
-            for k, view in enumerate(views):
-                save_png(images_dir / f"{index:06d}-{_safe(view.name)}.png", images[j, k])
-    if wants_sheet:
-        sheet.collect(indices, images)
-    return np.asarray(emb, np.float32)
 
 
 def _safe(name: str) -> str:
@@ -346,13 +331,22 @@ def generate(
     batch_size: int = DEFAULT_BATCH_SIZE,
     save_images: bool = False,
     progress: Progress | None = None,
+    engine: str | Engine | None = "local",
+    address: str | None = None,
+    gpus_per_scorer: float = 0.0,
 ) -> Dataset:
     """:func:`generate_dataset` from names, as ``semantify generate`` takes them.
+
+    ``engine="ray"`` computes the shards on a Ray cluster (``address``, or a local instance
+    started and stopped for the run), each scorer actor asking for ``gpus_per_scorer`` GPUs.
 
     ``renderer=None`` means the default renderer for image scorers; for an image-free scorer
     (``needs_images`` false) it means none (the contact sheet is drawn with the default), a
     given name draws the pictures.
     """
+    from semantify.engines import get_engine
+
+    engine_obj = get_engine(engine, address=address, gpus_per_scorer=gpus_per_scorer)
     model = build_model(plugin, model_path=model_path, **(model_options or {}))
     scorer_obj = build_scorer(scorer, clip_model=clip_model, clip_weights=clip_weights, device=device, quick_gelu=quick_gelu)
     if renderer is None and scorer_obj.needs_images:
@@ -361,7 +355,7 @@ def generate(
     dataset = generate_dataset(
         out, model, space=space, samples=samples, views=views, renderer=renderer, scorer=scorer_obj,
         size=size, seed=seed, shard=shard_value, batch_size=batch_size, save_images=save_images,
-        progress=progress,
+        progress=progress, engine=engine_obj, model_path=model_path,
     )
     dataset.model_path = model_path
     return dataset

@@ -46,7 +46,7 @@ def test_help_path_does_not_import_torch():
             main()
         except SystemExit:
             pass
-        heavy = [m for m in ("torch", "open_clip", "pyrender", "viser", "sklearn", "matplotlib") if m in sys.modules]
+        heavy = [m for m in ("torch", "open_clip", "pyrender", "viser", "sklearn", "matplotlib", "ray") if m in sys.modules]
         print("HEAVY=" + ",".join(heavy))
     """)
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)

@@ -9,11 +9,14 @@ import typer
 
 from semantify.commands._options import (
     DEFAULTS,
+    AddressOpt,
     BatchSizeOpt,
     ClipModelOpt,
     ClipWeightsOpt,
     DeviceOpt,
+    EngineOpt,
     GenderOpt,
+    GpusPerScorerOpt,
     ModelOptionOpt,
     ModelPathOpt,
     PluginOpt,
@@ -54,6 +57,9 @@ def generate_command(
     shard: ShardOpt = DEFAULTS["shard"],
     batch_size: BatchSizeOpt = DEFAULTS["batch_size"],
     save_images: SaveImagesOpt = DEFAULTS["save_images"],
+    engine: EngineOpt = DEFAULTS["engine"],
+    address: AddressOpt = DEFAULTS["address"],
+    gpus_per_scorer: GpusPerScorerOpt = DEFAULTS["gpus_per_scorer"],
 ) -> None:
     """Sample a model's coefficients, render them, embed them; write a dataset folder.
 
@@ -67,7 +73,8 @@ def generate_command(
         samples=samples, views=views,
         renderer=renderer, scorer=scorer, clip_model=clip_model, clip_weights=clip_weights,
         quick_gelu=quick_gelu, device=device, size=size, seed=seed, shard=parse_shard(shard),
-        batch_size=batch_size, save_images=save_images,
+        batch_size=batch_size, save_images=save_images, engine=engine, address=address,
+        gpus_per_scorer=gpus_per_scorer,
     )
     with sample_progress("generating") as progress:
         ds = generate(out, progress=progress, **kwargs)

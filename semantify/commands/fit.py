@@ -14,11 +14,14 @@ import typer
 
 from semantify.commands._options import (
     DEFAULTS,
+    AddressOpt,
     BatchSizeOpt,
     ClipModelOpt,
     ClipWeightsOpt,
     DeviceOpt,
+    EngineOpt,
     GenderOpt,
+    GpusPerScorerOpt,
     ModelOptionOpt,
     ModelPathOpt,
     PluginOpt,
@@ -327,6 +330,9 @@ def fit_model_command(
     seed: SeedOpt = DEFAULTS["seed"],
     batch_size: BatchSizeOpt = DEFAULTS["batch_size"],
     save_images: SaveImagesOpt = DEFAULTS["save_images"],
+    engine: EngineOpt = DEFAULTS["engine"],
+    address: AddressOpt = DEFAULTS["address"],
+    gpus_per_scorer: GpusPerScorerOpt = DEFAULTS["gpus_per_scorer"],
     descriptors: DescriptorsOpt = None,
     num_descriptors: NumOpt = None,
     include: IncludeOpt = None,
@@ -353,7 +359,8 @@ def fit_model_command(
         plugin=plugin, space=space, gender=gender, model_option=model_option, model_path=model_path,
         samples=samples, views=views, renderer=renderer, scorer=scorer, clip_model=clip_model,
         clip_weights=clip_weights, quick_gelu=quick_gelu, device=device, size=size, seed=seed, shard=None,
-        batch_size=batch_size, save_images=save_images,
+        batch_size=batch_size, save_images=save_images, engine=engine, address=address,
+        gpus_per_scorer=gpus_per_scorer,
     )
     bars = _FitBars()
     try:

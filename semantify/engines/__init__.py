@@ -1,0 +1,115 @@
+"""Engines: what computes a dataset's shards. The driver (:mod:`semantify.dataset`) plans the
+shards, writes every file and resumes; an engine only turns batches of sample indices into
+coefficients, embeddings and (when asked) images.
+
+- ``local`` (:mod:`semantify.engines.local`): in this process, with the given model, renderer
+  and scorer objects.
+- ``ray`` (:mod:`semantify.engines.ray_engine`): on a Ray cluster (the optional extra
+  ``semantify[ray]``); workers rebuild the model, renderer and scorer from their references.
+
+Both run the same code per batch (:class:`semantify.engines.work.BatchWork`), so a dataset is
+byte for byte the same whichever engine made it.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from semantify.errors import InputError
+
+ENGINES = ("local", "ray")
+#: ``on_samples(n)``: called after each batch of ``n`` samples
+OnSamples = Callable[[int], None]
+#: the driver's ``(model, renderer, scorer)`` objects, or None
+Parts = tuple[Any, Any, Any] | None
+RAY_INSTALL = "pip install 'semantify[ray]'"
+
+
+@dataclass(frozen=True)
+class Job:
+    """Everything a worker needs to compute batches of one run, as JSON-able references.
+
+    :param model: the model's reference (``{"name", "options", ...}``); ``model_path`` is where
+        workers look for its files (None: their own ``SEMANTIFY_MODEL_DIR`` / user data folder)
+    :param renderer: the reference of the renderer that draws the pictures (the scorer's images,
+        saved images, the contact sheet), or None when nothing is drawn
+    :param needs_images: whether the scorer embeds images (else the meshes' vertices)
+    :param image_rows: sample indices whose images come back to the driver (``None``: all)
+    """
+
+    model: dict[str, Any]
+    space: str
+    seed: int
+    views: list[dict[str, Any]]
+    margin: float
+    size: int
+    renderer: dict[str, Any] | None
+    scorer: dict[str, Any]
+    batch_size: int
+    needs_images: bool = True
+    model_path: str | None = None
+    image_rows: frozenset[int] | None = field(default_factory=frozenset)
+
+    def batches(self, shard: range) -> list[np.ndarray]:
+        """The batches of one shard: ``batch_size`` consecutive indices from the shard's start."""
+        idx = np.arange(shard.start, shard.stop, dtype=np.int64)
+        return [idx[b : b + self.batch_size] for b in range(0, len(idx), self.batch_size)]
+
+    def wants_images(self, indices: np.ndarray) -> bool:
+        return self.image_rows is None or any(int(i) in self.image_rows for i in indices)
+
+
+@dataclass
+class ShardResult:
+    """One computed shard: its arrays, and images ``(n, views, H, W, 3)`` of the batches that
+    were asked for them (``{sample index: (views, H, W, 3)}``)."""
+
+    shard: range
+    coefficients: np.ndarray
+    embeddings: np.ndarray
+    images: dict[int, np.ndarray]
+
+
+class Engine(ABC):
+    """Computes shards. ``run`` yields each shard when all its batches are done (in any order)
+    and calls ``on_samples(n)`` after each batch of ``n`` samples (for one progress bar)."""
+
+    name: str = "engine"
+
+    @abstractmethod
+    def run(self, job: Job, shards: Iterable[range], on_samples: OnSamples, parts: Parts = None) -> Iterator[ShardResult]:
+        """:param parts: the driver's ``(model, renderer, scorer)`` objects, which an in-process
+        engine uses as they are; a distributed one rebuilds them from ``job``'s references."""
+
+    def describe(self) -> str:
+        return self.name
+
+
+def get_engine(name: str | Engine | None = "local", *, address: str | None = None,
+               gpus_per_scorer: float = 0.0, **options: Any) -> Engine:
+    """An engine by name: ``local`` or ``ray`` (``address``: a running cluster; ``gpus_per_scorer``:
+    GPUs each scorer actor asks for). ``--engine ray`` without Ray installed says how to get it."""
+    if isinstance(name, Engine):
+        return name
+    name = (name or "local").strip().lower()
+    if name not in ENGINES:
+        raise InputError(f"--engine {name!r}: choose one of {', '.join(ENGINES)}")
+    if float(gpus_per_scorer) < 0:
+        raise InputError(f"--gpus-per-scorer {gpus_per_scorer}: give 0 or more GPUs (fractions share a GPU)")
+    if name == "local":
+        if address:
+            raise InputError("--address is the Ray cluster to run on: use it with --engine ray")
+        if float(gpus_per_scorer) > 0:
+            raise InputError("--gpus-per-scorer is for Ray's scorer actors: use it with --engine ray "
+                             "(a local run uses --device)")
+        from semantify.engines.local import LocalEngine
+
+        return LocalEngine()
+    from semantify.engines.ray_engine import RayEngine
+
+    return RayEngine(address=address, gpus_per_scorer=float(gpus_per_scorer), **options)

@@ -1,0 +1,227 @@
+"""Generation on Ray: the same files as a local run, retries, resuming, worker errors, the CLI.
+
+Every test shares one local Ray instance (``ray_cluster``: 2 CPUs, no GPU); runs are small.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+
+import pytest
+
+from semantify.errors import EngineError
+
+SIZE = 64
+SMALL = {"samples": 20, "shard_size": 6, "batch_size": 4, "size": SIZE}
+
+
+def folder_files(path):
+    return {p.relative_to(path).as_posix(): p.read_bytes() for p in sorted(path.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def clip(tiny_clip):
+    import semantify
+
+    return semantify.get_scorer("clip", model=tiny_clip.model, weights=tiny_clip.weights)
+
+
+@pytest.fixture(scope="module")
+def local_run(toy_model, clip, tmp_path_factory):
+    """The local run every Ray run of these settings must equal, byte for byte."""
+    from semantify.dataset import generate_dataset
+
+    out = tmp_path_factory.mktemp("local") / "ds"
+    generate_dataset(out, toy_model, scorer=clip, save_images=True, **SMALL)
+    return out
+
+
+def ray_engine(**options):
+    from semantify.engines import get_engine
+
+    return get_engine("ray", **options)
+
+
+def worker_pids() -> list[int]:
+    """This session's Ray worker processes (descendants of this process named ray::_Worker)."""
+    parents: dict[int, int] = {}
+    names: dict[int, str] = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                stat = f.read()
+            with open(f"/proc/{entry}/cmdline", "rb") as f:
+                names[int(entry)] = f.read().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        parents[int(entry)] = int(stat.rsplit(")", 1)[1].split()[1])
+
+    def mine(pid: int) -> bool:
+        while pid > 1:
+            pid = parents.get(pid, 0)
+            if pid == os.getpid():
+                return True
+        return False
+
+    return [p for p, name in names.items() if name.startswith("ray::_Worker") and mine(p)]
+
+
+def wait_until(condition, seconds: float = 30.0) -> bool:
+    import time
+
+    deadline = time.monotonic() + seconds
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.2)
+    return True
+
+
+def test_a_ray_run_writes_the_files_of_a_local_run(ray_cluster, toy_model, clip, local_run, tmp_path):
+    from semantify.dataset import generate_dataset
+
+    seen = []
+    generate_dataset(tmp_path / "ray", toy_model, scorer=clip, save_images=True, engine=ray_engine(),
+                     progress=lambda d, t: seen.append((d, t)), **SMALL)
+    assert folder_files(tmp_path / "ray") == folder_files(local_run)
+    assert seen[0] == (0, 20) and seen[-1] == (20, 20), "one progress bar over all workers"
+    assert [d for d, _ in seen] == sorted(d for d, _ in seen)
+    # rendering and scoring in separate actors (how GPU scorers run) gives the same bytes too
+    generate_dataset(tmp_path / "split", toy_model, scorer=clip, save_images=True,
+                     engine=ray_engine(workers=1, scorer_actors=1), **SMALL)
+    assert folder_files(tmp_path / "split") == folder_files(local_run)
+    with pytest.raises(EngineError, match=r"--gpus-per-scorer 1: the Ray cluster has 0 GPUs"):
+        generate_dataset(tmp_path / "gpu", toy_model, scorer=clip, engine=ray_engine(gpus_per_scorer=1), **SMALL)
+
+
+def test_a_killed_worker_is_retried_to_the_same_files(ray_cluster, toy_model, clip, local_run, tmp_path):
+    from semantify.dataset import generate_dataset
+
+    killed = []
+
+    def kill_a_worker(done, total):
+        if 0 < done < total and not killed:
+            pids = worker_pids()
+            assert pids, "the run's Ray workers are found"
+            os.kill(pids[0], signal.SIGKILL)
+            killed.append(pids[0])
+
+    generate_dataset(tmp_path / "ray", toy_model, scorer=clip, save_images=True, engine=ray_engine(),
+                     progress=kill_a_worker, **SMALL)
+    assert killed and wait_until(lambda: killed[0] not in worker_pids())
+    assert folder_files(tmp_path / "ray") == folder_files(local_run)
+
+
+def test_an_interrupted_driver_resumes_to_the_same_files(ray_cluster, toy_model, clip, local_run, tmp_path):
+    from semantify.dataset import generate_dataset, open_dataset
+
+    out = tmp_path / "ray"
+
+    def interrupt(done, total):
+        if 0 < done < total and any(out.glob("shard-*.npz")):
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        generate_dataset(out, toy_model, scorer=clip, save_images=True, engine=ray_engine(), progress=interrupt, **SMALL)
+    written = open_dataset(out)
+    assert 0 < written.num_samples < 20 and not list(out.glob(".*tmp*"))
+    assert wait_until(lambda: not worker_pids()), "the interrupted run's workers are stopped"
+    seen = []
+    generate_dataset(out, toy_model, scorer=clip, save_images=True, engine=ray_engine(),
+                     progress=lambda d, t: seen.append(d), **SMALL)
+    assert seen[0] == written.num_samples, "the resumed run starts after the finished shards"
+    assert folder_files(out) == folder_files(local_run)
+
+
+def test_a_worker_that_cannot_load_the_model_stops_the_run_with_its_error(ray_cluster, tmp_path, request):
+    import semantify
+    from semantify.dataset import generate_dataset
+    from tests.fixtures.modelfiles import write_flame
+
+    # the model file is where the driver looks, not where the workers look
+    write_flame(tmp_path / "models")
+    flame = semantify.get_model("flame", model_path=str(tmp_path / "models"))
+    (tmp_path / "elsewhere").mkdir()
+    with pytest.raises(EngineError) as err:
+        generate_dataset(tmp_path / "ds", flame, scorer="measure", renderer=None, samples=8, size=32,
+                         model_path=str(tmp_path / "elsewhere"), engine=ray_engine())
+    message = str(err.value)
+    assert "Ray worker" in message and "cannot start" in message and "generic_model.pkl" in message
+    assert len(message.splitlines()) == 1
+    assert not list((tmp_path / "ds").glob("shard-*"))
+
+    # a model only this process knows (its plugin is not installed on the workers)
+    class Local(type(semantify.get_model("toy"))):
+        name = "local-only"
+
+    class Plugin:
+        @semantify.hookimpl
+        def register_models(self, register):
+            register("local-only", Local)
+
+    request.getfixturevalue("fresh_plugins").register(Plugin(), "local-only")
+    with pytest.raises(EngineError, match=r"cannot start: unknown model 'local-only'.*every Ray node needs"):
+        generate_dataset(tmp_path / "ds2", semantify.get_model("local-only"), scorer="measure", renderer=None,
+                         samples=4, size=32, engine=ray_engine())
+
+
+def run_cli(*args, env=None):
+    env = env or {k: v for k, v in os.environ.items() if k != "SEMANTIFY_STRICT_PLUGINS"}
+    return subprocess.run([sys.executable, "-m", "semantify", *map(str, args)], capture_output=True, text=True,
+                          env=env, timeout=600)
+
+
+@pytest.mark.slow
+def test_cli_generate_and_fit_model_on_ray_match_local_on_anny_and_toy(ray_cluster, tmp_path):
+    common = ["--scorer", "measure", "--samples", "30", "--size", "32", "--batch-size", "8"]
+    local = run_cli("generate", "--plugin", "anny", *common, "--out", tmp_path / "local")
+    assert local.returncode == 0, local.stderr
+    on_ray = run_cli("generate", "--plugin", "anny", *common, "--engine", "ray", "--address", ray_cluster,
+                     "--out", tmp_path / "ray")
+    assert on_ray.returncode == 0, on_ray.stderr
+    assert "30 samples" in on_ray.stdout and "samples/s" in on_ray.stdout + on_ray.stderr
+    assert folder_files(tmp_path / "ray") == folder_files(tmp_path / "local")
+
+    fit = run_cli("fit-model", "--plugin", "toy", *common, "--epochs", "3", "--engine", "ray",
+                  "--address", ray_cluster, "--out", tmp_path / "fit")
+    assert fit.returncode == 0, fit.stderr
+    assert (tmp_path / "fit" / "bundle" / "mapper.json").exists()
+    toy = run_cli("generate", "--plugin", "toy", *common, "--out", tmp_path / "toy")
+    assert toy.returncode == 0, toy.stderr
+    assert folder_files(tmp_path / "fit" / "dataset") == folder_files(tmp_path / "toy")
+
+    bad = run_cli("generate", "--plugin", "toy", *common, "--engine", "local", "--address", ray_cluster,
+                  "--out", tmp_path / "bad")
+    assert bad.returncode == 2 and bad.stderr.strip() == (
+        "error: --address is the Ray cluster to run on: use it with --engine ray")
+
+
+BLOCK_RAY = (
+    "import sys; sys.modules['ray'] = None\n"  # `import ray` now fails, as where it is not installed
+    "from semantify.cli import main; sys.argv = ['semantify'] + sys.argv[1:]; main()\n"
+)
+
+
+def test_without_ray_every_other_command_works_and_ray_says_how_to_install(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != "SEMANTIFY_STRICT_PLUGINS"}
+
+    def run(*args):
+        return subprocess.run([sys.executable, "-c", BLOCK_RAY, *map(str, args)], capture_output=True, text=True,
+                              env=env, timeout=300)
+
+    common = ["generate", "--plugin", "toy", "--scorer", "measure", "--samples", "20", "--size", "32"]
+    r = run(*common, "--engine", "ray", "--out", tmp_path / "ray")
+    assert r.returncode == 2
+    assert r.stderr.startswith("error: --engine ray needs Ray, which is not installed here")
+    assert "pip install 'semantify[ray]'" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "ray").exists()
+    ok = run(*common, "--out", tmp_path / "local")
+    assert ok.returncode == 0, ok.stderr
+    sel = run("select", tmp_path / "local", "--k-range", "2..3", "--no-wordnet")
+    assert sel.returncode == 0, sel.stderr
+    assert "--engine" in run("generate", "--help").stdout
