@@ -25,7 +25,7 @@ import numpy as np
 from semantify.atomic import TEMP_MARK, atomic_dir, replace_dir  # noqa: F401 - replace_dir: re-exported
 from semantify.errors import BundleError, InputError
 from semantify.folders import check_replaceable, folder_lock, recover
-from semantify.mapper import Mapper, TrainResult, build_network
+from semantify.mapper import Mapper, TrainResult, build_network, forward_rows
 from semantify.schema import jsonable
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -337,7 +337,7 @@ class Bundle:
         if arr.ndim != 2 or arr.shape[1] != len(self.descriptors):
             raise InputError(f"scores must be (B, {len(self.descriptors)}) in the order {self.descriptors}, got {arr.shape}")
         with torch.no_grad():
-            return self.network(torch.from_numpy(np.ascontiguousarray(arr))).numpy().astype(np.float32)
+            return forward_rows(self.network, torch.from_numpy(np.ascontiguousarray(arr))).numpy().astype(np.float32)
 
     def predict_torch(self, scores: torch.Tensor) -> torch.Tensor:
         """Differentiable ``(B, K) -> (B, D)`` (for optimising descriptor values)."""

@@ -30,7 +30,7 @@ import zipfile
 from collections.abc import Callable, Iterable, Sequence
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -39,6 +39,9 @@ from semantify.atomic import copy_file as _copy_atomic
 from semantify.errors import DatasetError, InputError
 from semantify.folders import folder_lock
 from semantify.interfaces import DEFAULT_MARGIN, MorphableModel, Scorer, View
+
+if TYPE_CHECKING:  # pragma: no cover
+    from semantify.shards import ShardColumn
 
 FORMAT = "semantify-dataset"
 FORMAT_VERSION = 1
@@ -173,43 +176,56 @@ class Dataset:
 
     # -- arrays ------------------------------------------------------------------------------
     @cached_property
-    def _arrays(self) -> dict[str, np.ndarray]:
-        coeffs, embs, idx = [], [], []
-        for f in self.shard_files:
-            c, e, i = _read_shard(f, self.manifest)
-            coeffs.append(c)
-            embs.append(e)
-            idx.append(i)
-        if not idx:
-            dim = int(self.manifest.get("sampler", {}).get("dim", 0))
-            return {
-                "coefficients": np.zeros((0, dim), np.float32),
-                "embeddings": np.zeros((0, len(self.embedding_views), int(self.manifest.get("embedding_dim") or 0)), np.float32),
-                "indices": np.zeros(0, np.int64),
-            }
-        indices = np.concatenate(idx)
-        order = np.argsort(indices, kind="stable")
+    def _columns(self) -> dict[str, ShardColumn]:
+        from semantify.shards import ShardColumn, shard_members
+
+        members = []
+        for f in self.shard_files:  # every shard checked against the manifest, from its headers
+            m = shard_members(f)
+            missing = [k for k in ("coefficients", "embeddings", "indices") if k not in m]
+            if missing:
+                raise DatasetError(f"shard {f} is damaged (it lacks {missing[0]}); {_FIX}")
+            _check_shard_arrays(f, self.manifest, m["coefficients"].shape, m["embeddings"].shape,
+                                m["indices"].dtype, lambda m=m: m["indices"].read())
+            members.append(m)
+        dim = int(self.manifest.get("sampler", {}).get("dim", 0))
+        emb = (0, len(self.embedding_views), int(self.manifest.get("embedding_dim") or 0))
         return {
-            "coefficients": np.concatenate(coeffs)[order],
-            "embeddings": np.concatenate(embs)[order],
-            "indices": indices[order],
+            "coefficients": ShardColumn([m["coefficients"] for m in members], "coefficients", (0, dim)),
+            "embeddings": ShardColumn([m["embeddings"] for m in members], "embeddings", emb),
+            "indices": ShardColumn([m["indices"] for m in members], "indices", (0,), np.int64),
         }
+
+    def column(self, name: str) -> ShardColumn:
+        """``"coefficients"``, ``"embeddings"`` or ``"indices"`` of every shard in sample order,
+        without loading it: read one shard at a time (memory-mapped), for datasets too large to
+        hold (see :mod:`semantify.shards`)."""
+        return self._columns[name]
+
+    def _loaded(self, name: str, dtype: type) -> np.ndarray:
+        """One column loaded whole (once); the others stay on disk."""
+        cache = self.__dict__.setdefault("_loaded_columns", {})
+        if name not in cache:
+            cache[name] = np.asarray(self.column(name), dtype)
+        return cache[name]
 
     @property
     def coefficients(self) -> np.ndarray:
-        return self._arrays["coefficients"]
+        """``(N, D)`` float32, loaded whole (:meth:`column` reads shard by shard)."""
+        return self._loaded("coefficients", np.float32)
 
     @property
     def embeddings(self) -> np.ndarray:
-        return self._arrays["embeddings"]
+        """``(N, n_views, E)`` float32, loaded whole (:meth:`column` reads shard by shard)."""
+        return self._loaded("embeddings", np.float32)
 
     @property
     def indices(self) -> np.ndarray:
-        return self._arrays["indices"]
+        return self._loaded("indices", np.int64)
 
     @property
     def num_samples(self) -> int:
-        return int(len(self.indices))
+        return len(self.column("indices"))
 
     @property
     def space(self) -> str:
@@ -276,14 +292,29 @@ class Dataset:
     ) -> np.ndarray:
         """``(N, K)`` float32 scores of every sample for ``descriptors``, averaged over views.
 
-        Only the descriptor texts are encoded; the stored sample embeddings are reused.
+        Only the descriptor texts are encoded (once); the stored sample embeddings are reused,
+        read one shard at a time, so they are never all in memory.
         """
         if scorer is None:
             if self._scorer is None:
                 self._scorer = self.scorer()
             scorer = self._scorer
-        out = scorer.scores(self.embeddings, list(descriptors), list(templates) if templates else None)
-        return np.asarray(out, np.float32)
+        words, templates = list(descriptors), list(templates) if templates else None
+        column = self.column("embeddings")
+        if len(column) == 0:  # the scorer still checks the words
+            return np.asarray(scorer.scores(np.zeros(column.shape, np.float32), words, templates), np.float32)
+        out = np.empty((len(column), len(words)), np.float32)
+        if type(scorer).scores is Scorer.scores:  # similarity to the descriptors' embeddings
+            emb = scorer.embed_descriptors(words, templates)
+            score = lambda chunk: scorer.similarity(chunk, emb).mean(axis=1)  # noqa: E731
+        else:  # a scorer with its own scores(): every shard in turn
+            score = lambda chunk: scorer.scores(chunk, words, templates)  # noqa: E731
+        for start, chunk in zip(column.starts, column.chunks(), strict=False):
+            out[start : start + len(chunk)] = score(np.asarray(chunk, np.float32))
+        return out
+
+
+_FIX = "delete it and run the same `semantify generate` command again to redo it"
 
 
 def _read_shard(path: Path, manifest: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -291,34 +322,39 @@ def _read_shard(path: Path, manifest: dict[str, Any]) -> tuple[np.ndarray, np.nd
     reported later, naming the descriptor they spoil."""
     from semantify.modelfiles import read_npz_arrays
 
-    fix = "delete it and run the same `semantify generate` command again to redo it"
     try:
         arrays = read_npz_arrays(path, str(path), DatasetError)
     except DatasetError as exc:
-        raise DatasetError(f"shard {path} is damaged ({str(exc).removeprefix(str(path)).strip(' :')}); {fix}") from None
+        raise DatasetError(f"shard {path} is damaged ({str(exc).removeprefix(str(path)).strip(' :')}); {_FIX}") from None
     missing = [k for k in ("coefficients", "embeddings", "indices") if k not in arrays]
     if missing:
-        raise DatasetError(f"shard {path} is damaged (it lacks {missing[0]}); {fix}")
+        raise DatasetError(f"shard {path} is damaged (it lacks {missing[0]}); {_FIX}")
     c, e, i = arrays["coefficients"], arrays["embeddings"], arrays["indices"]
+    _check_shard_arrays(path, manifest, c.shape, e.shape, i.dtype, lambda: i)
+    return c.astype(np.float32, copy=False), e.astype(np.float32, copy=False), i.astype(np.int64, copy=False)
+
+
+def _check_shard_arrays(path: Path, manifest: dict[str, Any], c: tuple, e: tuple, index_dtype: np.dtype,
+                        indices: Callable[[], np.ndarray]) -> None:
+    """A :class:`DatasetError` unless a shard's shapes and sample indices are the manifest's."""
     dim = manifest["sampler"]["dim"]
     views = len(manifest.get("embedding_views") or manifest.get("views") or ()) or None
     k = int(SHARD_RE.match(path.name).group(1)) if SHARD_RE.match(path.name) else None
     size = manifest["shard_size"]
     expected = None if k is None else range(k * size, min((k + 1) * size, manifest["samples"]))
-    problem = None
-    if c.ndim != 2 or e.ndim != 3 or i.ndim != 1 or not len(c) == len(e) == len(i):
+    problem, idx = None, indices()
+    if len(c) != 2 or len(e) != 3 or idx.ndim != 1 or not c[0] == e[0] == len(idx):
         problem = "its arrays do not agree in shape"
-    elif c.shape[1] != dim:
-        problem = f"it holds {c.shape[1]} coefficients per sample, the dataset's {manifest['space']!r} space has {dim}"
-    elif views is not None and e.shape[1] != views:
-        problem = f"it holds {e.shape[1]} embeddings per sample, the dataset has {views} views"
-    elif manifest.get("embedding_dim") not in (None, e.shape[2]):
-        problem = f"its embeddings have {e.shape[2]} values, the dataset's have {manifest['embedding_dim']}"
-    elif i.dtype.kind not in "iu" or (expected is not None and not np.array_equal(i, np.arange(expected.start, expected.stop))):
+    elif c[1] != dim:
+        problem = f"it holds {c[1]} coefficients per sample, the dataset's {manifest['space']!r} space has {dim}"
+    elif views is not None and e[1] != views:
+        problem = f"it holds {e[1]} embeddings per sample, the dataset has {views} views"
+    elif manifest.get("embedding_dim") not in (None, e[2]):
+        problem = f"its embeddings have {e[2]} values, the dataset's have {manifest['embedding_dim']}"
+    elif index_dtype.kind not in "iu" or (expected is not None and not np.array_equal(idx, np.arange(expected.start, expected.stop))):
         problem = f"it does not hold samples {expected.start}..{expected.stop - 1}" if expected else "its indices are not integers"
     if problem:
-        raise DatasetError(f"shard {path} does not belong to this dataset: {problem}; {fix}")
-    return c.astype(np.float32, copy=False), e.astype(np.float32, copy=False), i.astype(np.int64, copy=False)
+        raise DatasetError(f"shard {path} does not belong to this dataset: {problem}; {_FIX}")
 
 
 def _read_manifest(folder: Path) -> dict[str, Any]:

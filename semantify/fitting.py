@@ -23,6 +23,8 @@ if TYPE_CHECKING:  # pragma: no cover
 #: optimiser steps on a few thousand samples and underfit; these converge (see docs/selection.md)
 FIT_EPOCHS, FIT_BATCH_SIZE, FIT_LR = 150, 256, 1e-3
 PAPER_EPOCHS, PAPER_BATCH_SIZE, PAPER_LR = 50, 1500, 1e-4
+#: validation samples whose meshes give the per-vertex error (evenly spread over the split)
+EVAL_MESHES = 10_000
 #: selection's defaults, for the library and for ``semantify select`` and ``fit-model`` alike
 SELECTION_DEFAULTS: dict[str, Any] = {
     "threshold": DEFAULT_THRESHOLD,
@@ -181,7 +183,7 @@ def run_selection(
     scores = dataset_scores(dataset, words, descriptor_set.templates)
     closed = dataset.vocabulary is not None
     result = select_descriptors(
-        scores, words, dataset.embeddings,
+        scores, words, dataset.column("embeddings"),
         num_descriptors=num_descriptors, include=include, threshold=threshold, k_range=k_range,
         synonyms=descriptor_set.synonyms, antonyms=descriptor_set.antonyms, use_wordnet=use_wordnet,
         standardise_votes=closed, rank_by="relative" if closed else "variance", seed=seed, progress=progress,
@@ -244,14 +246,17 @@ def evaluate(dataset: Dataset, train_result: Any, scores: Any, model: Any = None
     val, tr = train_result.val_indices, train_result.train_indices
     if len(val) == 0:
         return {}
-    pred = train_result.mapper.predict(scores[val])
-    mean = np.repeat(c[tr].mean(0, keepdims=True), len(val), 0)
+    # meshes of at most EVAL_MESHES validation samples, evenly spread (a million would take hours)
+    mesh_val = val if len(val) <= EVAL_MESHES else val[np.linspace(0, len(val) - 1, EVAL_MESHES).astype(np.int64)]
+    pred = train_result.mapper.predict(scores[mesh_val])
+    mean = np.repeat(c[tr].mean(0, keepdims=True), len(mesh_val), 0)
     return {
         "val_samples": int(len(val)),
         "coefficient_rmse": float(train_result.val_rmse),
         "coefficient_rmse_mean_baseline": float(train_result.baseline_val_rmse),
-        "vertex_error_mm": vertex_error_mm(model, dataset.space, pred, c[val]),
-        "vertex_error_mm_mean_baseline": vertex_error_mm(model, dataset.space, mean, c[val]),
+        "vertex_error_mm": vertex_error_mm(model, dataset.space, pred, c[mesh_val]),
+        "vertex_error_mm_mean_baseline": vertex_error_mm(model, dataset.space, mean, c[mesh_val]),
+        "vertex_error_samples": int(len(mesh_val)),
     }
 
 

@@ -28,6 +28,18 @@ if TYPE_CHECKING:  # pragma: no cover
     from semantify.interfaces import MorphableModel
 
 Progress = Callable[[int, int, dict[str, float]], None]
+#: rows per forward pass when many samples are predicted at once (the validation split of a
+#: million samples in one pass would hold ~1 GiB of activations)
+FORWARD_ROWS = 65536
+
+
+def forward_rows(fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor) -> torch.Tensor:
+    """``fn(x)`` computed ``FORWARD_ROWS`` rows at a time (call it under ``torch.no_grad()``)."""
+    import torch
+
+    if len(x) <= FORWARD_ROWS:
+        return fn(x)
+    return torch.cat([fn(x[i : i + FORWARD_ROWS]) for i in range(0, len(x), FORWARD_ROWS)])
 
 
 # --------------------------------------------------------------------------------------------
@@ -129,7 +141,7 @@ class Mapper:
         if arr.ndim != 2 or arr.shape[1] != self.num_descriptors:
             raise InputError(f"the mapper takes (B, {self.num_descriptors}) scores, got shape {arr.shape}")
         with torch.no_grad():
-            return self.network(torch.from_numpy(np.ascontiguousarray(arr))).numpy().astype(np.float32)
+            return forward_rows(self.network, torch.from_numpy(np.ascontiguousarray(arr))).numpy().astype(np.float32)
 
     def state_dict(self) -> dict[str, Any]:
         return {k: v.detach().cpu().contiguous() for k, v in self.network.state_dict().items()}
@@ -297,7 +309,7 @@ def _fit(net, xs, ys, xv, yv, *, epochs, batch_size, lr, generator, progress, ex
             total += float(loss.detach()) * len(batch)
         net.eval()
         with torch.no_grad():
-            val_loss = float(torch.mean((net.forward_normalised(xv) - yv) ** 2)) if len(xv) else math.nan
+            val_loss = float(torch.mean((forward_rows(net.forward_normalised, xv) - yv) ** 2)) if len(xv) else math.nan
         record = {"epoch": epoch, "train_loss": total / len(xs), "val_loss": val_loss}
         if not math.isfinite(record["train_loss"]) or not all(bool(p.isfinite().all()) for p in net.parameters()):
             raise InputError(

@@ -4,7 +4,9 @@ The paper's descriptor selection (``docs/selection.md`` walks through it), one s
 function per step:
 
 1. :func:`cluster_features` + :func:`choose_clusters`: K-means on the sample embeddings
-   (averaged over views), K chosen by silhouette score over ``k_range`` (default 2..10), seeded.
+   (averaged over views), K chosen by silhouette score over ``k_range`` (default 2..10), seeded;
+   above ``CLUSTER_SAMPLES`` (10,000) samples on a seeded subsample, every sample then joining
+   its nearest centre (:func:`~semantify.clusters.cluster_samples`).
 2. :func:`vote_matrix`: every sample votes for its ``top`` (5) best-scoring descriptors; the
    votes are summed per cluster and divided by the cluster's size.
 3. :func:`assign_clusters`: each descriptor goes to the cluster with most votes. A descriptor
@@ -36,10 +38,12 @@ from typing import Any
 import numpy as np
 
 from semantify.clusters import (  # noqa: F401 - re-exported (they lived here)
+    CLUSTER_SAMPLES,
     DEFAULT_K_RANGE,
     Clusters,
     choose_clusters,
     cluster_features,
+    cluster_samples,
     parse_k_range,
 )
 from semantify.errors import SelectionError
@@ -290,7 +294,8 @@ def select_descriptors(
     progress: Callable[[str], None] | None = None,
 ) -> SelectionResult:
     """Run the whole selection on ``(N, K)`` scores (averaged over views) and ``(N, views, E)``
-    embeddings.
+    embeddings (an array, or a dataset's :meth:`~semantify.dataset.Dataset.column`, read one
+    shard at a time).
 
     For scorers whose descriptors are in different units (measurements: metres, m^2, m^3),
     ``standardise_votes`` ranks z-scores rather than raw scores when voting, and
@@ -305,8 +310,7 @@ def select_descriptors(
             progress(msg)
 
     step("clustering samples")
-    features = cluster_features(embeddings)
-    clusters = choose_clusters(features, parse_k_range(k_range), seed=seed)
+    features, clusters = cluster_samples(embeddings, parse_k_range(k_range), seed=seed)
     step("voting")
     vote_scores = standardise(s) if standardise_votes else s
     votes = vote_matrix(vote_scores, clusters.labels, clusters.k, top=top)
@@ -454,6 +458,10 @@ def _report(names, selected, s, raw_variance, variance, votes, assignment, reaso
             "silhouette": {str(k): v for k, v in clusters.silhouette.items()},
             "sizes": clusters.sizes(),
             "features": "embeddings averaged over views",
+            "fitted_on": int(len(s) if clusters.rows is None else len(clusters.rows)),
+            "fit": "K-means on every sample" if clusters.rows is None else
+                   f"K-means on a seeded random subsample of {len(clusters.rows)} of {len(s)} samples; "
+                   "every sample joins its nearest centre",
         },
         "votes": {"top": min(top, len(names)), "standardised": bool(standardise_votes), "normalised_by": "cluster size"},
         "threshold": {"value": thr, "rule": thr_rule, "uses": "absolute Pearson correlation |r| of scores averaged over views"},

@@ -87,14 +87,16 @@ def plot_clusters(result: Any, path: str | Path) -> Path:
         xy = x @ vt[:2].T
     else:
         xy = np.concatenate([x, np.zeros_like(x)], 1)
-    labels = result.clusters.labels
+    rows = result.clusters.rows  # K-means ran on a subsample: its features are those rows'
+    labels = result.clusters.labels if rows is None else result.clusters.labels[rows]
+    sizes = result.clusters.sizes()
     fig, ax = plt.subplots(figsize=(7, 6))
     cmap = plt.get_cmap("tab10")
     for c in range(result.clusters.k):
         m = labels == c
         words = [result.candidates[i] for i in np.nonzero(result.assignment == c)[0]]
         text = ", ".join(words[:6]) + ("..." if len(words) > 6 else "")
-        ax.scatter(xy[m, 0], xy[m, 1], s=6, color=cmap(c % 10), label=f"{c} ({int(m.sum())}): {text}")
+        ax.scatter(xy[m, 0], xy[m, 1], s=6, color=cmap(c % 10), label=f"{c} ({sizes[c]}): {text}")
     ax.set_xlabel("PC 1")
     ax.set_ylabel("PC 2")
     sil = result.clusters.silhouette.get(result.clusters.k, math.nan)

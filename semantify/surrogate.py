@@ -24,6 +24,9 @@ import numpy as np
 from semantify.errors import InputError
 
 HIDDEN = (64, 64)
+#: rows the score model learns from at most: a seeded random subsample of a larger dataset
+#: (full-batch Adam on a million rows would take hours; a smooth map needs far fewer)
+MAX_ROWS = 20_000
 
 
 def build_surrogate(coefficient_dim: int, num_scores: int, hidden: Sequence[int] = HIDDEN):
@@ -108,7 +111,8 @@ def fit_surrogate(
     seed: int = 0,
 ) -> Surrogate:
     """Fit the surrogate on ``(N, D)`` coefficients and ``(N, M)`` scores (full-batch Adam,
-    seeded, cosine-decayed learning rate); ``holdout`` of the rows measure its error."""
+    seeded, cosine-decayed learning rate); ``holdout`` of the rows measure its error. Above
+    ``MAX_ROWS`` samples it learns from a seeded random ``MAX_ROWS`` of them."""
     import torch
 
     c = np.asarray(coefficients, np.float32)
@@ -117,8 +121,8 @@ def fit_surrogate(
         raise InputError(f"coefficients (N, D) and scores (N, M) must have the same rows, got {c.shape} and {s.shape}")
     if len(c) < 10:
         raise InputError(f"{len(c)} samples are too few to learn how the scores follow the coefficients")
-    order = np.random.default_rng(np.random.SeedSequence([int(seed), 11])).permutation(len(c))
-    n_hold = int(round(len(c) * holdout)) if len(c) >= 50 else 0
+    order = np.random.default_rng(np.random.SeedSequence([int(seed), 11])).permutation(len(c))[:MAX_ROWS]
+    n_hold = int(round(len(order) * holdout)) if len(order) >= 50 else 0
     hold, train = order[:n_hold], order[n_hold:]
     torch.manual_seed(int(seed))
     net = build_surrogate(c.shape[1], s.shape[1], hidden)

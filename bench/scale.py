@@ -1,0 +1,168 @@
+"""Scale: Ray's overhead on one machine, and the memory of select + train at 100K and 1M samples.
+
+Part ``ray``: the same generation (2,000 toy samples, soft renderer, two views, a tiny random
+open_clip config at the render size; no CLIP weights are needed) run locally and then on a local
+Ray instance started for the run (its start, the workers' imports and model builds included),
+in one process. Prints both wall times, the ratio (target: Ray within 1.3x of local) and
+whether the two folders are byte-identical.
+
+Part ``memory``: for 100,000 and 1,000,000 samples, a synthetic dataset written straight as
+shards (toy coefficients; two views of 512-d unit embeddings, the size of ViT-B-32's; see
+``tests/fixtures/scale.py``), then ``select`` (20 candidate descriptors) and ``train`` (one
+epoch: memory does not depend on the epoch count) in a fresh process, as ``fit-model`` runs
+them. Prints the peak resident memory (VmHWM) after selection and after training, the
+process's memory before it read the dataset, and how the peak grows per sample, next to the
+size of the embeddings it never holds whole. Run from the repository root::
+
+    .venv/bin/python bench/scale.py                 # both parts (about 15 minutes on 2 cores)
+    .venv/bin/python bench/scale.py --part ray --samples 2000
+    .venv/bin/python bench/scale.py --part memory --sizes 100000,1000000
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+WORDS = ["tall", "short", "fat", "thin", "muscular", "broad shoulders", "narrow waist", "long legs",
+         "short legs", "big belly", "wide hips", "slim", "stocky", "petite", "lanky", "curvy",
+         "athletic", "heavy", "small", "large"]
+
+
+def folder_files(path: Path) -> dict[str, bytes]:
+    return {p.relative_to(path).as_posix(): p.read_bytes() for p in sorted(path.rglob("*")) if p.is_file()}
+
+
+def part_ray(args, tmp: Path) -> None:
+    import semantify
+    from semantify.dataset import generate_dataset
+    from semantify.engines import get_engine
+    from tests.fixtures.clip import make_tiny_clip
+
+    tiny = make_tiny_clip(tmp / "clip", image_size=args.size)
+    model = semantify.get_model("toy")
+    settings = {"samples": args.samples, "size": args.size, "views": "front,side", "batch_size": 32}
+
+    def scorer():
+        return semantify.get_scorer("clip", model=tiny.model, weights=tiny.weights, device="cpu")
+
+    import torch
+
+    default_threads = torch.get_num_threads()
+    local: dict[int, float] = {}
+    for threads in dict.fromkeys((default_threads, 1)):  # torch's default, and one thread as each Ray worker
+        torch.set_num_threads(threads)
+        t0 = time.perf_counter()
+        generate_dataset(tmp / f"local-{threads}", model, scorer=scorer(), **settings)
+        local[threads] = time.perf_counter() - t0
+        print(f"  (local run, {threads} torch thread(s): {local[threads]:.1f} s)", flush=True)
+    torch.set_num_threads(default_threads)
+    t0 = time.perf_counter()
+    generate_dataset(tmp / "ray", model, scorer=scorer(), engine=get_engine("ray"), **settings)
+    on_ray = time.perf_counter() - t0
+    same = all(folder_files(tmp / f"local-{t}") == folder_files(tmp / "ray") for t in local)
+    best = min(local.values())
+    print(f"generation of {args.samples} toy samples ({args.size} px, 2 views, soft renderer, tiny CLIP):")
+    for threads, seconds in local.items():
+        print(f"  local engine, {threads} torch thread(s) {seconds:7.1f} s  ({args.samples / seconds:.1f} samples/s)")
+    print(f"  ray engine (local Ray, {default_threads} CPUs) {on_ray:7.1f} s  ({args.samples / on_ray:.1f} samples/s), "
+          "its start and the workers' set-up included")
+    print(f"  overhead ratio ray / faster local: {on_ray / best:.2f}x (target <= 1.30x); "
+          f"ray / local with torch's default threads: {on_ray / local[default_threads]:.2f}x")
+    print(f"  files byte-identical (every run): {same}")
+
+def child(dataset: str, bundle: str) -> None:
+    """In a fresh process: select then train on ``dataset``; print JSON with the peaks."""
+    import matplotlib.pyplot  # noqa: F401 - what every run imports, before the baseline
+    import open_clip  # noqa: F401
+    import sklearn.cluster  # noqa: F401
+    import torch  # noqa: F401
+
+    from semantify.dataset import open_dataset
+    from semantify.fitting import run_selection, run_training
+    from semantify.interfaces import DescriptorSet
+
+    out: dict[str, float] = {"before_mib": rss("VmRSS")}
+    ds = open_dataset(dataset)
+    t0 = time.perf_counter()
+    result = run_selection(ds, DescriptorSet("bench", tuple(WORDS)), use_wordnet=False)
+    result.write(Path(bundle).parent / "selection")
+    out.update(select_s=time.perf_counter() - t0, select_peak_mib=rss("VmHWM"), selected=result.selected,
+               fitted_on=result.report["clusters"]["fitted_on"])
+    t0 = time.perf_counter()
+    run_training(ds, result.selected, bundle, epochs=1, batch_size=256, lr=1e-3)
+    out.update(train_s=time.perf_counter() - t0, peak_mib=rss("VmHWM"),
+               embeddings_mib=ds.column("embeddings").nbytes / 2**20)
+    print("RESULT " + json.dumps(out))
+
+
+def rss(field: str) -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def part_memory(args, tmp: Path) -> None:
+    from tests.fixtures.scale import make_wide_clip, write_synthetic_dataset
+
+    clip = make_wide_clip(tmp / "clip", embed_dim=512)
+    rows = []
+    for n in [int(x) for x in args.sizes.split(",")]:
+        folder = tmp / f"ds-{n}"
+        t0 = time.perf_counter()
+        write_synthetic_dataset(folder, n, clip)
+        written = time.perf_counter() - t0
+        proc = subprocess.run([sys.executable, __file__, "--child", str(folder), str(tmp / f"run-{n}" / "bundle")],
+                              capture_output=True, text=True, cwd=ROOT)
+        line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")), None)
+        if proc.returncode != 0 or line is None:
+            sys.exit(f"select + train on {n} samples failed:\n{proc.stderr[-3000:]}")
+        r = json.loads(line[len("RESULT "):])
+        r.update(samples=n, write_s=written)
+        rows.append(r)
+        shutil.rmtree(folder, ignore_errors=True)
+        print(f"{n:>9,} samples: wrote shards in {written:.0f} s; embeddings {r['embeddings_mib']:,.0f} MiB on disk; "
+              f"before reading {r['before_mib']:,.0f} MiB; peak after select {r['select_peak_mib']:,.0f} MiB "
+              f"({r['select_s']:.0f} s, K-means on {r['fitted_on']:,}); peak after train {r['peak_mib']:,.0f} MiB "
+              f"({r['train_s']:.0f} s, 1 epoch)", flush=True)
+    if len(rows) >= 2:
+        a, b = rows[0], rows[-1]
+        per_sample = (b["peak_mib"] - a["peak_mib"]) * 2**20 / (b["samples"] - a["samples"])
+        emb_per_sample = b["embeddings_mib"] * 2**20 / b["samples"]
+        print(f"growth: peak {a['peak_mib']:,.0f} -> {b['peak_mib']:,.0f} MiB for {b['samples'] / a['samples']:.0f}x "
+              f"the samples: {per_sample:,.0f} bytes per extra sample (the embeddings are {emb_per_sample:,.0f} "
+              f"bytes a sample); ratio of peaks {b['peak_mib'] / a['peak_mib']:.2f}x; "
+              f"1M within 24 GiB: {b['peak_mib'] < 24 * 1024 if b['samples'] >= 1_000_000 else 'not measured'}")
+
+
+def main() -> None:
+    if len(sys.argv) == 4 and sys.argv[1] == "--child":
+        child(sys.argv[2], sys.argv[3])
+        return
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--part", choices=("ray", "memory", "all"), default="all")
+    ap.add_argument("--samples", type=int, default=2000, help="toy samples generated by each engine")
+    ap.add_argument("--size", type=int, default=128, help="render size (px) of the Ray part")
+    ap.add_argument("--sizes", default="100000,1000000", help="dataset sizes of the memory part")
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory(prefix="semantify-scale-") as t:
+        tmp = Path(t)
+        if args.part in ("ray", "all"):
+            part_ray(args, tmp)
+        if args.part in ("memory", "all"):
+            part_memory(args, tmp)
+
+
+if __name__ == "__main__":
+    main()
