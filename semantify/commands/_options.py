@@ -41,7 +41,7 @@ ClipWeightsOpt = Annotated[str | None, typer.Option("--clip-weights", help="Pret
 QuickGeluOpt = Annotated[bool | None, typer.Option("--quick-gelu/--no-quick-gelu", help="Activation the CLIP weights were trained with (QuickGELU for OpenAI's). Default: read from the weights (tag, open_clip_config.json, cache folder, file name); refused when nothing says.", rich_help_panel=PANEL_SCORER)]
 DeviceOpt = Annotated[str | None, typer.Option("--device", help="Torch device for CLIP (default: cuda if available, else cpu).", rich_help_panel=PANEL_SCORER)]
 
-EngineOpt = Annotated[str, typer.Option("--engine", help="local (this process) or ray (a Ray cluster; needs pip install 'semantify[ray]'). Same files either way.", rich_help_panel=PANEL_ENGINE)]
+EngineOpt = Annotated[str, typer.Option("--engine", help="local (this process) or ray (a Ray cluster; needs pip install 'semantify\\[ray]'). Same files either way.", rich_help_panel=PANEL_ENGINE)]
 AddressOpt = Annotated[str | None, typer.Option("--address", help="Ray cluster to run on (e.g. auto, HOST:6379, ray://HOST:10001); default: a local Ray instance for this run.", rich_help_panel=PANEL_ENGINE)]
 GpusPerScorerOpt = Annotated[float, typer.Option("--gpus-per-scorer", min=0.0, help="GPUs each Ray scorer actor asks for (e.g. 1, or 0.5 to share one); 0 scores on the CPU workers.", rich_help_panel=PANEL_ENGINE)]
 
