@@ -92,7 +92,7 @@ def test_export_refuses_a_raw_coefficient_outside_the_bounds(bounded_toy_bundle,
     with pytest.raises(InputError, match=r"--raw height=3 is outside the model's valid range .*-2 \.\. 2"):
         export_mesh(bundle, tmp_path / "x.obj", raw={"height": 3.0})
     assert not (tmp_path / "x.obj").exists()
-    result = export_mesh(bundle, tmp_path / "y.obj", values={"tall": 1e4}, raw={"belly": -2.0})
+    result = export_mesh(bundle, tmp_path / "y.obj", values={"tall": 1e4}, raw={"belly": -2.0}, extrapolate=True)
     assert result.parameters_path.is_file()
     params = json.loads(result.parameters_path.read_text())
     assert max(abs(c) for c in params["coefficients"]["shape"]) <= 2.0

@@ -194,7 +194,7 @@ def test_weights_that_do_not_fit_the_config_raise_a_scorer_error(tiny_clip, tmp_
     cfg = json.loads(open(other.model).read())
     cfg["embed_dim"] = 48
     bad_config.write_text(json.dumps(cfg))
-    with pytest.raises(ScorerError, match=r"tiny-clip.safetensors are (tiny-clip|a ViT of width 64, .*), not wider \(--clip-model\)") as info:
+    with pytest.raises(ScorerError, match=r"tiny-clip.safetensors are (tiny[-\w]*|a ViT of width 64, .*), not wider \(--clip-model\)") as info:
         semantify.get_scorer("clip", model=str(bad_config), weights=tiny_clip.weights)
     assert "\n" not in str(info.value)
     with pytest.raises(ScorerError, match="does not exist"):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Iterator
 
-from semantify.engines import Engine, Job, OnSamples, Parts, ShardResult
+from semantify.engines.base import Engine, Job, OnSamples, Parts, ShardResult
 
 
 class LocalEngine(Engine):

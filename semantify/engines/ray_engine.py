@@ -27,7 +27,7 @@ from collections import deque
 from collections.abc import Iterable, Iterator
 from typing import Any
 
-from semantify.engines import RAY_INSTALL, Engine, Job, OnSamples, Parts, ShardResult
+from semantify.engines.base import RAY_INSTALL, Engine, Job, OnSamples, Parts, ShardResult
 from semantify.errors import EngineError, SemantifyError
 
 #: batches waiting on each render worker (one running, one queued: no idle gap between them)

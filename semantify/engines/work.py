@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from semantify.engines import Job
+from semantify.engines.base import Job
 
 
 class BatchWork:
@@ -78,7 +78,7 @@ class BatchWork:
 
 def assemble(shard: range, batches: list[dict[str, Any]]):
     """A :class:`~semantify.engines.ShardResult` from a shard's batch results (in order)."""
-    from semantify.engines import ShardResult
+    from semantify.engines.base import ShardResult
 
     images: dict[int, np.ndarray] = {}
     for b in batches:
