@@ -127,8 +127,13 @@ def train_consistent(
                                 **prior_args)
 
     first = epochs if rounds == 0 else max(1, epochs // 2)
+
+    def whole(epoch, _total, record):  # one bar over every phase: the total is all the epochs
+        if progress is not None:
+            progress(epoch, epochs, record)
+
     result = train_mapper(s, c, bounds=bounds, extra_loss=term(score_fn or surrogate.network, 0), seed=seed,
-                          epochs=first, progress=progress, **train_options)
+                          epochs=first, progress=whole, **train_options)
     span = np.maximum(np.asarray(high, np.float64) - np.asarray(low, np.float64), 1e-12)
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 17]))
     rounds_report = []

@@ -173,3 +173,20 @@ def test_fidelity_of_a_clip_bundle_scores_renders_made_as_its_dataset_was(clip_a
     measured = np.array(report["sliders"]["tall"]["measured"]["tall"])
     assert np.isfinite(measured).all() and np.ptp(measured) > 0  # the renders changed, and so did CLIP's scores
     assert report["scorer"]["name"] == "clip" and len(report["bases"]) == 2
+
+
+def test_consistency_training_reports_one_progress_total_over_its_rounds():
+    """The CLI's training bar: every report has the whole epoch count as its total, and the
+    epochs count up to it (a bar that showed 150/75 after the real re-scoring rounds)."""
+    from semantify.consistency import train_consistent
+
+    rng = np.random.default_rng(0)
+    coefficients = rng.uniform(-1, 1, (200, 2)).astype(np.float32)
+    scores = np.stack([coefficients[:, 0] + 0.5 * coefficients[:, 1], coefficients[:, 1]], 1)
+    seen = []
+    train_consistent(scores, coefficients, ["a", "b"], scores.min(0), scores.max(0),
+                     (np.full(2, -1.0), np.full(2, 1.0)), rescore=lambda c: np.stack([c[:, 0] + 0.5 * c[:, 1], c[:, 1]], 1),
+                     rounds=2, round_settings=16, epochs=6, hidden=(16,), batch_size=64,
+                     progress=lambda epoch, total, record: seen.append((epoch, total)))
+    assert {total for _, total in seen} == {6}
+    assert [epoch for epoch, _ in seen] == sorted(epoch for epoch, _ in seen) and seen[-1][0] == 6
