@@ -77,60 +77,79 @@ def unique_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return edges, inverse.reshape(-1, 3)
 
 
+def _cross(a: Sequence[np.ndarray], b: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The cross product of vectors given as their three component arrays: ``np.cross``'s
+    products in its order, on contiguous components (``np.cross`` on ``(B, F, 3)`` arrays was
+    most of the time of a batch's measures)."""
+    a0, a1, a2 = a
+    b0, b1, b2 = b
+    return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+
+
 def volume_and_area(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Enclosed volume (absolute) and surface area of ``(B, V, 3)`` meshes."""
-    tri = vertices[:, faces].astype(np.float64)  # (B, F, 3, 3)
-    cross = np.cross(tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0])
-    area = 0.5 * np.linalg.norm(cross, axis=-1).sum(1)
-    volume = np.abs(np.einsum("bfi,bfi->b", tri[:, :, 0], np.cross(tri[:, :, 1], tri[:, :, 2]))) / 6.0
+    comp = np.ascontiguousarray(np.moveaxis(np.asarray(vertices, np.float64), -1, 0))  # (3, B, V)
+    faces = np.asarray(faces, np.int64)
+    p0, p1, p2 = (comp[:, :, faces[:, k]] for k in range(3))  # (3, B, F) each
+    cx, cy, cz = _cross(p1 - p0, p2 - p0)
+    area = 0.5 * np.sqrt(cx * cx + cy * cy + cz * cz).sum(1)
+    dx, dy, dz = _cross(p1, p2)
+    volume = np.abs((p0[0] * dx + p0[1] * dy + p0[2] * dz).sum(1)) / 6.0
     return volume, area
 
 
-def section_girth(
-    coords: np.ndarray, edges: np.ndarray, face_edges: np.ndarray, level: float
-) -> float:
-    """Girth of one mesh at height ``level``.
+def section_girths(
+    coords: np.ndarray, edges: np.ndarray, face_edges: np.ndarray, levels: np.ndarray
+) -> np.ndarray:
+    """Girth of each of ``(B, V, 3)`` meshes at its height ``levels[b]``, all meshes at once.
 
-    :param coords: ``(V, 3)`` vertex coordinates in the ``right, up, front`` frame
-    :returns: convex-hull perimeter of the cut loop enclosing the largest area (0 if no cut)
+    The cut of a mesh by a horizontal plane is a set of loops: the edges it crosses, joined
+    through the faces it cuts. The girth is the convex-hull perimeter of the loop enclosing the
+    largest area (0 where the plane cuts nothing).
+
+    :param coords: vertex coordinates in the ``right, up, front`` frame
     """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import ConvexHull, QhullError
 
-    height = coords[:, 1]
-    above = height >= level
-    crossing = above[edges[:, 0]] != above[edges[:, 1]]
-    if not crossing.any():
-        return 0.0
-    fc = crossing[face_edges]  # (F, 3)
-    two = fc.sum(1) == 2
-    if not two.any():
-        return 0.0
-    pairs = face_edges[two][fc[two]].reshape(-1, 2)  # the two cut edges of each cut face
-    ids = np.flatnonzero(crossing)
-    local = np.full(len(edges), -1, np.int64)
-    local[ids] = np.arange(len(ids))
-    a, b = local[pairs[:, 0]], local[pairs[:, 1]]
-    graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(len(ids), len(ids)))
-    n_comp, labels = connected_components(graph, directed=False)
-    e = edges[ids]
-    h0, h1 = height[e[:, 0]], height[e[:, 1]]
+    B = coords.shape[0]
+    out = np.zeros(B, np.float64)
+    height = coords[:, :, 1]
+    above = height >= np.asarray(levels, np.float64)[:, None]
+    crossing = above[:, edges[:, 0]] != above[:, edges[:, 1]]  # (B, E)
+    node_b, node_e = np.nonzero(crossing)  # every cut edge of every mesh, mesh by mesh
+    if len(node_b) == 0:
+        return out
+    fc = crossing[:, face_edges]  # (B, F, 3)
+    face_b, face_f = np.nonzero(fc.sum(2) == 2)
+    local = np.full(crossing.shape, -1, np.int64)
+    local[node_b, node_e] = np.arange(len(node_b))
+    pairs = face_edges[face_f][fc[face_b, face_f]].reshape(-1, 2)  # the two cut edges of each cut face
+    a, b = local[face_b, pairs[:, 0]], local[face_b, pairs[:, 1]]
+    n = len(node_b)
+    _, labels = connected_components(coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n)), directed=False)
+    e0, e1 = edges[node_e, 0], edges[node_e, 1]
+    c0, c1 = coords[node_b, e0], coords[node_b, e1]
+    h0, h1 = c0[:, 1], c1[:, 1]
+    level = np.asarray(levels, np.float64)[node_b]
     t = (level - h0) / np.where(h1 - h0 == 0, 1e-12, h1 - h0)
-    p = coords[e[:, 0]] + t[:, None] * (coords[e[:, 1]] - coords[e[:, 0]])
-    p2 = p[:, [0, 2]]
-    best_area, best_perimeter = -1.0, 0.0
-    for k in range(n_comp):
-        pts = p2[labels == k]
-        if len(pts) < 3:
+    p2 = (c0 + t[:, None] * (c1 - c0))[:, [0, 2]]
+    order = np.argsort(labels, kind="stable")  # each loop's points in cut-edge order
+    starts = np.flatnonzero(np.r_[True, labels[order][1:] != labels[order][:-1]])
+    best = np.full(B, -1.0)
+    for start, stop in zip(starts, np.r_[starts[1:], n]):
+        if stop - start < 3:
             continue
+        rows = order[start:stop]
         try:
-            hull = ConvexHull(pts)
+            hull = ConvexHull(p2[rows])
         except QhullError:
             continue
-        if hull.volume > best_area:  # in 2-D, volume is the area and area the perimeter
-            best_area, best_perimeter = float(hull.volume), float(hull.area)
-    return best_perimeter
+        mesh = node_b[rows[0]]
+        if hull.volume > best[mesh]:  # in 2-D, volume is the area and area the perimeter
+            best[mesh], out[mesh] = float(hull.volume), float(hull.area)
+    return out
 
 
 def measure_meshes(
@@ -165,10 +184,7 @@ def measure_meshes(
         elif name == "surface area":
             out[:, j] = area
         elif name in GIRTH_LEVELS:
-            frac = GIRTH_LEVELS[name]
-            for i in range(v.shape[0]):
-                level = lo[i, 1] + frac * extent[i, 1]
-                out[i, j] = section_girth(coords[i], edges, face_edges, level)
+            out[:, j] = section_girths(coords, edges, face_edges, lo[:, 1] + GIRTH_LEVELS[name] * extent[:, 1])
         else:  # pragma: no cover - names are checked by the scorer
             raise ScorerError(f"unknown measure {name!r}; measures: {', '.join(MEASURES)}")
     return out.astype(np.float32)

@@ -1,0 +1,65 @@
+"""The ``measure`` scorer on a batch of bodies: all meshes at once against one mesh at a time.
+
+The main job (Anny + ``measure``) spends most of its dataset time measuring: twelve measures,
+seven of them girths (a horizontal cut, its loops, the largest loop's convex hull). The scorer
+cuts every mesh of a batch in one pass; this prints the time of a batch of Anny bodies (and
+toy bodies) measured together and mesh by mesh in this one run, the ratio, and whether the two
+give the same bytes.
+
+    .venv/bin/python bench/measure_scorer.py [--batch 64] [--models anny,toy]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def best_of(fn, repeat: int = 3) -> float:
+    times = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return min(times)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--batch", type=int, default=64)
+    parser.add_argument("--models", default="anny,toy")
+    args = parser.parse_args()
+
+    import semantify
+    from semantify.scoring.measure import MEASURES, measure_meshes, unique_edges
+
+    names = tuple(MEASURES)
+    for name in args.models.split(","):
+        model = semantify.get_model(name)
+        space = next(iter(model.spaces.values()))
+        vertices = model.vertices_array(**{space.name: space.sampler.sample(np.arange(args.batch), 0)})
+        faces = np.asarray(model.faces, np.int64)
+        topology = unique_edges(faces)
+
+        def together():
+            return measure_meshes(vertices, faces, model.up, model.front, names, topology=topology)
+
+        def one_by_one():
+            return np.concatenate([measure_meshes(v[None], faces, model.up, model.front, names, topology=topology)
+                                   for v in vertices])
+
+        same = np.array_equal(together(), one_by_one())
+        t_batch, t_single = best_of(together), best_of(one_by_one)
+        print(f"{name}: {args.batch} bodies of {vertices.shape[1]:,} vertices, {len(names)} measures: "
+              f"batch {t_batch:.3f} s ({1000 * t_batch / args.batch:.1f} ms a body), mesh by mesh {t_single:.3f} s "
+              f"({1000 * t_single / args.batch:.1f} ms a body): {t_single / t_batch:.1f}x; same bytes: {same}")
+
+
+if __name__ == "__main__":
+    main()
