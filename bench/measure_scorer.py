@@ -30,35 +30,39 @@ def best_of(fn, repeat: int = 3) -> float:
     return min(times)
 
 
+def measure_one(name: str, batch: int) -> str:
+    """One model's line: a batch measured together and mesh by mesh."""
+    import semantify
+    from semantify.scoring.measure import MEASURES, measure_meshes, unique_edges
+
+    model = semantify.get_model(name)
+    names = tuple(MEASURES)
+    space = next(iter(model.spaces.values()))
+    vertices = model.vertices_array(**{space.name: space.sampler.sample(np.arange(batch), 0)})
+    faces = np.asarray(model.faces, np.int64)
+    topology = unique_edges(faces)
+
+    def together():
+        return measure_meshes(vertices, faces, model.up, model.front, names, topology=topology)
+
+    def one_by_one():
+        return np.concatenate([measure_meshes(v[None], faces, model.up, model.front, names, topology=topology)
+                               for v in vertices])
+
+    same = np.array_equal(together(), one_by_one())
+    t_batch, t_single = best_of(together), best_of(one_by_one)
+    return (f"{name}: {batch} bodies of {vertices.shape[1]:,} vertices, {len(names)} measures: "
+            f"batch {t_batch:.3f} s ({1000 * t_batch / batch:.1f} ms a body), mesh by mesh {t_single:.3f} s "
+            f"({1000 * t_single / batch:.1f} ms a body): {t_single / t_batch:.1f}x; same bytes: {same}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, default=64)
     parser.add_argument("--models", default="anny,toy")
     args = parser.parse_args()
-
-    import semantify
-    from semantify.scoring.measure import MEASURES, measure_meshes, unique_edges
-
-    names = tuple(MEASURES)
     for name in args.models.split(","):
-        model = semantify.get_model(name)
-        space = next(iter(model.spaces.values()))
-        vertices = model.vertices_array(**{space.name: space.sampler.sample(np.arange(args.batch), 0)})
-        faces = np.asarray(model.faces, np.int64)
-        topology = unique_edges(faces)
-
-        def together():
-            return measure_meshes(vertices, faces, model.up, model.front, names, topology=topology)
-
-        def one_by_one():
-            return np.concatenate([measure_meshes(v[None], faces, model.up, model.front, names, topology=topology)
-                                   for v in vertices])
-
-        same = np.array_equal(together(), one_by_one())
-        t_batch, t_single = best_of(together), best_of(one_by_one)
-        print(f"{name}: {args.batch} bodies of {vertices.shape[1]:,} vertices, {len(names)} measures: "
-              f"batch {t_batch:.3f} s ({1000 * t_batch / args.batch:.1f} ms a body), mesh by mesh {t_single:.3f} s "
-              f"({1000 * t_single / args.batch:.1f} ms a body): {t_single / t_batch:.1f}x; same bytes: {same}")
+        print(measure_one(name, args.batch))
 
 
 if __name__ == "__main__":

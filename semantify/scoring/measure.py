@@ -138,7 +138,7 @@ def section_girths(
     order = np.argsort(labels, kind="stable")  # each loop's points in cut-edge order
     starts = np.flatnonzero(np.r_[True, labels[order][1:] != labels[order][:-1]])
     best = np.full(B, -1.0)
-    for start, stop in zip(starts, np.r_[starts[1:], n]):
+    for start, stop in zip(starts, np.r_[starts[1:], n], strict=True):
         if stop - start < 3:
             continue
         rows = order[start:stop]
