@@ -187,8 +187,10 @@ def test_cli_generate_and_fit_model_on_ray_match_local_on_anny_and_toy(ray_clust
     assert "30 samples" in on_ray.stdout and "samples/s" in on_ray.stdout + on_ray.stderr
     assert folder_files(tmp_path / "ray") == folder_files(tmp_path / "local")
 
+    # the engine is what is tested here: the quickest selection and training
     fit = run_cli("fit-model", "--plugin", "toy", *common, "--epochs", "3", "--engine", "ray",
-                  "--address", ray_cluster, "--out", tmp_path / "fit")
+                  "--address", ray_cluster, "--selection", "paper", "--no-consistency", "--no-wordnet",
+                  "--k-range", "2..3", "--out", tmp_path / "fit")
     assert fit.returncode == 0, fit.stderr
     assert (tmp_path / "fit" / "bundle" / "mapper.json").exists()
     toy = run_cli("generate", "--plugin", "toy", *common, "--out", tmp_path / "toy")
