@@ -2,11 +2,11 @@
 
 The main job (Anny + ``measure``) spends most of its dataset time measuring: twelve measures,
 seven of them girths (a horizontal cut, its loops, the largest loop's convex hull). The scorer
-cuts every mesh of a batch in one pass; this prints the time of a batch of Anny bodies (and
+cuts every mesh of a chunk of 32 in one pass (consistency training measures 256 at once); this prints the time of a batch of Anny bodies (and
 toy bodies) measured together and mesh by mesh in this one run, the ratio, and whether the two
 give the same bytes.
 
-    .venv/bin/python bench/measure_scorer.py [--batch 64] [--models anny,toy]
+    .venv/bin/python bench/measure_scorer.py [--batch 256] [--models anny,toy]
 """
 
 from __future__ import annotations
@@ -58,7 +58,7 @@ def measure_one(name: str, batch: int) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--batch", type=int, default=64)
+    parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--models", default="anny,toy")
     args = parser.parse_args()
     for name in args.models.split(","):

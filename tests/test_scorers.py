@@ -61,7 +61,7 @@ def test_girth_keeps_the_largest_loop_of_the_cut():
 def test_a_batch_is_measured_mesh_by_mesh_as_each_mesh_alone(toy_model):
     """All meshes of a batch are cut at once: each keeps its own loops, levels and largest loop,
     including a mesh whose cut misses a loop another mesh has."""
-    from semantify.scoring.measure import MEASURES, measure_meshes
+    from semantify.scoring.measure import CHUNK, MEASURES, measure_meshes
 
     big_v, big_f = cylinder(radius=0.15)
     thin_v = big_v * np.array([0.3, 1.0, 0.3], np.float32)
@@ -71,13 +71,13 @@ def test_a_batch_is_measured_mesh_by_mesh_as_each_mesh_alone(toy_model):
     together = measure_meshes(cylinders, big_f, names=names)
     alone = np.concatenate([measure_meshes(v[None], big_f, names=names) for v in cylinders])
     np.testing.assert_array_equal(together, alone)
-    coefficients = toy_model.spaces["shape"].sampler.sample(np.arange(12), 5)
+    coefficients = toy_model.spaces["shape"].sampler.sample(np.arange(CHUNK + 8), 5)  # more than a chunk
     bodies = toy_model.vertices_array(shape=coefficients)
     together = measure_meshes(bodies, toy_model.faces, toy_model.up, toy_model.front, names)
     alone = np.concatenate([measure_meshes(v[None], toy_model.faces, toy_model.up, toy_model.front, names)
                             for v in bodies])
     np.testing.assert_array_equal(together, alone)
-    assert len(np.unique(together[:, names.index("waist girth")])) == 12
+    assert len(np.unique(together[:, names.index("waist girth")])) == CHUNK + 8
 
 
 def test_measure_scorer_follows_the_models_axes(toy_model):

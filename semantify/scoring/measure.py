@@ -152,6 +152,10 @@ def section_girths(
     return out
 
 
+#: meshes measured at once (see :func:`measure_meshes`)
+CHUNK = 32
+
+
 def measure_meshes(
     vertices: np.ndarray,
     faces: np.ndarray,
@@ -160,10 +164,17 @@ def measure_meshes(
     names: Sequence[str] = tuple(MEASURES),
     topology: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
-    """``(B, len(names))`` float32 measures of ``(B, V, 3)`` meshes (metres, m^2, m^3)."""
+    """``(B, len(names))`` float32 measures of ``(B, V, 3)`` meshes (metres, m^2, m^3).
+
+    Meshes are measured :data:`CHUNK` at a time: a large batch's per-face arrays leave the CPU's
+    caches (256 Anny bodies at once took 3.4x as long as in chunks of 32)."""
     v = np.asarray(vertices, np.float64)
     if v.ndim == 2:
         v = v[None]
+    topology = topology if topology is not None else unique_edges(faces)
+    if v.shape[0] > CHUNK:
+        return np.concatenate([measure_meshes(v[i : i + CHUNK], faces, up, front, names, topology)
+                               for i in range(0, v.shape[0], CHUNK)])
     frame = axes(up, front)
     coords = v @ frame.T  # (B, V, 3): right, up, front
     lo, hi = coords.min(1), coords.max(1)
@@ -171,7 +182,7 @@ def measure_meshes(
     out = np.zeros((v.shape[0], len(names)), np.float64)
     need_va = any(n in ("volume", "surface area") for n in names)
     volume, area = volume_and_area(v, faces) if need_va else (None, None)
-    edges, face_edges = topology if topology is not None else unique_edges(faces)
+    edges, face_edges = topology
     for j, name in enumerate(names):
         if name == "height":
             out[:, j] = extent[:, 1]
