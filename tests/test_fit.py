@@ -141,7 +141,8 @@ def test_cli_fit_model_then_rerun_with_other_descriptors_reuses_the_dataset(tmp_
     assert (out / "bundle" / "selection.json").is_file() and (out / "bundle" / "correlation.png").is_file()
     shards = {p.name: p.stat().st_mtime_ns for p in (out / "dataset").glob("shard-*.npz")}
 
-    again = run_cli(*common, "--descriptors", "height,waist girth", "--num-descriptors", "2", "--overwrite")
+    again = run_cli(*common, "--descriptors", "height,waist girth", "--num-descriptors", "2", "--overwrite",
+                    "--no-consistency")  # what is tested is the reuse: the quicker training
     assert again.returncode == 0, again.stderr
     assert {p.name: p.stat().st_mtime_ns for p in (out / "dataset").glob("shard-*.npz")} == shards
     rebuilt = load_bundle(out / "bundle")
