@@ -37,8 +37,17 @@ PRIOR = 0.01
 BOX_BATCH = 256
 #: rounds of scoring the mapper's meshes for real and learning the surrogate again
 ROUNDS = 2
-#: slider settings whose meshes each round scores for real
+#: slider settings whose meshes each round scores for real (at most; see :func:`round_size`)
 ROUND_SETTINGS = 256
+#: ... and at least
+MIN_ROUND_SETTINGS = 32
+
+
+def round_size(samples: int) -> int:
+    """Settings scored for real per round: a quarter of the dataset, from 32 to 256. The pairs
+    they add weigh a quarter of the dataset; a small dataset gets fewer meshes built, scored
+    (and rendered, for an image scorer) instead of a round that outweighs its data."""
+    return int(min(ROUND_SETTINGS, max(MIN_ROUND_SETTINGS, int(samples) // 4)))
 
 
 def consistency_term(
@@ -90,7 +99,7 @@ def train_consistent(
     surrogate: Any = None,
     rescore: Callable[[np.ndarray], np.ndarray] | None = None,
     rounds: int = ROUNDS,
-    round_settings: int = ROUND_SETTINGS,
+    round_settings: int | None = None,
     seed: int = 0,
     epochs: int = 50,
     progress: Callable[[int, int, dict[str, float]], None] | None = None,
@@ -100,7 +109,8 @@ def train_consistent(
 
     Without ``score_fn`` a surrogate is learnt from ``(coefficients, scores)`` (or ``surrogate``
     is used). With ``rescore`` (coefficients -> scores measured on real meshes), half of the
-    epochs run first; then, ``rounds`` times, ``round_settings`` settings drawn over the box go
+    epochs run first; then, ``rounds`` times, ``round_settings`` settings (default:
+    :func:`round_size` of the dataset) drawn over the box go
     through the mapper, their meshes are scored for real, the surrogate learns again with those
     pairs added (where the mapper goes is where it must be right: the consistency loss otherwise
     finds the places the surrogate is wrong), and training goes on. Returns the
@@ -118,6 +128,7 @@ def train_consistent(
         surrogate = fit_surrogate(c, s, descriptors, seed=seed)
     given = score_fn is not None
     rounds = int(rounds) if rescore is not None and not given else 0
+    round_settings = round_size(len(s)) if round_settings is None else int(round_settings)
     val_fraction = float(train_options.get("val_fraction", 0.2))
     train_idx, _ = split_indices(len(s), val_fraction, seed)
     prior_args = {"coef_mean": c[train_idx].mean(0), "coef_std": _safe_std(c[train_idx])}
