@@ -174,16 +174,32 @@ def generate_dataset(
     )
     try:
         with folder_lock(out):  # one run per folder: a second one is told which process writes it
-            manifest = _prepare_folder(out, manifest)
-            _run(out, model, space, view_list, renderer, picture_renderer, scorer, manifest,
-                 batch_size=batch_size, save_images=save_images, progress=progress, engine=engine,
-                 model_path=model_path)
+            created = not out.exists()
+            try:
+                manifest = _prepare_folder(out, manifest)
+                _run(out, model, space, view_list, renderer, picture_renderer, scorer, manifest,
+                     batch_size=batch_size, save_images=save_images, progress=progress, engine=engine,
+                     model_path=model_path)
+            except BaseException:
+                if created:
+                    _remove_if_unstarted(out)
+                raise
     finally:
         if own_renderer and renderer is not None:
             renderer.close()
         if own_picture:
             picture_renderer.close()
     return open_dataset(out)
+
+
+def _remove_if_unstarted(out: Path) -> None:
+    """A folder this run created and that has no shard yet (the engine could not start, the
+    run was stopped before its first shard): removed, so nothing half-made is left and the next
+    run may use other settings. A folder with shards stays, to be resumed."""
+    import shutil
+
+    if out.is_dir() and not any(out.glob("shard-*.npz")):
+        shutil.rmtree(out, ignore_errors=True)
 
 
 def camera_margin(

@@ -266,3 +266,19 @@ def test_a_generate_killed_hard_resumes_to_the_files_of_an_uninterrupted_run(toy
     assert again.returncode == 0, again.stderr
     generate_dataset(tmp_path / "full", toy_model, renderer=None, scorer=measure, samples=600, size=32)
     assert folder_files(tmp_path / "killed") == folder_files(tmp_path / "full")
+
+
+def test_a_run_stopped_before_its_first_shard_leaves_no_folder_but_keeps_a_users(toy_model, measure, tmp_path):
+    from semantify.dataset import generate_dataset
+
+    def stop(done, total):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        generate_dataset(tmp_path / "new", toy_model, scorer=measure, renderer=None, samples=8, size=32, progress=stop)
+    assert not (tmp_path / "new").exists(), "nothing half-made is left: the next run may use other settings"
+    (tmp_path / "mine").mkdir()
+    with pytest.raises(KeyboardInterrupt):
+        generate_dataset(tmp_path / "mine", toy_model, scorer=measure, renderer=None, samples=8, size=32, progress=stop)
+    assert (tmp_path / "mine").is_dir(), "a folder the user made stays"
+    generate_dataset(tmp_path / "new", toy_model, scorer=measure, renderer=None, samples=8, size=16)

@@ -227,3 +227,19 @@ def test_without_ray_every_other_command_works_and_ray_says_how_to_install(tmp_p
     sel = run("select", tmp_path / "local", "--k-range", "2..3", "--no-wordnet")
     assert sel.returncode == 0, sel.stderr
     assert "--engine" in run("generate", "--help").stdout
+
+
+def test_an_unreachable_cluster_is_one_line_at_once_and_leaves_no_folder(tmp_path):
+    import socket
+
+    with socket.socket() as sock:  # a port nothing listens on
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    r = run_cli("generate", "--plugin", "toy", "--scorer", "measure", "--samples", "10", "--size", "32",
+                "--engine", "ray", "--address", f"127.0.0.1:{port}", "--out", tmp_path / "ds")
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert lines[-1] == (f"error: cannot reach the Ray cluster at 127.0.0.1:{port} (connection refused); start one "
+                         "with `ray start --head` and pass the address it prints to --address, or leave --address "
+                         "out for a local instance")
+    assert not (tmp_path / "ds").exists(), "a run that computed nothing leaves no dataset folder"

@@ -114,6 +114,34 @@ def _assigned_cpus() -> int:
         return 1
 
 
+#: seconds to wait for a cluster's port to answer before saying it cannot be reached
+CONNECT_TIMEOUT = 10.0
+
+
+def _check_reachable(address: str, timeout: float = CONNECT_TIMEOUT) -> None:
+    """An :class:`EngineError` at once when ``HOST:PORT`` (or ``ray://HOST:PORT``) does not
+    accept a connection: Ray itself retries an unreachable address for minutes, printing
+    warnings. ``auto`` and other forms are left to Ray."""
+    import socket
+
+    rest = address.removeprefix("ray://")
+    host, sep, port = rest.rpartition(":")
+    if not sep or not port.isdigit() or not host:
+        return
+    host = host.strip("[]")
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout):
+            return
+    except OSError as exc:
+        reason = f"no answer within {timeout:g} s" if isinstance(exc, TimeoutError) else (
+            (exc.strerror or type(exc).__name__).lower())
+    raise EngineError(
+        f"cannot reach the Ray cluster at {address} ({reason}); start one with "
+        "`ray start --head` and pass the address it prints to --address, or leave --address out "
+        "for a local instance"
+    )
+
+
 class RayEngine(Engine):
     """Batches on a Ray cluster.
 
@@ -162,6 +190,8 @@ class RayEngine(Engine):
         os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # offline machines: no prompt, no upload
         quiet = {"log_to_driver": False, "logging_level": logging.ERROR, "include_dashboard": False}
         address = self.address or os.environ.get("RAY_ADDRESS") or None
+        if address:
+            _check_reachable(address)
         try:
             if address:
                 ray.init(address=address, log_to_driver=False, logging_level=logging.ERROR)
