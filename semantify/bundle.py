@@ -108,8 +108,6 @@ def save_bundle(
         meta["training"] = jsonable(train.summary())
     if extra:
         meta.update(jsonable(dict(extra)))
-    from safetensors.torch import save_file
-
     with folder_lock(final):  # one run per bundle; nothing but a bundle is replaced
         if final.exists() and not overwrite:
             raise BundleError(f"{str(final)!r} already exists; choose another folder or pass --overwrite to replace it")
@@ -117,7 +115,7 @@ def save_bundle(
         for stale in final.parent.glob(f".{final.name}{TEMP_MARK}*"):  # left by a killed run (we hold the lock)
             shutil.rmtree(stale, ignore_errors=True)
         with atomic_dir(final) as tmp:
-            save_file(m.state_dict(), str(tmp / WEIGHTS_FILE), metadata={"format": FORMAT, "format_version": str(FORMAT_VERSION)})
+            (tmp / WEIGHTS_FILE).write_bytes(weights_bytes(m.state_dict()))
             (tmp / META_FILE).write_text(json.dumps(meta, indent=2, allow_nan=False) + "\n", encoding="utf-8")
             if selection is not None:
                 (tmp / SELECTION_FILE).write_text(json.dumps(jsonable(dict(selection)), indent=2, allow_nan=False) + "\n",
@@ -125,6 +123,24 @@ def save_bundle(
             for name, src in (plots or {}).items():
                 shutil.copyfile(src, tmp / Path(name).name)
     return final
+
+
+def weights_bytes(state: dict[str, Any]) -> bytes:
+    """``mapper.safetensors``'s bytes, the same for the same weights: safetensors writes its
+    ``__metadata__`` keys in a random order (a hash map), so they are put in sorted order in the
+    header, whose length and tensor offsets do not change."""
+    import struct
+
+    from safetensors.torch import save
+
+    raw = save(state, metadata={"format": FORMAT, "format_version": str(FORMAT_VERSION)})
+    (n,) = struct.unpack("<Q", raw[:8])
+    header = json.loads(raw[8 : 8 + n])
+    header["__metadata__"] = dict(sorted(header.get("__metadata__", {}).items()))
+    text = json.dumps(header, separators=(",", ":"), ensure_ascii=False).encode("utf-8")
+    if len(text) > n:  # never: the same keys and values in another order
+        return raw
+    return raw[:8] + text.ljust(n, b" ") + raw[8 + n :]
 
 
 def _check_scores(m: Mapper, descriptors: list[str], scores: np.ndarray) -> np.ndarray:

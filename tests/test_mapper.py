@@ -121,6 +121,26 @@ def test_bundle_reproduces_the_trained_mapper(toy_bundle):
     assert lo < bundle.defaults["tall"] < hi
 
 
+def test_the_same_weights_give_the_same_weights_file_bytes(toy_bundle):
+    """safetensors orders its metadata by a hash map; the file's bytes must not depend on it."""
+    import struct
+
+    from safetensors.torch import load_file
+
+    from semantify.bundle import WEIGHTS_FILE, weights_bytes
+
+    path, result, _ = toy_bundle
+    state = result.mapper.network.state_dict()
+    files = {weights_bytes(state) for _ in range(12)}
+    assert len(files) == 1
+    raw = files.pop()
+    (n,) = struct.unpack("<Q", raw[:8])
+    assert raw[8 : 8 + n].startswith(b'{"__metadata__":{"format":"semantify-bundle","format_version":')
+    assert raw == (path / WEIGHTS_FILE).read_bytes()
+    loaded = load_file(str(path / WEIGHTS_FILE))
+    assert all(np.array_equal(loaded[k].numpy(), v.numpy()) for k, v in state.items())
+
+
 def test_bundle_predict_fills_missing_descriptors_with_defaults(toy_bundle):
     bundle = load_bundle(toy_bundle[0])
     full = bundle.predict(bundle.defaults)
