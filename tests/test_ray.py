@@ -176,22 +176,26 @@ def run_cli(*args, env=None):
                           env=env, timeout=600)
 
 
-@pytest.mark.slow
-def test_cli_generate_and_fit_model_on_ray_match_local_on_anny_and_toy(ray_cluster, tmp_path):
-    common = ["--scorer", "measure", "--samples", "30", "--size", "32", "--batch-size", "8"]
-    local = run_cli("generate", "--plugin", "anny", *common, "--out", tmp_path / "local")
-    assert local.returncode == 0, local.stderr
-    on_ray = run_cli("generate", "--plugin", "anny", *common, "--engine", "ray", "--address", ray_cluster,
-                     "--out", tmp_path / "ray")
-    assert on_ray.returncode == 0, on_ray.stderr
-    assert "30 samples" in on_ray.stdout and "samples/s" in on_ray.stdout + on_ray.stderr
+def test_anny_on_ray_writes_the_files_of_a_local_run(ray_cluster, tmp_path):
+    import semantify
+    from semantify.dataset import generate_dataset
+
+    anny = semantify.get_model("anny")
+    settings = {"scorer": "measure", "renderer": None, "samples": 30, "size": 32, "batch_size": 8}
+    generate_dataset(tmp_path / "local", anny, **settings)
+    generate_dataset(tmp_path / "ray", anny, engine=ray_engine(), **settings)
     assert folder_files(tmp_path / "ray") == folder_files(tmp_path / "local")
 
+
+@pytest.mark.slow
+def test_cli_fit_model_on_ray_writes_the_dataset_of_a_local_generate(ray_cluster, tmp_path):
+    common = ["--scorer", "measure", "--samples", "30", "--size", "32", "--batch-size", "8"]
     # the engine is what is tested here: the quickest selection and training
     fit = run_cli("fit-model", "--plugin", "toy", *common, "--epochs", "3", "--engine", "ray",
                   "--address", ray_cluster, "--selection", "paper", "--no-consistency", "--no-wordnet",
                   "--k-range", "2..3", "--out", tmp_path / "fit")
     assert fit.returncode == 0, fit.stderr
+    assert "30/30" in fit.stdout and "samples/s" in fit.stdout + fit.stderr  # one bar over the workers
     assert (tmp_path / "fit" / "bundle" / "mapper.json").exists()
     toy = run_cli("generate", "--plugin", "toy", *common, "--out", tmp_path / "toy")
     assert toy.returncode == 0, toy.stderr
