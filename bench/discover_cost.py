@@ -27,6 +27,8 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from bench.timing import best_of  # noqa: E402
+
 
 def random_vit_b32(tmp: Path, device: str | None):
     """A ClipScorer with the ViT-B-32 architecture and random weights from a local file."""
@@ -46,7 +48,15 @@ def random_vit_b32(tmp: Path, device: str | None):
 def synthetic_dataset(folder: Path, scorer, samples: int, views: int):
     """A dataset folder of the toy model's shape samples with stored embeddings that vary along
     four directions (as body shapes do) around a common one, unit length like CLIP's."""
-    from semantify.dataset import FORMAT, MANIFEST, build_manifest, open_dataset, shard_name, write_json_atomic, write_npz_atomic
+    from semantify.dataset import (
+        FORMAT,
+        MANIFEST,
+        build_manifest,
+        open_dataset,
+        shard_name,
+        write_json_atomic,
+        write_npz_atomic,
+    )
     from semantify.default_plugins.toy import ToyModel
     from semantify.interfaces import View
 
@@ -69,16 +79,6 @@ def synthetic_dataset(folder: Path, scorer, samples: int, views: int):
         write_npz_atomic(folder / shard_name(k), {"coefficients": c.astype(np.float32),
                                                   "embeddings": e.astype(np.float32), "indices": idx.astype(np.int64)})
     return open_dataset(folder)
-
-
-def best_of(repeats: int, run) -> float:
-    """The fastest of ``repeats`` runs, in seconds (the machine may be busy with other work)."""
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        run()
-        times.append(time.perf_counter() - t0)
-    return min(times)
 
 
 def vocabulary(count: int) -> tuple[list[str], str]:
@@ -125,8 +125,8 @@ def main() -> None:
         scorer.encode_texts(sample[:16])  # warm up both paths (and run the short path's own check)
         with torch.no_grad():
             scorer._model.encode_text(tokens[:16].to(scorer.device))
-        t_full = best_of(2, full_context)
-        t_short = best_of(2, lambda: scorer.encode_texts(sample))
+        t_full = best_of(full_context, 2)
+        t_short = best_of(lambda: scorer.encode_texts(sample), 2)
 
         marks: dict[str, float] = {}
         t0 = time.perf_counter()
