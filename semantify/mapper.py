@@ -45,6 +45,20 @@ def forward_rows(fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor) ->
 # --------------------------------------------------------------------------------------------
 # The network
 # --------------------------------------------------------------------------------------------
+def mlp(inputs: int, hidden: Sequence[int], outputs: int, activation: Any):
+    """``nn.Sequential`` of ``Linear`` layers through the ``hidden`` widths, ``activation()``
+    after each but the last (state-dict keys ``0.weight``, ``0.bias``, ``2.weight``...)."""
+    from torch import nn
+
+    layers: list[nn.Module] = []
+    width = int(inputs)
+    for h in hidden:
+        layers += [nn.Linear(width, int(h)), activation()]
+        width = int(h)
+    layers.append(nn.Linear(width, int(outputs)))
+    return nn.Sequential(*layers)
+
+
 def build_network(
     num_descriptors: int,
     coefficient_dim: int,
@@ -75,13 +89,7 @@ def build_network(
 
         def __init__(self):
             super().__init__()
-            layers: list[nn.Module] = []
-            width = num_descriptors
-            for h in hidden:
-                layers += [nn.Linear(width, int(h)), nn.ReLU()]
-                width = int(h)
-            layers.append(nn.Linear(width, coefficient_dim))
-            self.net = nn.Sequential(*layers)
+            self.net = mlp(num_descriptors, hidden, coefficient_dim, nn.ReLU)
 
             def buf(value, n, fill):
                 arr = np.full(n, fill, np.float32) if value is None else np.asarray(value, np.float32).reshape(n)

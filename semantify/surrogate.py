@@ -34,16 +34,12 @@ def build_surrogate(coefficient_dim: int, num_scores: int, hidden: Sequence[int]
     import torch
     from torch import nn
 
+    from semantify.mapper import mlp
+
     class SurrogateNet(nn.Module):
         def __init__(self):
             super().__init__()
-            layers: list[nn.Module] = []
-            width = coefficient_dim
-            for h in hidden:
-                layers += [nn.Linear(width, int(h)), nn.SiLU()]
-                width = int(h)
-            layers.append(nn.Linear(width, num_scores))
-            self.net = nn.Sequential(*layers)
+            self.net = mlp(coefficient_dim, hidden, num_scores, nn.SiLU)
             for name, n in (("c_mean", coefficient_dim), ("c_std", coefficient_dim), ("s_mean", num_scores),
                             ("s_std", num_scores)):
                 self.register_buffer(name, torch.zeros(n) if "mean" in name else torch.ones(n))
