@@ -39,7 +39,7 @@ BOX_BATCH = 256
 ROUNDS = 2
 #: slider settings whose meshes each round scores for real (at most; see :func:`round_size`)
 ROUND_SETTINGS = 256
-#: ... and at least
+#: the fewest settings a round scores for real
 MIN_ROUND_SETTINGS = 32
 
 
@@ -139,12 +139,17 @@ def train_consistent(
 
     first = epochs if rounds == 0 else max(1, epochs // 2)
 
-    def whole(epoch, _total, record):  # one bar over every phase: the total is all the epochs
-        if progress is not None:
-            progress(epoch, epochs, record)
+    def report_from(offset: int):
+        """One bar over every phase: epochs counted from ``offset``, out of all the epochs."""
+
+        def report(epoch, _total, record):
+            if progress is not None:
+                progress(offset + epoch, epochs, record)
+
+        return report
 
     result = train_mapper(s, c, bounds=bounds, extra_loss=term(score_fn or surrogate.network, 0), seed=seed,
-                          epochs=first, progress=whole, **train_options)
+                          epochs=first, progress=report_from(0), **train_options)
     span = np.maximum(np.asarray(high, np.float64) - np.asarray(low, np.float64), 1e-12)
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 17]))
     rounds_report = []
@@ -169,16 +174,10 @@ def train_consistent(
         mean, std = net.coef_mean.numpy(), net.coef_std.numpy()
         ys = torch.from_numpy((c[result.train_indices] - mean) / std)
         yv = torch.from_numpy((c[result.val_indices] - mean) / std)
-        offset = done
-
-        def shifted(epoch, _total, record, offset=offset):
-            if progress is not None:
-                progress(offset + epoch, epochs, record)
-
         history = _fit(net, xs, ys, xv, yv, epochs=count, batch_size=train_options.get("batch_size", 1500),
                        lr=train_options.get("lr", 1e-4), generator=torch.Generator().manual_seed(seed + round_),
-                       progress=shifted, extra_loss=term(surrogate.network, round_))
-        result.history += [{**h, "epoch": h["epoch"] + offset} for h in history]
+                       progress=report_from(done), extra_loss=term(surrogate.network, round_))
+        result.history += [{**h, "epoch": h["epoch"] + done} for h in history]
         done += count
     if rounds:
         val_mse, base_mse = _validation_errors(result.mapper, s, c, result.val_indices, c[result.train_indices].mean(0))
