@@ -97,7 +97,7 @@ def main() -> None:
         torch.set_num_threads(args.threads)
 
     import semantify
-    from semantify.dataset import camera_margin, generate_dataset
+    from semantify.data.generate import camera_margin, generate_dataset
     from semantify.render import model_cameras
 
     tmp = Path(tempfile.mkdtemp(prefix="semantify-bench-"))

@@ -48,17 +48,17 @@ def random_vit_b32(tmp: Path, device: str | None):
 def synthetic_dataset(folder: Path, scorer, samples: int, views: int):
     """A dataset folder of the toy model's shape samples with stored embeddings that vary along
     four directions (as body shapes do) around a common one, unit length like CLIP's."""
-    from semantify.dataset import (
+    from semantify.data.dataset import (
         FORMAT,
         MANIFEST,
-        build_manifest,
         open_dataset,
         shard_name,
         write_json_atomic,
         write_npz_atomic,
     )
+    from semantify.data.generate import build_manifest
     from semantify.default_plugins.toy import ToyModel
-    from semantify.interfaces import View
+    from semantify.render.camera import View
 
     model = ToyModel()
     dim = scorer.embedding_dim
@@ -82,7 +82,7 @@ def synthetic_dataset(folder: Path, scorer, samples: int, views: int):
 
 
 def vocabulary(count: int) -> tuple[list[str], str]:
-    from semantify.wordnet import adjectives, open_wordnet
+    from semantify.selection.wordnet import adjectives, open_wordnet
 
     opened = open_wordnet()
     if opened is not None:
@@ -105,7 +105,7 @@ def main() -> None:
     import open_clip
     import torch
 
-    from semantify.discover import discover
+    from semantify.selection.discover import discover
 
     words, source = vocabulary(args.words)
     with tempfile.TemporaryDirectory() as tmp:

@@ -9,9 +9,9 @@ from __future__ import annotations
 import tempfile
 import time
 
-from semantify.dataset import generate
-from semantify.fitting import FIT_BATCH_SIZE, FIT_EPOCHS, FIT_LR, evaluate
-from semantify.mapper import train_mapper
+from semantify.data.generate import generate
+from semantify.mapping.mapper import train_mapper
+from semantify.pipeline import FIT_BATCH_SIZE, FIT_EPOCHS, FIT_LR, evaluate
 
 SETTINGS = {"paper (50, 1500, 1e-4)": (50, 1500, 1e-4), f"fit-model ({FIT_EPOCHS}, {FIT_BATCH_SIZE}, {FIT_LR:g})": (FIT_EPOCHS, FIT_BATCH_SIZE, FIT_LR)}
 DESCRIPTORS = {"one per toy basis": ["height", "chest girth", "calf girth", "hip girth"], "all 12 measures": None}

@@ -45,8 +45,8 @@ def folder_files(path: Path) -> dict[str, bytes]:
 
 def part_ray(args, tmp: Path) -> None:
     import semantify
-    from semantify.dataset import generate_dataset
-    from semantify.engines import get_engine
+    from semantify.data.engines import get_engine
+    from semantify.data.generate import generate_dataset
     from tests.fixtures.clip import make_tiny_clip
 
     tiny = make_tiny_clip(tmp / "clip", image_size=args.size)
@@ -88,9 +88,9 @@ def child(dataset: str, bundle: str) -> None:
     import sklearn.cluster  # noqa: F401
     import torch  # noqa: F401
 
-    from semantify.dataset import open_dataset
-    from semantify.fitting import run_selection, run_training
+    from semantify.data.dataset import open_dataset
     from semantify.interfaces import DescriptorSet
+    from semantify.pipeline import run_selection, run_training
 
     out: dict[str, float] = {"before_mib": rss("VmRSS")}
     ds = open_dataset(dataset)

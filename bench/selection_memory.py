@@ -25,7 +25,7 @@ CHILD = """
 import json, resource, sys, time
 import numpy as np
 sys.path.insert(0, sys.argv[4])
-from semantify.selection import select_descriptors
+from semantify.selection.select import select_descriptors
 k, n, out = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
 rng = np.random.default_rng(0)
 dim = 64

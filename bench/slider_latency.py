@@ -53,7 +53,8 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     from semantify.apps.sliders import SlidersApp
     from semantify.default_plugins.toy import ToyModel
-    from semantify.mapper import load_bundle, save_bundle, train_mapper
+    from semantify.mapping.bundle import load_bundle, save_bundle
+    from semantify.mapping.mapper import train_mapper
 
     model = ToyModel(rings=args.rings, segments=args.segments)
     coefficients = model.spaces["shape"].sampler.sample(np.arange(1500), 0)

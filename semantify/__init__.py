@@ -67,20 +67,20 @@ def list_descriptor_sets(pattern: str | None = None) -> list[str]:
 
 def get_descriptor_set(name_or_path: str) -> DescriptorSet:
     """A preset by name (``"smpl-male"``) or a text/JSON file by path."""
-    from semantify.descriptors import get_descriptor_set as _get
+    from semantify.selection.descriptors import get_descriptor_set as _get
 
     return _get(name_or_path)
 
 
 def load_bundle(path: str, **options: Any):
-    """Load a trained mapper bundle (see :mod:`semantify.bundle`)."""
-    from semantify.bundle import load_bundle as _load
+    """Load a trained mapper bundle (see :mod:`semantify.mapping.bundle`)."""
+    from semantify.mapping.bundle import load_bundle as _load
 
     return _load(path, **options)
 
 
 def open_dataset(path: str):
-    """Open a dataset folder written by ``semantify generate`` (see :mod:`semantify.dataset`)."""
-    from semantify.dataset import open_dataset as _open
+    """Open a dataset folder written by ``semantify generate`` (see :mod:`semantify.data.dataset`)."""
+    from semantify.data.dataset import open_dataset as _open
 
     return _open(path)

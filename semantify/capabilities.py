@@ -5,7 +5,8 @@ or, when no object is at hand (reading files written earlier, listing plugins), 
 the plugin registered with it (``register("girth", make_girth_scorer, needs_images=False)``) or an
 attribute of the class it registered. Datasets and bundles store the capabilities of the parts
 that made them (``"capabilities"`` in the manifest and in ``mapper.json``); for files written
-before they did, :func:`stored_or_inferred` reads them from what those files do record.
+before they did, :func:`of_manifest` and :func:`of_bundle_meta` read them from what those files do
+record.
 """
 
 from __future__ import annotations

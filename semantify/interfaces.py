@@ -15,11 +15,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from semantify.errors import DescriptorSetError, InputError
-from semantify.render.camera import DEFAULT_MARGIN, Camera, View, frame_cameras  # noqa: F401 - re-exported
-from semantify.sampling import Sampler
 
 if TYPE_CHECKING:  # pragma: no cover
     import torch
+
+    from semantify.models.sampling import Sampler
+    from semantify.render.camera import Camera
 
 
 def options_of(part: Any) -> dict[str, Any]:
@@ -38,7 +39,7 @@ class CoefficientSpace:
 
     :param name: the keyword used in ``model.vertices(name=...)``
     :param dim: how many coefficients the model uses (e.g. the first 10 principal components)
-    :param sampler: draws coefficient vectors for datasets (see :mod:`semantify.sampling`)
+    :param sampler: draws coefficient vectors for datasets (see :mod:`semantify.models.sampling`)
     :param labels: optional names, one per coefficient (e.g. Anny's ``weight``, ``height``)
     :param neutral: the value used when the space is not given; zeros by default
     :param description: one line for ``semantify models``
@@ -112,7 +113,7 @@ class MorphableModel(ABC):
     def file_status(cls, model_path: Any = None, **options: Any) -> list[Any]:
         """One status per file the model needs for ``options``, looked up in ``model_path`` and the
         usual folders without reading it: objects with ``label``, ``path`` (or None), ``found``,
-        ``homepage`` and ``message()`` (see :class:`semantify.modelpaths.FileStatus`). The default,
+        ``homepage`` and ``message()`` (see :class:`semantify.models.paths.FileStatus`). The default,
         ``[]``, means the model needs no files: ``semantify models`` says "no files needed"."""
         return []
 
@@ -361,7 +362,7 @@ class DescriptorSet:
         if not self.descriptors:
             raise DescriptorSetError(f"{where} is empty; give at least one descriptor")
         seen: dict[str, int] = {}
-        from semantify.schema import invisible_character
+        from semantify.io.schema import invisible_character
 
         for i, word in enumerate(self.descriptors):
             if not isinstance(word, str) or not word.strip():

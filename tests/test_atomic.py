@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from semantify.atomic import atomic_dir, atomic_path, is_temp, remove_stale_temps, temp_path, write_json
+from semantify.io.atomic import atomic_dir, atomic_path, is_temp, remove_stale_temps, temp_path, write_json
 
 
 def test_a_failed_write_leaves_neither_the_file_nor_a_temporary(tmp_path):
@@ -31,7 +31,7 @@ def test_a_failed_folder_keeps_the_old_folder(tmp_path):
 
 
 def test_every_writer_uses_the_pattern_the_clean_up_removes(tmp_path):
-    from semantify.dataset import write_npz_atomic
+    from semantify.data.dataset import write_npz_atomic
     from semantify.render import save_png
 
     for name in ("shard-00000.npz", "manifest.json", "contact_sheet.png"):
@@ -48,7 +48,7 @@ def test_every_writer_uses_the_pattern_the_clean_up_removes(tmp_path):
 
 
 def test_a_resumed_dataset_removes_what_a_killed_run_left(tmp_path):
-    from semantify.dataset import generate
+    from semantify.data.generate import generate
 
     out = tmp_path / "ds"
     generate(out, plugin="toy", scorer="measure", samples=20, views="front")

@@ -9,11 +9,11 @@ import socket
 import numpy as np
 import pytest
 
-from semantify.bundle import load_bundle, save_bundle
 from semantify.errors import InputError
 from semantify.interfaces import CoefficientSpace
-from semantify.mapper import build_network, train_mapper
-from semantify.sampling import ClippedNormal, Uniform
+from semantify.mapping.bundle import load_bundle, save_bundle
+from semantify.mapping.mapper import build_network, train_mapper
+from semantify.models.sampling import ClippedNormal, Uniform
 
 
 def test_a_space_declares_its_bounds_or_takes_its_samplers():

@@ -102,7 +102,7 @@ def test_image_to_shape_refuses_it_in_one_line(extent_run, extent_env, tmp_path)
 def test_a_bundle_written_before_capabilities_falls_back_to_what_it_records(extent_run, tmp_path):
     import shutil
 
-    from semantify.mapper import load_bundle
+    from semantify.mapping.bundle import load_bundle
 
     old = tmp_path / "old-bundle"
     shutil.copytree(extent_run / "bundle", old)
@@ -110,18 +110,19 @@ def test_a_bundle_written_before_capabilities_falls_back_to_what_it_records(exte
     del meta["capabilities"]  # as written before: the dataset facts say it was never rendered
     (old / "mapper.json").write_text(json.dumps(meta))
     assert meta["dataset"]["renderer"] is None
-    assert load_bundle(old).reads_images is False
+    assert load_bundle(old).needs_images is False
     del meta["dataset"]  # nothing recorded: the built-in measure scorer's registration says it
     meta["scorer"] = {"name": "measure", "options": {}}
     (old / "mapper.json").write_text(json.dumps(meta))
-    assert load_bundle(old).reads_images is False
+    assert load_bundle(old).needs_images is False
     meta["scorer"] = {"name": "clip", "options": {}}
     (old / "mapper.json").write_text(json.dumps(meta))
-    assert load_bundle(old).reads_images is True
+    assert load_bundle(old).needs_images is True
 
 
 def test_a_dataset_written_before_capabilities_resumes_and_reports_them(tmp_path):
-    from semantify.dataset import generate, open_dataset
+    from semantify.data.dataset import open_dataset
+    from semantify.data.generate import generate
 
     first = generate(tmp_path / "ds", plugin="toy", scorer="measure", samples=40, views="front")
     manifest = dict(first.manifest)

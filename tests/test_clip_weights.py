@@ -129,7 +129,8 @@ def test_a_known_openai_file_forced_to_gelu_warns(tiny_clip, tmp_path):
 
 @pytest.mark.parametrize("plugin", ["toy", "anny"])
 def test_the_manifest_records_the_activation_and_its_reason(tiny_clip, tmp_path, plugin):
-    from semantify.dataset import generate, open_dataset
+    from semantify.data.dataset import open_dataset
+    from semantify.data.generate import generate
 
     path = save_state_dict(tiny_state(tiny_clip), tmp_path / "hub" / OPENAI_CACHE / "snapshots" / "1" / "open_clip_model.safetensors")
     ds = generate(tmp_path / "ds", plugin=plugin, samples=2, views="front", size=tiny_clip.image_size,

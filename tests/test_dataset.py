@@ -54,7 +54,7 @@ def direct_encode(tiny_clip, images):
 @pytest.mark.parametrize("renderer_name", ["soft", "pyrender"])
 def test_embeddings_equal_open_clip_on_the_same_renders(renderer_name, toy_model, clip, tiny_clip, tmp_path):
     import semantify
-    from semantify.dataset import generate_dataset
+    from semantify.data.generate import generate_dataset
     from semantify.errors import RendererError
 
     try:
@@ -78,7 +78,7 @@ def test_embeddings_equal_open_clip_on_the_same_renders(renderer_name, toy_model
 
 
 def test_manifest_records_what_made_the_dataset(toy_model, clip, tmp_path):
-    from semantify.dataset import generate_dataset
+    from semantify.data.generate import generate_dataset
 
     ds = generate_dataset(tmp_path / "ds", toy_model, scorer=clip, seed=3, **SMALL)
     m = json.loads((tmp_path / "ds" / "manifest.json").read_text())
@@ -95,7 +95,7 @@ def test_manifest_records_what_made_the_dataset(toy_model, clip, tmp_path):
 
 
 def test_sample_i_depends_only_on_seed_and_i(toy_model, measure, tmp_path):
-    from semantify.dataset import generate_dataset
+    from semantify.data.generate import generate_dataset
 
     a = generate_dataset(tmp_path / "a", toy_model, renderer=None, scorer=measure, samples=12, shard_size=5,
                          size=32)
@@ -106,7 +106,7 @@ def test_sample_i_depends_only_on_seed_and_i(toy_model, measure, tmp_path):
 
 
 def test_killed_run_resumes_to_the_same_files(toy_model, clip, tmp_path):
-    from semantify.dataset import generate_dataset
+    from semantify.data.generate import generate_dataset
 
     full = tmp_path / "full"
     generate_dataset(full, toy_model, scorer=clip, **SMALL)
@@ -127,7 +127,8 @@ def test_killed_run_resumes_to_the_same_files(toy_model, clip, tmp_path):
 
 
 def test_shards_merged_equal_one_full_run(toy_model, clip, tmp_path):
-    from semantify.dataset import generate_dataset, merge_datasets, open_dataset
+    from semantify.data.dataset import merge_datasets, open_dataset
+    from semantify.data.generate import generate_dataset
 
     full = tmp_path / "full"
     generate_dataset(full, toy_model, scorer=clip, **SMALL)
@@ -143,7 +144,8 @@ def test_shards_merged_equal_one_full_run(toy_model, clip, tmp_path):
 
 
 def test_a_partial_merge_is_completed_by_the_full_run(toy_model, measure, tmp_path):
-    from semantify.dataset import generate_dataset, merge_datasets
+    from semantify.data.dataset import merge_datasets
+    from semantify.data.generate import generate_dataset
 
     args = {"renderer": None, "scorer": measure, "samples": 10, "shard_size": 3, "size": 32}
     part = generate_dataset(tmp_path / "p0", toy_model, shard=(0, 2), **args)
@@ -154,7 +156,8 @@ def test_a_partial_merge_is_completed_by_the_full_run(toy_model, measure, tmp_pa
 
 
 def test_a_folder_made_with_other_settings_is_refused(toy_model, measure, tmp_path):
-    from semantify.dataset import generate_dataset, merge_datasets
+    from semantify.data.dataset import merge_datasets
+    from semantify.data.generate import generate_dataset
 
     generate_dataset(tmp_path / "ds", toy_model, renderer=None, scorer=measure, samples=5, size=32)
     before = folder_files(tmp_path / "ds")
@@ -173,7 +176,8 @@ def test_a_folder_made_with_other_settings_is_refused(toy_model, measure, tmp_pa
 def test_measure_dataset_scores_in_metres_and_shows_the_bodies(toy_model, measure, tmp_path):
     from PIL import Image
 
-    from semantify.dataset import generate_dataset, open_dataset
+    from semantify.data.dataset import open_dataset
+    from semantify.data.generate import generate_dataset
     from semantify.scoring.measure import measure_meshes
 
     generate_dataset(tmp_path / "ds", toy_model, renderer=None, scorer=measure, samples=20, size=SIZE)
@@ -190,7 +194,7 @@ def test_measure_dataset_scores_in_metres_and_shows_the_bodies(toy_model, measur
 
 
 def test_scoring_more_descriptors_reuses_the_stored_embeddings(toy_model, clip, tmp_path):
-    from semantify.dataset import generate_dataset
+    from semantify.data.generate import generate_dataset
 
     ds = generate_dataset(tmp_path / "ds", toy_model, scorer=clip, samples=8, size=SIZE)
     words = [f"word{i}" for i in range(30)]
@@ -203,7 +207,8 @@ def test_scoring_more_descriptors_reuses_the_stored_embeddings(toy_model, clip, 
 
 
 def test_open_dataset_explains_what_is_wrong(tmp_path, toy_model, measure):
-    from semantify.dataset import generate_dataset, open_dataset
+    from semantify.data.dataset import open_dataset
+    from semantify.data.generate import generate_dataset
 
     with pytest.raises(DatasetError, match="semantify generate"):
         open_dataset(tmp_path)
@@ -225,7 +230,7 @@ def run_cli(*args):
 
 
 def test_generate_and_merge_from_the_command_line(tiny_clip, tmp_path):
-    from semantify.dataset import open_dataset
+    from semantify.data.dataset import open_dataset
 
     common = ["--plugin", "toy", "--samples", "12", "--size", str(SIZE), "--scorer", "clip",
               "--clip-model", tiny_clip.model, "--clip-weights", tiny_clip.weights, "--batch-size", "4"]
@@ -248,7 +253,7 @@ def test_a_generate_killed_hard_resumes_to_the_files_of_an_uninterrupted_run(toy
     import signal
     import time
 
-    from semantify.dataset import generate_dataset
+    from semantify.data.generate import generate_dataset
 
     args = ["generate", "--plugin", "toy", "--scorer", "measure", "--samples", "600", "--size", "32",
             "--out", str(tmp_path / "killed")]
@@ -269,7 +274,7 @@ def test_a_generate_killed_hard_resumes_to_the_files_of_an_uninterrupted_run(toy
 
 
 def test_a_run_stopped_before_its_first_shard_leaves_no_folder_but_keeps_a_users(toy_model, measure, tmp_path):
-    from semantify.dataset import generate_dataset
+    from semantify.data.generate import generate_dataset
 
     def stop(done, total):
         raise KeyboardInterrupt

@@ -7,9 +7,9 @@ import json
 import pytest
 
 import semantify
-from semantify.descriptors import parse_descriptor_list, read_descriptor_file
 from semantify.errors import DescriptorSetError, UnknownNameError
 from semantify.interfaces import DescriptorSet
+from semantify.selection.descriptors import parse_descriptor_list, read_descriptor_file
 
 
 def test_paper_presets_are_registered_with_their_words(fresh_plugins):

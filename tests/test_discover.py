@@ -85,7 +85,7 @@ class PlantedPlugin:
 
 @pytest.fixture
 def planted_dataset(fresh_plugins, tmp_path):
-    from semantify.dataset import generate_dataset
+    from semantify.data.generate import generate_dataset
     from semantify.default_plugins.toy import ToyModel
 
     fresh_plugins.register(PlantedPlugin(), "planted")
@@ -96,7 +96,7 @@ def planted_dataset(fresh_plugins, tmp_path):
 @pytest.fixture(scope="module")
 def noise_words():
     """1,500 candidate words that mean nothing here (WordNet's adjectives when installed)."""
-    from semantify.wordnet import adjectives, open_wordnet
+    from semantify.selection.wordnet import adjectives, open_wordnet
 
     opened = open_wordnet()
     words = adjectives(opened[0])[::7] if opened else [f"word{i:04d}" for i in range(3000)]
@@ -105,7 +105,7 @@ def noise_words():
 
 
 def test_discover_finds_the_words_aligned_with_the_true_factors(planted_dataset, noise_words, tmp_path):
-    from semantify.discover import discover, write_discovery
+    from semantify.selection.discover import discover, write_discovery
 
     vocabulary = noise_words[:700] + list(DECOYS) + noise_words[700:] + list(PLANTED)
     result = discover(planted_dataset, vocabulary, vocabulary_name="planted test", use_wordnet=False)
@@ -122,14 +122,14 @@ def test_discover_finds_the_words_aligned_with_the_true_factors(planted_dataset,
     files = write_discovery(result, tmp_path / "found")
     assert sorted(p.name for p in (tmp_path / "found").iterdir()) == sorted(files_name for files_name in
                                                                               (p.name for p in files.values()))
-    from semantify.fitting import resolve_descriptors
+    from semantify.pipeline import resolve_descriptors
 
     loaded = resolve_descriptors(planted_dataset, str(files["descriptors.json"]))  # what fit-model --descriptors reads
     assert sorted(loaded.descriptors) == sorted(PLANTED) and loaded.models == ("toy",)
 
 
 def test_discover_with_noise_only_finds_nothing_that_varies(planted_dataset, noise_words):
-    from semantify.discover import discover
+    from semantify.selection.discover import discover
 
     with pytest.raises(InputError, match="vary over the samples") as info:
         discover(planted_dataset, noise_words[:50] + ["tall"], min_spread=0.6, use_wordnet=False)
@@ -137,7 +137,7 @@ def test_discover_with_noise_only_finds_nothing_that_varies(planted_dataset, noi
 
 
 def test_candidates_limit_how_many_words_reach_selection(planted_dataset, noise_words):
-    from semantify.discover import discover
+    from semantify.selection.discover import discover
 
     result = discover(planted_dataset, noise_words[:300] + list(PLANTED), candidates=3, min_spread=0.0, use_wordnet=False,
                       k_range="2..4")
@@ -148,9 +148,9 @@ def test_candidates_limit_how_many_words_reach_selection(planted_dataset, noise_
 
 
 def test_a_measure_dataset_cannot_be_searched(fresh_plugins, tmp_path):
-    from semantify.dataset import generate_dataset
+    from semantify.data.generate import generate_dataset
     from semantify.default_plugins.toy import ToyModel
-    from semantify.discover import discover
+    from semantify.selection.discover import discover
 
     ds = generate_dataset(tmp_path / "m", ToyModel(), samples=20, renderer=None, scorer="measure", views=("front",),
                           size=32)
@@ -159,7 +159,7 @@ def test_a_measure_dataset_cannot_be_searched(fresh_plugins, tmp_path):
 
 
 def test_empty_vocabulary_and_missing_files_are_clear(planted_dataset, tmp_path):
-    from semantify.discover import discover, load_vocabulary
+    from semantify.selection.discover import discover, load_vocabulary
 
     with pytest.raises(DescriptorSetError, match="empty"):
         discover(planted_dataset, [])
@@ -172,14 +172,14 @@ def test_empty_vocabulary_and_missing_files_are_clear(planted_dataset, tmp_path)
     with pytest.raises(InputError, match="'wordnet-nouns' is not wordnet-adjectives, a file or a descriptor preset"):
         load_vocabulary("wordnet-nouns")
     with pytest.raises(DatasetError, match="not a dataset"):
-        from semantify.dataset import open_dataset
+        from semantify.data.dataset import open_dataset
 
         open_dataset(tmp_path)
 
 
 def test_wordnet_adjectives_are_thousands_of_plain_words():
-    from semantify.discover import load_vocabulary
-    from semantify.wordnet import open_wordnet
+    from semantify.selection.discover import load_vocabulary
+    from semantify.selection.wordnet import open_wordnet
 
     if open_wordnet() is None:
         pytest.skip("no WordNet database (apt-get install wordnet-base)")
@@ -227,7 +227,7 @@ def test_cli_discover_refuses_to_replace_a_folder_and_a_measure_dataset(clip_app
 def test_cli_discover_on_anny_renders_scored_by_clip(tiny_clip, tmp_path):
     pytest.importorskip("anny")
     import semantify
-    from semantify.dataset import generate_dataset
+    from semantify.data.generate import generate_dataset
 
     scorer = semantify.get_scorer("clip", model=tiny_clip.model, weights=tiny_clip.weights)
     dataset = generate_dataset(tmp_path / "anny", semantify.get_model("anny"), samples=40, views=("front",),

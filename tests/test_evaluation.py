@@ -9,15 +9,15 @@ import sys
 import numpy as np
 import pytest
 
-from semantify.evaluation import (
+from semantify.evaluation.evaluate import (
     coverage_overlap,
     descriptor_displacements,
     evaluate_bundle,
     fit_descriptors,
-    held_out_coefficients,
     normalised_displacement,
 )
-from semantify.mapper import load_bundle
+from semantify.mapping.bundle import load_bundle
+from semantify.models.sampling import held_out_coefficients
 
 
 def run_cli(*args):

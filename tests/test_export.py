@@ -11,7 +11,7 @@ import pytest
 
 from semantify.apps.export import export_mesh, parse_assignments, read_mesh_vertices
 from semantify.errors import InputError
-from semantify.mapper import load_bundle
+from semantify.mapping.bundle import load_bundle
 
 
 def run_cli(*args):

@@ -3,13 +3,29 @@ a planted entangled case that plain regression leaves entangled."""
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from functools import cached_property
+from typing import Any
 
 import numpy as np
 import pytest
 
-from semantify.fidelity import bounds_violations, measure_fidelity, sweep_metrics, sweep_settings
-from semantify.sampling import Sampler, sample_rngs
+from semantify.evaluation.fidelity import bounds_violations, measure_fidelity, sweep_metrics, sweep_settings
+from semantify.models.sampling import Sampler, sample_rngs
+
+
+def mesh_score_fn(model: Any, space: str, descriptors: Sequence[str]) -> Callable[[Any], Any]:
+    """The exact score function for ``measure`` descriptors that can be measured differentiably:
+    the model's vertices, then :func:`~semantify.scoring.measure.measure_torch` (no surrogate)."""
+    from semantify.scoring.measure import measure_torch, normalise_name
+
+    names = [normalise_name(d) for d in descriptors]
+    faces = np.asarray(model.faces)
+
+    def score(coefficients):
+        return measure_torch(model.vertices(**{space: coefficients}), faces, names, model.up, model.front)
+
+    return score
 
 
 # -- the maths -------------------------------------------------------------------------------
@@ -22,6 +38,8 @@ def test_an_honest_response_has_slope_one_no_cross_effect_and_every_step_the_rig
     np.testing.assert_allclose(m["right_way"], [1.0, 1.0])
 
 
+
+# -- the maths -------------------------------------------------------------------------------
 def test_a_slider_that_drags_another_shows_in_the_cross_matrix_in_units_of_the_ranges():
     low, high = np.array([0.0, 10.0]), np.array([1.0, 30.0])
     settings = sweep_settings(np.array([[0.5, 20.0]]), low, high, steps=11)
@@ -45,8 +63,8 @@ def test_bounds_violations_count_settings_outside_and_the_largest_excess():
 def toy_run(tmp_path_factory):
     """The toy model's measures (1,200 samples) and its default bundle: controllable selection,
     consistency training over the honest ranges."""
-    from semantify.dataset import generate
-    from semantify.fitting import default_descriptor_set, run_selection, run_training
+    from semantify.data.generate import generate
+    from semantify.pipeline import default_descriptor_set, run_selection, run_training
 
     root = tmp_path_factory.mktemp("toy-fidelity")
     ds = generate(root / "dataset", plugin="toy", scorer="measure", samples=1200, seed=0)
@@ -57,8 +75,8 @@ def toy_run(tmp_path_factory):
 
 
 def test_toy_default_bundle_sliders_are_honest(toy_run):
-    from semantify.fidelity import bundle_fidelity
-    from semantify.mapper import load_bundle
+    from semantify.evaluation.fidelity import bundle_fidelity
+    from semantify.mapping.bundle import load_bundle
 
     _, selection, path = toy_run
     bundle = load_bundle(path)
@@ -122,8 +140,8 @@ def size_toy():
 def test_consistency_training_fixes_a_planted_entangled_case_plain_regression_leaves(tmp_path):
     import torch
 
-    from semantify.consistency import mesh_score_fn, train_consistent
-    from semantify.mapper import train_mapper
+    from semantify.mapping.consistency import train_consistent
+    from semantify.mapping.mapper import train_mapper
     from semantify.scoring.measure import measure_meshes
 
     model = size_toy()
@@ -163,11 +181,11 @@ def test_consistency_training_fixes_a_planted_entangled_case_plain_regression_le
 
 
 def test_fidelity_of_a_clip_bundle_scores_renders_made_as_its_dataset_was(clip_app_bundle):
-    from semantify.bundle import load_bundle
-    from semantify.fidelity import bundle_fidelity
+    from semantify.evaluation.fidelity import bundle_fidelity
+    from semantify.mapping.bundle import load_bundle
 
     bundle = load_bundle(clip_app_bundle.path)
-    assert bundle.reads_images
+    assert bundle.needs_images
     report = bundle_fidelity(bundle, steps=3, shapes=1, box=4)
     assert set(report["sliders"]) == set(clip_app_bundle.descriptors)
     measured = np.array(report["sliders"]["tall"]["measured"]["tall"])
@@ -178,7 +196,7 @@ def test_fidelity_of_a_clip_bundle_scores_renders_made_as_its_dataset_was(clip_a
 def test_consistency_training_reports_one_progress_total_over_its_rounds():
     """The CLI's training bar: every report has the whole epoch count as its total, and the
     epochs count up to it (a bar that showed 150/75 after the real re-scoring rounds)."""
-    from semantify.consistency import train_consistent
+    from semantify.mapping.consistency import train_consistent
 
     rng = np.random.default_rng(0)
     coefficients = rng.uniform(-1, 1, (200, 2)).astype(np.float32)

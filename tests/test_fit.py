@@ -11,16 +11,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from semantify.dataset import Dataset, generate, open_dataset
+from semantify.data.dataset import Dataset, open_dataset
+from semantify.data.generate import generate
 from semantify.errors import DatasetError, InputError, SelectionError
-from semantify.fitting import (
+from semantify.mapping.bundle import load_bundle
+from semantify.pipeline import (
     check_vocabulary,
     default_descriptor_set,
     resolve_descriptors,
     run_selection,
     run_training,
 )
-from semantify.mapper import load_bundle
 
 
 def run_cli(*args, timeout=240):

@@ -9,16 +9,11 @@ import sys
 import numpy as np
 import pytest
 
-from semantify.apps.image_to_shape import (
-    fit_images,
-    image_to_shape_files,
-    load_image,
-    render_meshes,
-    save_png,
-    square_image,
-)
+from semantify.apps.image_to_shape import image_to_shape_files, load_image, save_png
+from semantify.data.rescore import render_meshes
 from semantify.errors import InputError
-from semantify.mapper import load_bundle
+from semantify.mapping.bundle import load_bundle
+from semantify.mapping.zero_shot import fit_images, square_image
 
 
 def run_cli(*args):
@@ -46,7 +41,7 @@ def photo(tmp_path_factory, clip_bundle):
 def test_a_dataset_render_fits_to_what_the_mapper_gives_for_its_dataset_scores(clip_app_bundle, clip_bundle):
     """The photo path (load, square, embed, score) is the dataset's path: same scores, same shape."""
     import semantify
-    from semantify.dataset import open_dataset
+    from semantify.data.dataset import open_dataset
 
     ds = open_dataset(clip_app_bundle.dataset)
     model = clip_bundle.model
@@ -124,7 +119,7 @@ def test_square_image_pads_instead_of_cropping():
 
 
 def test_render_and_recover_reports_errors_next_to_the_neutral_mesh(clip_bundle):
-    from semantify.evaluation import evaluate_bundle
+    from semantify.evaluation.evaluate import evaluate_bundle
 
     report = evaluate_bundle(clip_bundle, targets=0, recover_targets=3)
     rr = report.render_and_recover
@@ -133,7 +128,7 @@ def test_render_and_recover_reports_errors_next_to_the_neutral_mesh(clip_bundle)
 
 
 def test_sliders_start_from_a_photo(clip_bundle, photo):
-    from semantify.apps.sliders import SliderSession
+    from semantify.apps.slider_session import SliderSession
 
     session = SliderSession(clip_bundle)
     scores = session.load_photo(photo)
@@ -189,13 +184,11 @@ def test_sliders_command_can_start_from_a_photo(clip_app_bundle, clip_bundle, ph
 def test_render_settings_come_from_the_dataset_manifest_when_the_bundle_lacks_them(clip_app_bundle, tmp_path):
     import shutil
 
-    from semantify.apps.image_to_shape import dataset_facts
-
     copy = tmp_path / "bundle"
     shutil.copytree(clip_app_bundle.path, copy)
     meta = json.loads((copy / "mapper.json").read_text())
     meta["dataset"] = {"path": str(clip_app_bundle.dataset), "samples": 120}  # only where the dataset is
     (copy / "mapper.json").write_text(json.dumps(meta))
-    facts = dataset_facts(load_bundle(copy))
+    facts = load_bundle(copy).dataset_facts()
     assert facts["size"] == clip_app_bundle.size and [v["name"] for v in facts["views"]] == ["front"]
     assert facts["renderer"]["name"] == "soft" and facts["renderer"]["options"]["antialias"] == 1

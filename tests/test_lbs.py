@@ -8,7 +8,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from semantify.errors import ModelFileError
-from semantify.lbs import a_pose, lbs, parents_from_kintree, rodrigues
+from semantify.models.lbs import a_pose, lbs, parents_from_kintree, rodrigues
 from tests.fixtures.modelfiles import SMPL_PARENTS, make_arrays, reference_vertices
 
 

@@ -11,15 +11,8 @@ import numpy as np
 import pytest
 
 from semantify.errors import BundleError, InputError
-from semantify.mapper import (
-    FORMAT_VERSION,
-    load_bundle,
-    save_bundle,
-    score_ranges,
-    split_indices,
-    train_mapper,
-    vertex_error_mm,
-)
+from semantify.mapping.bundle import FORMAT_VERSION, load_bundle, save_bundle, score_ranges
+from semantify.mapping.mapper import split_indices, train_mapper, vertex_error_mm
 
 
 def linear_problem(n=600, k=3, d=4, seed=0, noise=0.01):
@@ -127,7 +120,7 @@ def test_the_same_weights_give_the_same_weights_file_bytes(toy_bundle):
 
     from safetensors.torch import load_file
 
-    from semantify.bundle import WEIGHTS_FILE, weights_bytes
+    from semantify.mapping.bundle import WEIGHTS_FILE, weights_bytes
 
     path, result, _ = toy_bundle
     state = result.mapper.network.state_dict()
@@ -177,7 +170,7 @@ def test_bundle_written_here_gives_identical_outputs_in_another_process(toy_bund
     probe = scores[:6]
     code = (
         "import sys, json, numpy as np\n"
-        "from semantify.mapper import load_bundle\n"
+        "from semantify.mapping.mapper import load_bundle\n"
         "b = load_bundle(sys.argv[1])\n"
         "x = np.array(json.loads(sys.argv[2]), np.float32)\n"
         "print(json.dumps(b.predict_batch(x).astype(float).tolist()))\n"

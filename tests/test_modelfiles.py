@@ -9,14 +9,16 @@ import pickle
 import subprocess
 import sys
 import zipfile
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from semantify.errors import ModelFileError, ModelFilesNotFoundError, UnsafeModelFileError
-from semantify.modelfiles import SparseMatrix, dense, file_hash, load_model_file, load_npy
-from semantify.modelpaths import find_model_file, locate, search_dirs
+from semantify.models.arrays import SparseMatrix, dense
+from semantify.models.files import file_hash, load_model_file, load_npy
+from semantify.models.paths import locate, search_dirs
 from tests.fixtures.modelfiles import (
     Obj,
     Reduce,
@@ -37,6 +39,21 @@ SEMANTIFY = Path(sys.executable).with_name("semantify")
 # Formats
 # --------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("protocol", [0, 2])
+
+def find_model_file(
+    label: str,
+    names: Sequence[str],
+    model_path: str | os.PathLike | None = None,
+    homepage: str = "",
+    layouts: Sequence[str] = ("", "models"),
+    accept_given_file: bool = True,
+) -> Path:
+    """The path of the first file found by :func:`locate`, or its not-found error (what a plugin does)."""
+    status = locate(label, names, model_path, homepage, layouts, accept_given_file)
+    if status.path is None:
+        raise ModelFilesNotFoundError(status.message())
+    return status.path
+
 def test_python2_pickle_gives_chumpy_and_sparse_entries_as_arrays(tmp_path, protocol):
     path, a = write_smpl(tmp_path, protocol=protocol)
     data = load_model_file(path)

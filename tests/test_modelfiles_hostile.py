@@ -16,7 +16,8 @@ import pytest
 
 import semantify
 from semantify.errors import ModelFileError, SemantifyError, UnsafeModelFileError
-from semantify.modelfiles import dense, load_model_file
+from semantify.models.arrays import dense
+from semantify.models.files import load_model_file
 from tests.fixtures.modelfiles import (
     Obj,
     Py2Pickle,
@@ -74,7 +75,7 @@ def test_ndarray_over_a_raw_pointer_is_refused_without_crashing(tmp_path):
         + body(b"A" * 8) + b"tR"
     path = model_with(tmp_path, "v_template", raw)
     code = (
-        "import sys\nfrom semantify.modelfiles import load_model_file\nfrom semantify.errors import UnsafeModelFileError\n"
+        "import sys\nfrom semantify.models.files import load_model_file\nfrom semantify.errors import UnsafeModelFileError\n"
         f"try:\n    load_model_file({str(path)!r})\nexcept UnsafeModelFileError as e:\n    print('refused:', e)\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
@@ -105,7 +106,7 @@ def test_an_array_whose_shape_disagrees_with_its_bytes_is_refused(tmp_path, shap
 
 
 def test_build_on_a_function_or_class_is_refused_and_changes_nothing(tmp_path):
-    import semantify.safepickle as mf
+    import semantify.models.unpickler as mf
 
     before = mf._reconstruct.__defaults__
     for target in (b"cnumpy.core.multiarray\n_reconstruct\n", b"c__builtin__\nset\n", b"ccollections\nOrderedDict\n"):

@@ -37,7 +37,7 @@ def tree(folder: Path) -> dict[str, bytes]:
 
 @pytest.fixture(scope="module")
 def toy_dataset(tmp_path_factory):
-    from semantify.dataset import generate_dataset
+    from semantify.data.generate import generate_dataset
     from semantify.default_plugins.toy import ToyModel
 
     out = tmp_path_factory.mktemp("outputs") / "ds"
@@ -54,7 +54,8 @@ def tiny_bundle(out: Path, seed: int = 0) -> Path:
 def save_again(final: Path, seed: int = 1, overwrite: bool = True) -> Path:
     """A second tiny bundle saved over ``final`` with ``save_bundle`` (as train does)."""
     from semantify.default_plugins.toy import ToyModel
-    from semantify.mapper import save_bundle, train_mapper
+    from semantify.mapping.bundle import save_bundle
+    from semantify.mapping.mapper import train_mapper
 
     model = ToyModel()
     c = model.spaces["shape"].sampler.sample(np.arange(32), seed)
@@ -100,7 +101,7 @@ def test_overwrite_refuses_a_bundle_holding_a_file_semantify_did_not_write(tmp_p
 
 
 def test_overwrite_replaces_a_bundle_with_its_evaluation_folder(tmp_path):
-    from semantify.mapper import load_bundle
+    from semantify.mapping.bundle import load_bundle
 
     final = tiny_bundle(tmp_path / "b")
     (final / "evaluation").mkdir()
@@ -145,7 +146,7 @@ def test_the_path_is_never_missing_while_a_bundle_is_replaced(tmp_path):
 
 KILL_BETWEEN_RENAMES = """
 import os, sys
-import semantify.atomic as atomic
+import semantify.io.atomic as atomic
 atomic._exchange = lambda a, b: False           # a file system without an atomic exchange
 real = os.replace
 calls = []
@@ -162,7 +163,7 @@ save_again(__import__("pathlib").Path(sys.argv[1]), seed=7)
 
 
 def test_a_kill_between_the_renames_leaves_the_old_bundle_to_come_back(tmp_path):
-    from semantify.mapper import load_bundle
+    from semantify.mapping.bundle import load_bundle
 
     final = tiny_bundle(tmp_path / "b")
     before = tree(final)
@@ -181,7 +182,7 @@ def test_a_kill_between_the_renames_leaves_the_old_bundle_to_come_back(tmp_path)
 # --------------------------------------------------------------------------------------------
 HOLD_LOCK = """
 import sys, time
-from semantify.folders import folder_lock
+from semantify.io.folders import folder_lock
 with folder_lock(sys.argv[1]):
     print("held", flush=True)
     time.sleep(60)
@@ -189,8 +190,8 @@ with folder_lock(sys.argv[1]):
 
 
 def test_a_second_run_into_a_folder_names_the_process_writing_it(tmp_path, toy_model):
-    from semantify.dataset import generate_dataset
-    from semantify.folders import FolderBusyError
+    from semantify.data.generate import generate_dataset
+    from semantify.io.folders import FolderBusyError
 
     out = tmp_path / "ds"
     holder = subprocess.Popen([sys.executable, "-c", HOLD_LOCK, str(out)], stdout=subprocess.PIPE, text=True)
@@ -208,8 +209,8 @@ def test_a_second_run_into_a_folder_names_the_process_writing_it(tmp_path, toy_m
 
 
 def test_a_lock_file_left_by_a_dead_process_is_taken_over(tmp_path, toy_model):
-    from semantify.dataset import generate_dataset
-    from semantify.folders import lock_path
+    from semantify.data.generate import generate_dataset
+    from semantify.io.folders import lock_path
 
     out = tmp_path / "ds"
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
@@ -219,7 +220,7 @@ def test_a_lock_file_left_by_a_dead_process_is_taken_over(tmp_path, toy_model):
 
 def test_generate_keeps_its_temporary_files_from_a_run_in_another_folder(tmp_path, toy_model):
     """The stale-temp clean-up only runs under the folder's lock, on that folder."""
-    from semantify.dataset import generate_dataset
+    from semantify.data.generate import generate_dataset
 
     out = tmp_path / "ds"
     generate_dataset(out, toy_model, samples=4, scorer="measure", renderer=None, size=32, shard_size=2)
@@ -239,7 +240,7 @@ def test_training_that_diverges_is_an_error_and_writes_no_bundle(toy_dataset, tm
                      "--epochs", "2", "--lr", "inf")
     one_line_error(result, "--lr")
     assert not out.exists()
-    from semantify.mapper import train_mapper
+    from semantify.mapping.mapper import train_mapper
 
     c = np.random.default_rng(0).normal(size=(64, 3)).astype(np.float32)
     with pytest.raises(InputError, match="training diverged at epoch 1"):
@@ -250,7 +251,7 @@ def test_nan_weights_never_reach_an_obj_or_a_json(tmp_path):
     from safetensors.torch import load_file, save_file
 
     from semantify.apps.export import write_json, write_mesh
-    from semantify.mapper import load_bundle
+    from semantify.mapping.bundle import load_bundle
 
     bundle = tiny_bundle(tmp_path / "b")
     state = load_file(str(bundle / "mapper.safetensors"))
@@ -271,7 +272,8 @@ def test_nan_weights_never_reach_an_obj_or_a_json(tmp_path):
 def test_removing_the_new_folder_copy_leaves_nothing_behind(tmp_path):
     """A failed save (here: NaN weights) leaves neither the bundle nor a temporary folder."""
     from semantify.default_plugins.toy import ToyModel
-    from semantify.mapper import save_bundle, train_mapper
+    from semantify.mapping.bundle import save_bundle
+    from semantify.mapping.mapper import train_mapper
 
     model = ToyModel()
     c = model.spaces["shape"].sampler.sample(np.arange(32), 0)

@@ -174,7 +174,7 @@ def test_a_file_free_third_party_model_is_reported_as_needing_no_files(fresh_plu
     import semantify
     from semantify.commands.models import model_rows
     from semantify.interfaces import CoefficientSpace, MorphableModel
-    from semantify.sampling import ClippedNormal
+    from semantify.models.sampling import ClippedNormal
 
     class Triangle(MorphableModel):
         name = "triangle"

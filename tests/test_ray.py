@@ -32,7 +32,7 @@ def clip(tiny_clip):
 @pytest.fixture(scope="module")
 def local_run(toy_model, clip, tmp_path_factory):
     """The local run every Ray run of these settings must equal, byte for byte."""
-    from semantify.dataset import generate_dataset
+    from semantify.data.generate import generate_dataset
 
     out = tmp_path_factory.mktemp("local") / "ds"
     generate_dataset(out, toy_model, scorer=clip, save_images=True, **SMALL)
@@ -40,7 +40,7 @@ def local_run(toy_model, clip, tmp_path_factory):
 
 
 def ray_engine(**options):
-    from semantify.engines import get_engine
+    from semantify.data.engines import get_engine
 
     return get_engine("ray", **options)
 
@@ -83,7 +83,7 @@ def wait_until(condition, seconds: float = 30.0) -> bool:
 
 
 def test_a_ray_run_writes_the_files_of_a_local_run(ray_cluster, toy_model, clip, local_run, tmp_path):
-    from semantify.dataset import generate_dataset
+    from semantify.data.generate import generate_dataset
 
     seen = []
     generate_dataset(tmp_path / "ray", toy_model, scorer=clip, save_images=True, engine=ray_engine(),
@@ -100,7 +100,7 @@ def test_a_ray_run_writes_the_files_of_a_local_run(ray_cluster, toy_model, clip,
 
 
 def test_a_killed_worker_is_retried_to_the_same_files(ray_cluster, toy_model, clip, local_run, tmp_path):
-    from semantify.dataset import generate_dataset
+    from semantify.data.generate import generate_dataset
 
     killed = []
 
@@ -118,7 +118,8 @@ def test_a_killed_worker_is_retried_to_the_same_files(ray_cluster, toy_model, cl
 
 
 def test_an_interrupted_driver_resumes_to_the_same_files(ray_cluster, toy_model, clip, local_run, tmp_path):
-    from semantify.dataset import generate_dataset, open_dataset
+    from semantify.data.dataset import open_dataset
+    from semantify.data.generate import generate_dataset
 
     out = tmp_path / "ray"
 
@@ -140,7 +141,7 @@ def test_an_interrupted_driver_resumes_to_the_same_files(ray_cluster, toy_model,
 
 def test_a_worker_that_cannot_load_the_model_stops_the_run_with_its_error(ray_cluster, tmp_path, request):
     import semantify
-    from semantify.dataset import generate_dataset
+    from semantify.data.generate import generate_dataset
     from tests.fixtures.modelfiles import write_flame
 
     # the model file is where the driver looks, not where the workers look
@@ -178,7 +179,7 @@ def run_cli(*args, env=None):
 
 def test_anny_on_ray_writes_the_files_of_a_local_run(ray_cluster, tmp_path):
     import semantify
-    from semantify.dataset import generate_dataset
+    from semantify.data.generate import generate_dataset
 
     anny = semantify.get_model("anny")
     settings = {"scorer": "measure", "renderer": None, "samples": 30, "size": 32, "batch_size": 8}

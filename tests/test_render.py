@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from semantify.interfaces import View
 from semantify.render import contact_sheet, model_cameras, parse_views
+from semantify.render.camera import View
 
 SIZE = 96
 

@@ -11,7 +11,7 @@ import pytest
 
 @pytest.fixture(scope="module")
 def small(tmp_path_factory, toy_model):
-    from semantify.dataset import generate_dataset
+    from semantify.data.generate import generate_dataset
 
     return generate_dataset(tmp_path_factory.mktemp("small") / "ds", toy_model, scorer="measure", renderer=None,
                             samples=13, size=32, seed=2, batch_size=4, shard_size=5).path
@@ -20,7 +20,7 @@ def small(tmp_path_factory, toy_model):
 def test_a_column_is_the_shards_arrays_read_one_shard_at_a_time(small, tmp_path):
     import shutil
 
-    from semantify.dataset import open_dataset
+    from semantify.data.dataset import open_dataset
 
     ds = open_dataset(small)
     loaded = {k: [] for k in ("coefficients", "embeddings", "indices")}
@@ -51,7 +51,7 @@ def test_a_column_is_the_shards_arrays_read_one_shard_at_a_time(small, tmp_path)
 def test_a_misplaced_shard_is_refused_when_read_by_column(small, tmp_path):
     import shutil
 
-    from semantify.dataset import open_dataset
+    from semantify.data.dataset import open_dataset
     from semantify.errors import DatasetError
 
     copy = tmp_path / "copy"
@@ -66,13 +66,13 @@ def test_select_and_train_memory_does_not_grow_with_the_embeddings(wide_clip, tm
     two 512-d views: it grows by far less than the embeddings do. (The paper's selection and
     plain regression: the controllable selection and the consistency loss add work that does not
     grow with the samples, measured with the rest by bench/scale.py.)"""
-    import semantify.clusters
-    from semantify.dataset import open_dataset
-    from semantify.fitting import run_selection, run_training
+    import semantify.selection.clusters
+    from semantify.data.dataset import open_dataset
     from semantify.interfaces import DescriptorSet
+    from semantify.pipeline import run_selection, run_training
     from tests.fixtures.scale import write_synthetic_dataset
 
-    monkeypatch.setattr(semantify.clusters, "CLUSTER_SAMPLES", 1000)
+    monkeypatch.setattr(semantify.selection.clusters, "CLUSTER_SAMPLES", 1000)
     words = DescriptorSet("words", ("tall", "short", "fat", "thin", "muscular", "slim"))
 
     def select_and_train(n: int, trace: bool = True):
@@ -103,7 +103,7 @@ def test_select_and_train_memory_does_not_grow_with_the_embeddings(wide_clip, tm
 
 
 def test_clusters_of_a_subsample_label_every_sample_by_its_nearest_centre():
-    from semantify.selection import cluster_samples
+    from semantify.selection.clusters import cluster_samples
 
     rng = np.random.default_rng(0)
     centres = rng.standard_normal((3, 16)) * 4

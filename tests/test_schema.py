@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from semantify.errors import BundleError, DatasetError, DescriptorSetError, InputError, SemantifyError
-from semantify.schema import MAX_JSON_DEPTH, Int, Invalid, List, Obj, Str, parse_json
+from semantify.io.schema import MAX_JSON_DEPTH, Int, Invalid, List, Obj, Str, parse_json
 
 SEMANTIFY = Path(sys.executable).with_name("semantify")
 
@@ -39,7 +39,7 @@ def assert_one_line(result: subprocess.CompletedProcess, *parts: str) -> None:
 @pytest.fixture(scope="module")
 def toy_dataset(tmp_path_factory):
     """Twelve measure-scored toy samples in shards of five (three shard files)."""
-    from semantify.dataset import generate_dataset
+    from semantify.data.generate import generate_dataset
     from semantify.default_plugins.toy import ToyModel
 
     out = tmp_path_factory.mktemp("schema") / "ds"
@@ -97,7 +97,7 @@ def test_deep_nesting_and_nan_are_refused_before_parsing():
 # --------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("key", ["model", "scorer", "space", "sampler", "samples"])
 def test_manifest_missing_a_key_names_file_and_key(toy_dataset, tmp_path, key):
-    from semantify.dataset import open_dataset
+    from semantify.data.dataset import open_dataset
 
     ds = copy_of(toy_dataset, tmp_path)
     edit_json(ds / "manifest.json", lambda m: m.pop(key))
@@ -116,7 +116,7 @@ def test_manifest_missing_a_key_names_file_and_key(toy_dataset, tmp_path, key):
     ("format_version", "1", "format_version must be a whole number such as 1, not '1'"),
 ])
 def test_manifest_with_a_wrong_value_is_one_line(toy_dataset, tmp_path, key, value, expected):
-    from semantify.dataset import open_dataset
+    from semantify.data.dataset import open_dataset
 
     ds = copy_of(toy_dataset, tmp_path)
     edit_json(ds / "manifest.json", lambda m: m.__setitem__(key, value))
@@ -127,7 +127,7 @@ def test_manifest_with_a_wrong_value_is_one_line(toy_dataset, tmp_path, key, val
 
 @pytest.mark.parametrize("damage", [b"\xff\xfe{", b"[" * 5000 + b"]" * 5000, b'{"format": "semantify-dataset", '])
 def test_damaged_manifest_bytes_are_one_line(toy_dataset, tmp_path, damage):
-    from semantify.dataset import open_dataset
+    from semantify.data.dataset import open_dataset
 
     ds = copy_of(toy_dataset, tmp_path)
     (ds / "manifest.json").write_bytes(damage)
@@ -144,7 +144,7 @@ def test_merge_with_shard_size_zero_is_one_line_on_the_command_line(toy_dataset,
 
 
 def test_a_shard_from_a_model_of_another_dimension_is_refused(toy_dataset, tmp_path):
-    from semantify.dataset import merge_datasets, open_dataset
+    from semantify.data.dataset import merge_datasets, open_dataset
 
     ds = copy_of(toy_dataset, tmp_path)
     shard = ds / "shard-00001.npz"
@@ -160,7 +160,7 @@ def test_a_shard_from_a_model_of_another_dimension_is_refused(toy_dataset, tmp_p
 
 
 def test_shard_with_indices_of_another_shard_is_refused(toy_dataset, tmp_path):
-    from semantify.dataset import open_dataset
+    from semantify.data.dataset import open_dataset
 
     ds = copy_of(toy_dataset, tmp_path)
     shutil.copyfile(ds / "shard-00000.npz", ds / "shard-00001.npz")
@@ -170,7 +170,7 @@ def test_shard_with_indices_of_another_shard_is_refused(toy_dataset, tmp_path):
 
 def test_a_manifest_of_a_huge_run_plans_shards_lazily(toy_dataset, tmp_path):
     """1e9 samples in shards of one: len, completeness and the first range cost nothing."""
-    from semantify.dataset import open_dataset, shard_plan
+    from semantify.data.dataset import open_dataset, shard_plan
 
     plan = shard_plan(10**9, 1, (3, 7))
     assert len(plan) == len(range(3, 10**9, 7)) and plan[0] == range(3, 4) and plan.samples == len(plan)
@@ -200,7 +200,7 @@ def test_a_manifest_of_a_huge_run_plans_shards_lazily(toy_dataset, tmp_path):
     ("units", {"tall": 3}, "units.tall must be text"),
 ])
 def test_mapper_json_with_wrong_types_is_one_line(tiny_bundle, tmp_path, key, value, expected):
-    from semantify.mapper import load_bundle
+    from semantify.mapping.bundle import load_bundle
 
     b = copy_of(tiny_bundle, tmp_path)
     edit_json(b / "mapper.json", lambda m: m.__setitem__(key, value))
@@ -219,7 +219,7 @@ def test_mapper_json_with_invalid_utf8_or_deep_nesting_is_one_line(tiny_bundle, 
 def test_a_bundle_with_non_finite_weights_does_not_load(tiny_bundle, tmp_path):
     from safetensors.torch import load_file, save_file
 
-    from semantify.mapper import load_bundle
+    from semantify.mapping.bundle import load_bundle
 
     b = copy_of(tiny_bundle, tmp_path)
     state = load_file(str(b / "mapper.safetensors"))
@@ -231,7 +231,7 @@ def test_a_bundle_with_non_finite_weights_does_not_load(tiny_bundle, tmp_path):
 
 def test_selection_report_with_wrong_types_is_one_line(toy_dataset, tmp_path):
     from semantify.errors import SelectionError
-    from semantify.fitting import read_selection_report
+    from semantify.pipeline import read_selection_report
 
     report = tmp_path / "selection.json"
     report.write_text(json.dumps({"format": "semantify-selection", "format_version": 1, "selected": "tall"}))
@@ -247,8 +247,8 @@ def test_selection_report_with_wrong_types_is_one_line(toy_dataset, tmp_path):
 # --------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("word", ["tall\u200b", "ta\x00ll", "wide\u2028hips", "\u200b"])
 def test_invisible_characters_are_not_descriptor_words(tmp_path, word):
-    from semantify.descriptors import parse_descriptor_list, read_descriptor_file
     from semantify.interfaces import DescriptorSet
+    from semantify.selection.descriptors import parse_descriptor_list, read_descriptor_file
 
     text = tmp_path / "words.txt"
     text.write_text(f"fat\n{word}\n", encoding="utf-8")
@@ -266,7 +266,7 @@ def test_invisible_characters_are_not_descriptor_words(tmp_path, word):
 
 
 def test_a_descriptor_file_may_use_wide_spaces_and_a_bom(tmp_path):
-    from semantify.descriptors import read_descriptor_file
+    from semantify.selection.descriptors import read_descriptor_file
 
     path = tmp_path / "words.txt"
     path.write_text("\ufefffat\nlong\u00a0legs\n", encoding="utf-8")
@@ -274,8 +274,8 @@ def test_a_descriptor_file_may_use_wide_spaces_and_a_bom(tmp_path):
 
 
 def test_one_descriptor_on_the_command_line_is_that_descriptor():
-    from semantify.descriptors import parse_descriptor_list
     from semantify.errors import UnknownNameError
+    from semantify.selection.descriptors import parse_descriptor_list
 
     assert parse_descriptor_list("tall").descriptors == ("tall",)
     assert parse_descriptor_list("long legs").descriptors == ("long legs",)
@@ -288,7 +288,7 @@ def test_one_descriptor_on_the_command_line_is_that_descriptor():
     b'{"descriptors": ["fat"], "variant": {"gender": [1]}}', b"\xff\xfe", b"[" * 9000,
 ])
 def test_damaged_descriptor_json_is_one_line(tmp_path, content):
-    from semantify.descriptors import read_descriptor_file
+    from semantify.selection.descriptors import read_descriptor_file
 
     path = tmp_path / "words.json"
     path.write_bytes(content)
@@ -312,7 +312,7 @@ def test_bad_generate_values_are_one_line_errors(tmp_path, args, part):
 
 
 def test_the_library_refuses_the_same_values(toy_model, tmp_path):
-    from semantify.dataset import generate_dataset
+    from semantify.data.generate import generate_dataset
 
     for kwargs, part in (({"seed": -1}, "--seed"), ({"size": 100000}, "--size"), ({"samples": 10**12}, "--samples")):
         with pytest.raises(InputError, match=part):
@@ -404,7 +404,7 @@ def fuzz(path: Path, read, rng, count: int = 60, error: type[Exception] = Semant
 
 
 def test_mutated_manifests_give_a_dataset_error_or_a_usable_dataset(toy_dataset, tmp_path):
-    from semantify.dataset import open_dataset
+    from semantify.data.dataset import open_dataset
 
     ds = copy_of(toy_dataset, tmp_path)
 
@@ -416,23 +416,22 @@ def test_mutated_manifests_give_a_dataset_error_or_a_usable_dataset(toy_dataset,
 
 
 def test_mutated_mapper_json_gives_a_bundle_error_or_a_working_bundle(tiny_bundle, tmp_path):
-    from semantify.apps.image_to_shape import dataset_facts
-    from semantify.mapper import load_bundle
+    from semantify.mapping.bundle import load_bundle
 
     b = copy_of(tiny_bundle, tmp_path)
 
     def read():
         bundle = load_bundle(b)
         assert np.isfinite(bundle.predict({})).all()
-        dataset_facts(bundle)
+        bundle.dataset_facts()
         bundle.selection  # noqa: B018
 
     assert fuzz(b / "mapper.json", read, np.random.default_rng(2))["refused"] > 10
 
 
 def test_mutated_selection_and_descriptor_files_give_one_line_errors(tmp_path):
-    from semantify.descriptors import read_descriptor_file
-    from semantify.fitting import read_selection_report
+    from semantify.pipeline import read_selection_report
+    from semantify.selection.descriptors import read_descriptor_file
 
     report = tmp_path / "selection.json"
     report.write_text(json.dumps({"format": "semantify-selection", "format_version": 1, "selected": ["tall", "fat"],
@@ -493,7 +492,7 @@ def cut_or_flip(raw: bytes, n: int, rng, header: int = 200) -> bytes:
 
 
 def test_mutated_shards_give_a_dataset_error_or_the_samples(toy_dataset, tmp_path):
-    from semantify.dataset import open_dataset
+    from semantify.data.dataset import open_dataset
 
     ds = copy_of(toy_dataset, tmp_path)
 
@@ -505,7 +504,7 @@ def test_mutated_shards_give_a_dataset_error_or_the_samples(toy_dataset, tmp_pat
 
 
 def test_mutated_bundle_weights_give_a_bundle_error_or_a_working_bundle(tiny_bundle, tmp_path):
-    from semantify.mapper import load_bundle
+    from semantify.mapping.bundle import load_bundle
 
     b = copy_of(tiny_bundle, tmp_path)
 
@@ -517,7 +516,7 @@ def test_mutated_bundle_weights_give_a_bundle_error_or_a_working_bundle(tiny_bun
 
 
 def test_mutated_descriptor_text_files_give_one_line_errors(tmp_path):
-    from semantify.descriptors import read_descriptor_file
+    from semantify.selection.descriptors import read_descriptor_file
 
     path = tmp_path / "words.txt"
     raw = b"fat\nthin  # opposite\n\ntall\nlong legs\n"

@@ -8,18 +8,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from semantify import wordnet
 from semantify.errors import SelectionError
-from semantify.selection import (
+from semantify.selection import wordnet
+from semantify.selection.clusters import choose_clusters, cluster_features, parse_k_range
+from semantify.selection.relations import find_relations
+from semantify.selection.select import (
     assign_clusters,
-    choose_clusters,
-    cluster_features,
     correlation_matrix,
-    find_relations,
     greedy_pick,
     median_threshold,
     meet_count,
-    parse_k_range,
     select_descriptors,
     vote_matrix,
 )

@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from semantify.apps.shapekeys import LOW_SUFFIX, glb_bytes, up_rotation, write_shape_keys
 from semantify.errors import InputError
-from semantify.mapper import load_bundle
-from semantify.shapekeys import LOW_SUFFIX, glb_bytes, up_rotation, write_shape_keys
+from semantify.mapping.bundle import load_bundle
 
 ROOT = Path(__file__).resolve().parent.parent
 ARTIFACTS = ROOT / "test-artifacts"

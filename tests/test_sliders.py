@@ -12,9 +12,10 @@ import numpy as np
 import pytest
 
 from semantify.apps.export import read_mesh_vertices
-from semantify.apps.sliders import SlidersApp, SliderSession
+from semantify.apps.slider_session import SliderSession
+from semantify.apps.sliders import SlidersApp
 from semantify.errors import InputError
-from semantify.mapper import load_bundle
+from semantify.mapping.bundle import load_bundle
 
 ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts"
 

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from semantify.apps.origins import OriginPolicy
-from semantify.apps.sliders import SlidersApp, SliderSession
+from semantify.apps.slider_session import SliderSession
+from semantify.apps.sliders import SlidersApp
 from semantify.errors import InputError
 from tests import test_sliders
 from tests.test_sliders import free_port

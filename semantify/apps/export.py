@@ -21,9 +21,9 @@ from typing import Any
 
 import numpy as np
 
-from semantify.atomic import write_bytes
-from semantify.atomic import write_json as _write_json
 from semantify.errors import InputError
+from semantify.io.atomic import write_bytes
+from semantify.io.atomic import write_json as _write_json
 
 MESH_FORMATS = ("obj", "ply", "glb")
 
@@ -129,11 +129,6 @@ def resolve_coefficients(
             )
         coefficients[index] = float(value)
     return full, coefficients
-
-
-def vertices_for(model: Any, space: str, coefficients: np.ndarray, pose: Any = None) -> np.ndarray:
-    """``(V, 3)`` float32 vertices of ``model`` for one coefficient vector of ``space``."""
-    return model.vertices_array(pose=pose, **{space: np.asarray(coefficients, np.float32)[None]})[0]
 
 
 # --------------------------------------------------------------------------------------------

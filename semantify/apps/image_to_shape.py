@@ -1,9 +1,9 @@
 """Zero-shot image to shape, the app: read photos, fit them, write the results.
 
 The fitting itself (scoring images, the mapper, rendering as the dataset did) is library code
-in :mod:`semantify.recover`; this module reads the photos and writes, per photo, the scores
+in :mod:`semantify.mapping.zero_shot`; this module reads the photos and writes, per photo, the scores
 and coefficients (JSON), the mesh and a photo | render PNG. The names it used to define are
-re-exported from :mod:`semantify.recover` so older imports keep working.
+re-exported from :mod:`semantify.mapping.zero_shot` so older imports keep working.
 """
 
 from __future__ import annotations
@@ -15,28 +15,11 @@ from typing import Any
 
 import numpy as np
 
+from semantify.data.rescore import get_renderer, render_meshes
 from semantify.errors import InputError
-from semantify.recover import (  # noqa: F401 - re-exported: they lived here before semantify.recover
-    ShapeFit,
-    clamp_to_ranges,
-    dataset_facts,
-    facts_margin,
-    facts_renderer,
-    facts_views,
-    fit_images,
-    fit_renders,
-    fit_scores,
-    get_renderer,
-    image_scorer,
-    render_meshes,
-    require_image_bundle,
-    score_images,
-    scorer_size,
-    square_image,
-)
+from semantify.mapping.zero_shot import ShapeFit, fit_images, image_scorer, require_image_bundle
 from semantify.render import DEFAULT_RENDERER
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp", ".tif", ".tiff")
 #: a photo is at most this many pixels (a 12,000 x 8,000 scan), checked before it is decoded
 MAX_IMAGE_PIXELS = 100_000_000
 
@@ -103,7 +86,7 @@ def save_png(path: str | Path, image: np.ndarray, overwrite: bool = False) -> Pa
 
     from PIL import Image
 
-    from semantify.atomic import write_bytes
+    from semantify.io.atomic import write_bytes
 
     buf = io.BytesIO()
     Image.fromarray(np.asarray(image, np.uint8)).save(buf, format="PNG")

@@ -38,7 +38,7 @@ def bundle_title(bundle: Any) -> str:
 class SliderSession:
     """The sliders of one bundle: values -> coefficients -> vertices, with no GUI.
 
-    :param bundle: a loaded :class:`~semantify.mapper.Bundle`
+    :param bundle: a loaded :class:`~semantify.mapping.bundle.Bundle`
     :param pose: one of ``bundle.model.poses`` or ``None``
     :param seed: seeds the random button
     """
@@ -96,7 +96,7 @@ class SliderSession:
             self.vertices = self.model.vertices(pose=self.pose, **{self.space: self._coefs})[0].numpy()
 
     # -- descriptor values ---------------------------------------------------------------
-    def _check_name(self, name: str) -> None:
+    def check_name(self, name: str) -> None:
         if name not in self.ranges:
             raise InputError(
                 f"the bundle has no descriptor {name!r}; its descriptors: " + ", ".join(repr(d) for d in self.descriptors)
@@ -108,14 +108,14 @@ class SliderSession:
 
     def set_value(self, name: str, value: float) -> np.ndarray:
         """Set one descriptor (clamped to its slider range); returns the new vertices."""
-        self._check_name(name)
+        self.check_name(name)
         self.values[name] = self.clamp(name, value)
         self._predict()
         return self.vertices
 
     def set_values(self, values: Mapping[str, float]) -> np.ndarray:
         for name in values:
-            self._check_name(name)
+            self.check_name(name)
         for name, value in values.items():
             self.values[name] = self.clamp(name, value)
         self._predict()
@@ -179,7 +179,7 @@ class SliderSession:
     def fit_values_to_mesh(self, steps: int = 100, lr: float = 0.1) -> float:
         """Descriptor values (within their ranges) whose mesh is closest to the current one,
         warm-started from the current values. Returns the remaining error in mm."""
-        from semantify.evaluation import fit_descriptors
+        from semantify.evaluation.evaluate import fit_descriptors
 
         start = np.array([self.values[d] for d in self.descriptors], np.float32)
         result = fit_descriptors(self.bundle, self.vertices[None], pose=self.pose, start=start,
@@ -207,7 +207,7 @@ class SliderSession:
         """Start from a photo's zero-shot fit (CLIP bundles); returns the photo's raw scores.
         ``name`` labels file bytes in error messages."""
         from semantify.apps.image_to_shape import load_image
-        from semantify.recover import fit_images, image_scorer
+        from semantify.mapping.zero_shot import fit_images, image_scorer
 
         photo = image if isinstance(image, np.ndarray) else load_image(image, name=name)
         if scorer is None:  # built once (CLIP weights take seconds to load), kept for the next photo

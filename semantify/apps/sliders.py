@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from semantify.apps.origins import OriginPolicy, origin_checked
-from semantify.apps.slider_session import SliderSession, bundle_title  # noqa: F401 - bundle_title: re-exported
+from semantify.apps.slider_session import SliderSession
 from semantify.errors import InputError
 
 MESH_COLOR = (205, 170, 150)
@@ -255,7 +255,7 @@ class SlidersApp:
         """Move a descriptor slider as a user would (its callbacks run; the mesh updates)."""
         name = self._name(bundle)
         session = self.sessions[name]
-        session._check_name(descriptor)
+        session.check_name(descriptor)
         value = session.clamp(descriptor, value)
         handle = self._controls[name].sliders.get(descriptor)
         if handle is None:  # not started: update the state only
@@ -296,7 +296,7 @@ class SlidersApp:
         return name == getattr(self, "_shown", self.names[0])
 
     def _build_scene(self) -> None:
-        from semantify.interfaces import View, frame_cameras
+        from semantify.render.camera import View, frame_cameras
 
         scene = self.server.scene
         first = self.sessions[self.names[0]].model
@@ -332,7 +332,6 @@ class SlidersApp:
 
     # -- GUI -----------------------------------------------------------------------------
     def _build_gui(self) -> None:
-        from semantify.evaluation import is_image_bundle
 
         gui = self.server.gui
         gui.configure_theme(control_width="large")
@@ -392,8 +391,8 @@ class SlidersApp:
                 save.on_click(lambda _e, n=name: self._save(n))
                 upload = gui.add_upload_button(
                     "start from a photo", icon="photo", mime_type="image/*",
-                    disabled=not is_image_bundle(s.bundle),
-                    hint="zero-shot fit of a photo (CLIP bundles)" if is_image_bundle(s.bundle)
+                    disabled=not s.bundle.needs_images,
+                    hint="zero-shot fit of a photo (CLIP bundles)" if s.bundle.needs_images
                     else "needs a bundle trained on CLIP scores",
                 )
                 upload.on_upload(lambda _e, n=name, u=upload: self._photo(n, u.value))
@@ -546,7 +545,7 @@ def serve(
     """
     import torch
 
-    from semantify.bundle import load_bundle
+    from semantify.mapping.bundle import load_bundle
 
     if torch_threads is not None:
         torch.set_num_threads(int(torch_threads))

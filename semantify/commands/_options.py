@@ -1,6 +1,6 @@
 """Option definitions shared by ``semantify generate`` and commands that generate first
 (``fit-model``): reuse these ``Annotated`` aliases so the flags, defaults and help stay the same,
-then call :func:`semantify.dataset.generate` with the values (see :func:`generate_kwargs`).
+then call :func:`semantify.data.generate.generate` with the values (see :func:`generate_kwargs`).
 
 Not a command module (its name starts with ``_``), so the CLI does not register it.
 """
@@ -90,7 +90,7 @@ def generate_kwargs(
     *, plugin: str, space: str | None = None, gender: str | None = None, model_path: str | None = None,
     model_option: list[str] | None = None, **rest: Any
 ) -> dict[str, Any]:
-    """Keyword arguments for :func:`semantify.dataset.generate` from the CLI's values
+    """Keyword arguments for :func:`semantify.data.generate.generate` from the CLI's values
     (model options such as ``gender`` are passed to the model only when given)."""
     options = model_options(plugin, model_option, gender)
     return {"plugin": plugin, "space": space, "model_path": model_path, "model_options": options, **rest}

@@ -15,7 +15,7 @@ ModelPathOpt = Annotated[
 
 
 def _load(bundle: Path, model_path: Path | None):
-    from semantify.bundle import load_bundle
+    from semantify.mapping.bundle import load_bundle
 
     return load_bundle(bundle, model_path=model_path)
 
@@ -133,7 +133,7 @@ def _export_shape_keys(b, out: Path, both_directions: bool, samples: int, seed: 
     from rich.progress import Progress
     from rich.table import Table
 
-    from semantify.shapekeys import write_shape_keys
+    from semantify.apps.shapekeys import write_shape_keys
 
     with Progress(transient=True) as bar:
         task = bar.add_task("fitting shape keys", total=None)
@@ -174,9 +174,9 @@ def evaluate_command(
     from rich.progress import Progress
 
     from semantify.commands._options import table_console
-    from semantify.evaluation import evaluate_bundle
-    from semantify.evaluation_files import summary_rows, write_report
-    from semantify.folders import check_replaceable
+    from semantify.evaluation.evaluate import evaluate_bundle
+    from semantify.evaluation.report import summary_rows, write_report
+    from semantify.io.folders import check_replaceable
 
     out = out if out is not None else Path(bundle) / "evaluation"
     check_replaceable(out, "evaluation", "evaluate --out")  # before the evaluation runs, not after

@@ -65,8 +65,8 @@ def generate_command(
 
     Run it again with the same arguments to resume a run that stopped.
     """
-    from semantify.dataset import parse_shard
-    from semantify.generation import generate
+    from semantify.data.dataset import parse_shard
+    from semantify.data.generate import generate
 
     kwargs = generate_kwargs(
         plugin=plugin, space=space, gender=gender, model_option=model_option, model_path=model_path,
@@ -89,7 +89,7 @@ def merge_command(
     out: OutOpt,
 ) -> None:
     """Join dataset parts made separately (e.g. on several machines) into one folder."""
-    from semantify.dataset import merge_datasets
+    from semantify.data.dataset import merge_datasets
 
     ds = merge_datasets(sources, out)
     if ds.complete:

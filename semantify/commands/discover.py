@@ -8,8 +8,8 @@ from typing import Annotated
 import typer
 
 from semantify.commands.fit import KRangeOpt, NumOpt, WordnetOpt
-from semantify.discover import DEFAULT_CANDIDATES, DEFAULT_MIN_SPREAD, WORDNET_ADJECTIVES
-from semantify.fitting import SELECTION_DEFAULTS
+from semantify.pipeline import SELECTION_DEFAULTS
+from semantify.selection.discover import DEFAULT_CANDIDATES, DEFAULT_MIN_SPREAD, WORDNET_ADJECTIVES
 
 
 def discover_command(
@@ -36,9 +36,9 @@ def discover_command(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
     from rich.table import Table
 
-    from semantify.dataset import open_dataset
-    from semantify.discover import check_open_vocabulary, discover, load_vocabulary, write_discovery
+    from semantify.data.dataset import open_dataset
     from semantify.errors import InputError
+    from semantify.selection.discover import check_open_vocabulary, discover, load_vocabulary, write_discovery
 
     ds = open_dataset(dataset)
     check_open_vocabulary(ds)  # before the vocabulary and the scorer are loaded

@@ -1,6 +1,6 @@
 """``semantify select``, ``semantify train`` and ``semantify fit-model`` (generate + select + train).
 
-The pipeline itself is a library (:mod:`semantify.fitting`); the commands only parse options,
+The pipeline itself is a library (:mod:`semantify.pipeline`); the commands only parse options,
 show progress and print what happened.
 """
 
@@ -38,7 +38,8 @@ from semantify.commands._options import (
     sample_progress,
 )
 from semantify.errors import InputError
-from semantify.fitting import (
+from semantify.mapping.mapper import check_training_settings
+from semantify.pipeline import (
     FIT_BATCH_SIZE,
     FIT_EPOCHS,
     FIT_LR,
@@ -56,10 +57,9 @@ from semantify.fitting import (
     run_selection,
     run_training,
 )
-from semantify.mapper import check_training_settings
 
 if TYPE_CHECKING:  # pragma: no cover
-    from semantify.selection import SelectionResult
+    from semantify.selection.select import SelectionResult
 
 PANEL_SELECT = "Selection"
 PANEL_TRAIN = "Training"
@@ -178,7 +178,7 @@ def _train_progress(epochs: int):
 
 
 def _print_metrics(path: Path, metrics: dict[str, Any]) -> None:
-    from semantify.mapper import load_bundle
+    from semantify.mapping.bundle import load_bundle
 
     bundle = load_bundle(path)
     reach = (bundle.meta.get("honest") or {}).get("reach") or {}
@@ -211,7 +211,7 @@ def select_command(
 ) -> None:
     """Choose a few descriptors that cover the dataset's shapes and that the model can move independently
     (--selection paper: the paper's least-entangled pick)."""
-    from semantify.dataset import open_dataset
+    from semantify.data.dataset import open_dataset
 
     check_method(method)
     ds = open_dataset(dataset, model_path=model_path)
@@ -240,7 +240,7 @@ def train_command(
 ) -> None:
     """Train the mapper (descriptor scores -> coefficients) on the descriptors given, and write a bundle.
     The paper's epochs, batch size and learning rate by default."""
-    from semantify.dataset import open_dataset
+    from semantify.data.dataset import open_dataset
 
     ds = open_dataset(dataset, model_path=model_path)
     dset = resolve_descriptors(ds, descriptors)

@@ -54,7 +54,7 @@ def models_command(
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON for scripts.")] = False,
 ) -> None:
     """Show, for each registered model, whether its files were found and where (or what is missing)."""
-    from semantify.modelpaths import search_dirs
+    from semantify.models.paths import search_dirs
 
     rows = model_rows(model_path)
     if as_json:

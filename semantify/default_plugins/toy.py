@@ -22,7 +22,7 @@ import numpy as np
 from semantify.errors import InputError
 from semantify.hookspecs import hookimpl
 from semantify.interfaces import CoefficientSpace, MorphableModel
-from semantify.sampling import ClippedNormal
+from semantify.models.sampling import ClippedNormal
 
 HEIGHT = 1.7
 RADIUS = 0.22

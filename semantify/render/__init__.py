@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -109,33 +109,29 @@ def vertex_batch(vertices):
 
 
 def parse_views(views: Sequence[View | str] | str) -> list[View]:
-    """``"front,side"``, ``["front", "30:10"]`` or View objects, as a list of :class:`View`."""
+    """``"front,side"``, ``["front", "30:10"]``, View objects or their JSON records
+    (``{"name", "azimuth", "elevation"}``, as a manifest stores them), as a list of :class:`View`."""
     if isinstance(views, str):
         return View.parse_list(views)
-    out = [v if isinstance(v, View) else View.parse(str(v)) for v in views]
+    out = [_one_view(v) for v in views]
     if not out:
         return View.parse_list([])
     return out
 
 
-def vertex_normals_np(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals of ``(B, V, 3)`` vertices (numpy)."""
-    v = np.asarray(vertices, np.float32)
-    tri = v[:, faces]  # (B, F, 3, 3)
-    fn = np.cross(tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0])
-    vn = np.zeros_like(v)
-    for k in range(3):
-        for b in range(v.shape[0]):
-            np.add.at(vn[b], faces[:, k], fn[b])
-    norm = np.linalg.norm(vn, axis=-1, keepdims=True)
-    return vn / np.maximum(norm, 1e-12)
+def _one_view(view: Any) -> View:
+    if isinstance(view, View):
+        return view
+    if isinstance(view, dict):
+        return View(str(view.get("name", "view")), float(view.get("azimuth", 0.0)), float(view.get("elevation", 0.0)))
+    return View.parse(str(view))
 
 
 def save_png(path: str | Path, image: np.ndarray) -> Path:
     """Write an ``(H, W, 3)`` uint8 image atomically (temp name, then rename)."""
     from PIL import Image
 
-    from semantify.atomic import atomic_path
+    from semantify.io.atomic import atomic_path
 
     path = Path(path)
     with atomic_path(path) as tmp:

@@ -21,8 +21,9 @@ from typing import Any
 import numpy as np
 
 from semantify.errors import RendererError
-from semantify.interfaces import Camera, Renderer
+from semantify.interfaces import Renderer
 from semantify.render import AMBIENT, DEFAULT_BACKGROUND, DEFAULT_COLOR, FILL_LIGHT, KEY_LIGHT, vertex_batch
+from semantify.render.camera import Camera
 
 PLATFORMS = ("egl", "osmesa")
 _PROBE = (

@@ -75,11 +75,6 @@ def cached_weights(model_name: str, tag: str) -> str | None:
     return str(local) if local.is_file() else None
 
 
-def file_id(path: str | Path) -> str:
-    """``sha256:`` + the first 16 hex digits of a file's hash (identifies weights in manifests)."""
-    return "sha256:" + clip_weights.sha256_of(path)[:16]
-
-
 def offline_advice(model_name: str, tag: str) -> str:
     """Which file to copy for ``(model, tag)``, where a connected machine caches it, how to pass it."""
     source = clip_weights.source_of(model_name, tag)
@@ -191,7 +186,7 @@ class ClipScorer(Scorer):
             path = Path(arg).expanduser()
             if not path.is_file():
                 raise ScorerError(f"CLIP model config {path} does not exist; pass an open_clip model name or a config JSON")
-            from semantify.schema import read_json
+            from semantify.io.schema import read_json
 
             cfg = read_json(path, ScorerError, "pass a valid open_clip model config JSON", "CLIP model config")
             if isinstance(cfg, dict) and "model_cfg" in cfg:

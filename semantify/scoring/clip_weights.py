@@ -141,7 +141,7 @@ def _read_hf_config(folder: Path) -> dict[str, Any] | None:
     path = folder / HF_CONFIG
     if not path.is_file():
         return None
-    from semantify.schema import read_json
+    from semantify.io.schema import read_json
 
     cfg = read_json(path, ScorerError, "copy it again from the same snapshot or delete it", "open_clip config")
     if not isinstance(cfg, dict) or not isinstance(cfg.get("model_cfg"), dict):

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from semantify.errors import ScorerError
-from semantify.safepickle import Allowed, Rebuilt, RestrictedUnpickler
+from semantify.models.unpickler import Allowed, Rebuilt, RestrictedUnpickler
 
 #: entries of OpenAI's TorchScript state dicts that are not weights of open_clip's model
 TORCHSCRIPT_EXTRAS = ("input_resolution", "context_length", "vocab_size")
@@ -66,7 +66,7 @@ def _rebuild_tensor(storage, offset, size, stride, *_ignored):
 class _ArchiveUnpickler(RestrictedUnpickler):
     """Rebuilds only records, tensor references and builtin containers; refuses anything else.
 
-    It is :class:`semantify.safepickle.RestrictedUnpickler`: calls only on the builders below,
+    It is :class:`semantify.models.unpickler.RestrictedUnpickler`: calls only on the builders below,
     BUILD only on records it made, a memo that cannot be made to allocate."""
 
     _BUILDERS = {

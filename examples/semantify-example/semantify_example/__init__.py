@@ -7,7 +7,7 @@ import dataclasses
 from importlib import resources
 
 import semantify
-from semantify.descriptors import read_descriptor_file
+from semantify.selection.descriptors import read_descriptor_file
 
 
 @semantify.hookimpl

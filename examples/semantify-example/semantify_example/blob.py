@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from semantify.interfaces import CoefficientSpace, MorphableModel
-from semantify.sampling import ClippedNormal
+from semantify.models.sampling import ClippedNormal
 
 
 def icosphere(subdivisions: int = 3) -> tuple[np.ndarray, np.ndarray]:

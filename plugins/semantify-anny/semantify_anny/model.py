@@ -22,8 +22,8 @@ import numpy as np
 
 from semantify.errors import InputError
 from semantify.interfaces import CoefficientSpace, DescriptorSet, MorphableModel
-from semantify.lbs import reject_options
-from semantify.sampling import Uniform
+from semantify.models.lbs import reject_options
+from semantify.models.sampling import Uniform
 
 LABELS = ("gender", "age", "muscle", "weight", "height", "proportions")
 

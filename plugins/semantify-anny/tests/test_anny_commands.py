@@ -57,7 +57,7 @@ def anny_bundle(anny_dataset, anny_selection, tmp_path_factory):
 
 
 def test_generate_measures_anny_bodies_in_metres(anny_dataset):
-    from semantify.dataset import open_dataset
+    from semantify.data.dataset import open_dataset
 
     ds = open_dataset(anny_dataset)
     assert ds.num_samples == 60 and ds.space == "phenotype"
@@ -77,7 +77,7 @@ def test_select_keeps_descriptors_anny_can_move_independently(anny_selection):
 
 
 def test_train_writes_a_bounded_bundle_with_units_and_real_random_bodies(anny_bundle):
-    from semantify.mapper import load_bundle
+    from semantify.mapping.bundle import load_bundle
 
     bundle = load_bundle(anny_bundle)
     low, high = bundle.bounds
@@ -116,7 +116,7 @@ def test_evaluate_an_anny_bundle_runs_expressiveness_and_fidelity(anny_bundle, t
 
 def test_export_an_anny_body_and_refuse_a_coefficient_outside_its_bounds(anny_bundle, tmp_path):
     from semantify.apps.export import read_mesh_vertices
-    from semantify.mapper import load_bundle
+    from semantify.mapping.bundle import load_bundle
 
     bundle = load_bundle(anny_bundle)
     name = bundle.descriptors[0]
@@ -142,7 +142,7 @@ def test_image_to_shape_on_a_measure_bundle_explains_why_not(anny_bundle, tmp_pa
 
 def test_image_to_shape_on_an_anny_clip_bundle(tiny_clip, tmp_path):
     import semantify
-    from semantify.recover import render_meshes
+    from semantify.data.rescore import render_meshes
 
     run = tmp_path / "clip"
     ok(run_cli("fit-model", "--plugin", "anny", "--scorer", "clip", "--clip-model", tiny_clip.model,
@@ -169,7 +169,7 @@ def free_port() -> int:
 
 def test_sliders_both_tabs_on_anny(anny_bundle):
     from semantify.apps.sliders import SlidersApp
-    from semantify.mapper import load_bundle
+    from semantify.mapping.bundle import load_bundle
 
     bundle = load_bundle(anny_bundle)
     app = SlidersApp([bundle], port=free_port()).start()

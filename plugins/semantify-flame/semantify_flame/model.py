@@ -1,4 +1,4 @@
-"""FLAME as an :class:`~semantify.lbs.LBSModel`, read with :mod:`semantify.modelfiles`.
+"""FLAME as an :class:`~semantify.models.lbs.LBSModel`, read with :mod:`semantify.models.files`.
 
 Files: ``flame2023.pkl`` or ``generic_model.pkl`` (gender ``generic``), ``male_model.pkl``,
 ``female_model.pkl``; in the folder or in ``flame/``, ``models/flame/``, ``FLAME2020/``,
@@ -15,7 +15,9 @@ import numpy as np
 
 from semantify.errors import InputError, ModelFileError, ModelFilesNotFoundError
 from semantify.interfaces import CoefficientSpace
-from semantify.lbs import (
+from semantify.models.arrays import dense
+from semantify.models.files import file_hash, load_model_file
+from semantify.models.lbs import (
     LBS_KEYS,
     LBSModel,
     check_joint_count,
@@ -24,8 +26,7 @@ from semantify.lbs import (
     shape_expression_spaces,
     take_components,
 )
-from semantify.modelfiles import dense, file_hash, load_model_file
-from semantify.modelpaths import FileStatus, locate
+from semantify.models.paths import FileStatus, locate
 
 GENDERS = ("generic", "male", "female")
 NUM_SHAPE_IN_FILE = 300

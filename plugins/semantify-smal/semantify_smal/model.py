@@ -1,4 +1,4 @@
-"""SMAL as an :class:`~semantify.lbs.LBSModel`, read with :mod:`semantify.modelfiles`.
+"""SMAL as an :class:`~semantify.models.lbs.LBSModel`, read with :mod:`semantify.models.files`.
 
 Files: ``smal_CVPR2017.pkl`` (the model: 41 shape components, 33 joints) and, beside it,
 ``smal_CVPR2017_data.pkl`` (``cluster_means`` (5, 41) and ``cluster_cov`` (5, 41, 41): the
@@ -24,10 +24,18 @@ import numpy as np
 
 from semantify.errors import InputError, ModelFileError, ModelFilesNotFoundError
 from semantify.interfaces import CoefficientSpace
-from semantify.lbs import LBS_KEYS, LBSModel, check_joint_count, reject_options, require_keys, take_components
-from semantify.modelfiles import dense, file_hash, load_model_file
-from semantify.modelpaths import FileStatus, locate
-from semantify.sampling import ClippedNormal, GaussianFamilies
+from semantify.models.arrays import dense
+from semantify.models.files import file_hash, load_model_file
+from semantify.models.lbs import (
+    LBS_KEYS,
+    LBSModel,
+    check_joint_count,
+    reject_options,
+    require_keys,
+    take_components,
+)
+from semantify.models.paths import FileStatus, locate
+from semantify.models.sampling import ClippedNormal, GaussianFamilies
 
 FAMILIES = ("cat", "dog", "horse", "cow", "hippo")
 ALIASES = {"cats": "cat", "big cat": "cat", "felidae": "cat", "dogs": "dog", "canidae": "dog", "horses": "horse",

@@ -1,4 +1,4 @@
-"""SMPL and SMPL-X as :class:`~semantify.lbs.LBSModel` s, read with :mod:`semantify.modelfiles`.
+"""SMPL and SMPL-X as :class:`~semantify.models.lbs.LBSModel` s, read with :mod:`semantify.models.files`.
 
 Files (any of these names, in the folder or in the ``smplx`` package layout ``smpl/``,
 ``smplx/``, ``models/smpl/``, ``models/smplx/``):
@@ -20,7 +20,9 @@ import numpy as np
 
 from semantify.errors import InputError
 from semantify.interfaces import CoefficientSpace
-from semantify.lbs import (
+from semantify.models.arrays import dense
+from semantify.models.files import file_hash, load_model_file
+from semantify.models.lbs import (
     LBS_KEYS,
     LBSModel,
     a_pose,
@@ -30,9 +32,8 @@ from semantify.lbs import (
     shape_expression_spaces,
     take_components,
 )
-from semantify.modelfiles import dense, file_hash, load_model_file
-from semantify.modelpaths import FileStatus, locate
-from semantify.sampling import ClippedNormal
+from semantify.models.paths import FileStatus, locate
+from semantify.models.sampling import ClippedNormal
 
 GENDERS = ("neutral", "male", "female")
 _SHORT = {"neutral": "neutral", "male": "m", "female": "f"}

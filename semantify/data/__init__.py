@@ -1,0 +1,1 @@
+"""The dataset stage: generate (write), read and merge, shards, re-scoring, engines."""

@@ -1,0 +1,86 @@
+"""The work of one batch, the same in every engine: sample, then score as
+:mod:`semantify.data.rescore` does (vertices -> render -> embed).
+
+:class:`BatchWork` holds a model, a renderer and a scorer (given as objects by the local engine,
+rebuilt from a :class:`~semantify.data.engines.Job`'s references in a Ray worker) and the fixed
+cameras. A batch can also be done in two halves on two workers: :meth:`BatchWork.render` on a
+CPU worker, then :meth:`BatchWork.score` on a scorer worker (which may hold a GPU).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from semantify.data.engines.base import Job
+
+
+class BatchWork:
+    """Computes batches of one run: samples coefficients, then scores them with a
+    :class:`~semantify.data.rescore.MeshScorer` (the one path from coefficients to embeddings).
+    ``renderer``/``scorer`` may be None for a half that does not need them (a render-only or
+    score-only worker)."""
+
+    def __init__(self, job: Job, model: Any, renderer: Any, scorer: Any):
+        from semantify.data.rescore import MeshScorer
+
+        self.job, self.model, self.renderer, self.scorer = job, model, renderer, scorer
+        self.mesh = MeshScorer(model, job.space, scorer, views=job.views, size=job.size, renderer=renderer,
+                               margin=job.margin, needs_images=job.needs_images)
+        self.sampler = model.spaces[job.space].sampler
+
+    @classmethod
+    def from_job(cls, job: Job, render: bool = True, score: bool = True) -> BatchWork:
+        """Rebuild what the job names (model, and the renderer and/or scorer a half needs)."""
+        from semantify.plugins import rebuild
+
+        model = rebuild("model", job.model, model_path=job.model_path)
+        renderer = rebuild("renderer", job.renderer) if render and job.renderer is not None else None
+        scorer = rebuild("scorer", job.scorer, model=model) if score else None
+        return cls(job, model, renderer, scorer)
+
+    def close(self) -> None:
+        if self.renderer is not None:
+            self.renderer.close()
+
+    def render(self, indices: np.ndarray) -> dict[str, Any]:
+        """Coefficients, vertices and (when the scorer or the driver needs them) images."""
+        indices = np.asarray(indices, np.int64)
+        coeffs = self.sampler.sample(indices, self.job.seed).astype(np.float32)
+        verts = self.mesh.vertices(coeffs)
+        wants = self.job.wants_images(indices)
+        needs_images = self.job.needs_images
+        images = self.mesh.render(verts) if needs_images or wants else None
+        return {"indices": indices, "coefficients": coeffs, "vertices": None if needs_images else verts,
+                "images": images, "return_images": wants}
+
+    def score(self, rendered: dict[str, Any]) -> dict[str, Any]:
+        """The embeddings of a rendered batch; what the driver keeps of it."""
+        emb = self.mesh.embed(vertices=rendered["vertices"], images=rendered["images"])
+        return {
+            "indices": rendered["indices"],
+            "coefficients": rendered["coefficients"],
+            "embeddings": emb,
+            "images": rendered["images"] if rendered["return_images"] else None,
+        }
+
+    def batch(self, indices: np.ndarray) -> dict[str, Any]:
+        return self.score(self.render(indices))
+
+
+def assemble(shard: range, batches: list[dict[str, Any]]):
+    """A :class:`~semantify.data.engines.ShardResult` from a shard's batch results (in order)."""
+    from semantify.data.engines.base import ShardResult
+
+    images: dict[int, np.ndarray] = {}
+    for b in batches:
+        if b["images"] is not None:
+            for j, index in enumerate(b["indices"]):
+                images[int(index)] = b["images"][j]
+    return ShardResult(
+        shard,
+        np.concatenate([b["coefficients"] for b in batches]),
+        np.concatenate([b["embeddings"] for b in batches]),
+        images,
+    )

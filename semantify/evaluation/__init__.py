@@ -1,0 +1,1 @@
+"""The evaluation stage: coverage, expressiveness, slider fidelity, the report."""

@@ -1,0 +1,1 @@
+"""Files on disk: atomic writes, output folders, the JSON schema layer."""

@@ -1,0 +1,198 @@
+"""Atomic writes: a file or folder appears whole under its name or not at all.
+
+Everything Semantify writes goes to a temporary name in the destination folder first and is
+then renamed over the final name (``os.replace``), so a crash or a kill leaves no half-written
+file under a name a user or a resumed run would trust. Every temporary name has one pattern,
+``.<name>.tmp-<pid>-<random>`` (:func:`temp_path`), which is what :func:`remove_stale_temps`
+recognises and removes when a run resumes in a folder a killed run left.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import errno
+import json
+import os
+import secrets
+import shutil
+import sys
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from semantify.errors import InputError
+
+#: what every temporary name contains (after a leading dot and the final name)
+TEMP_MARK = ".tmp-"
+#: what a folder set aside during a replacement contains (never a temporary name: see replace_dir)
+ASIDE = ".old-"
+
+
+def current_umask() -> int:
+    """The process's umask, read without changing it where the system tells it (Linux)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def as_umask_allows(path: Path, folder: bool = False) -> None:
+    """Give a file (0666) or folder (0777) made by ``mkstemp``/``mkdtemp`` (0600/0700) the mode a
+    plain ``open``/``mkdir`` would give it under the user's umask."""
+    os.chmod(path, (0o777 if folder else 0o666) & ~current_umask())
+
+
+def temp_path(path: str | Path) -> Path:
+    """A temporary name beside ``path``, unique to this process and call."""
+    path = Path(path)
+    return path.with_name(f".{path.name}{TEMP_MARK}{os.getpid()}-{secrets.token_hex(4)}")
+
+
+def is_temp(name: str) -> bool:
+    """Whether a file name is one of :func:`temp_path`'s (or :func:`temp_dir`'s)."""
+    return name.startswith(".") and TEMP_MARK in name
+
+
+def check_new(path: Path, overwrite: bool) -> None:
+    if path.is_dir():  # writing a file never replaces a folder
+        raise InputError(f"{str(path)!r} is a folder; give a file name, e.g. {str(path / ('out' + path.suffix))!r}")
+    if path.exists() and not overwrite:
+        raise InputError(f"{str(path)!r} already exists; choose another name or pass --force to replace it")
+
+
+@contextmanager
+def atomic_path(path: str | Path, overwrite: bool = True) -> Iterator[Path]:
+    """Yield a temporary path to write to; on success it replaces ``path``, on error it is removed.
+
+    For writers that want a file name (``np.savez``, ``PIL.Image.save`` with ``format=``,
+    ``matplotlib``'s ``savefig`` with ``format=``): the temporary name has no useful suffix.
+    """
+    path = Path(path).expanduser()
+    check_new(path, overwrite)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temp_path(path)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def write_bytes(path: str | Path, data: bytes, overwrite: bool = True) -> Path:
+    """Write ``data`` to ``path`` atomically; an existing file is an :class:`InputError` unless ``overwrite``."""
+    path = Path(path).expanduser()
+    with atomic_path(path, overwrite) as tmp:
+        tmp.write_bytes(data)
+    return path
+
+
+def write_text(path: str | Path, text: str, overwrite: bool = True) -> Path:
+    """Write UTF-8 ``text`` to ``path`` atomically."""
+    return write_bytes(path, text.encode("utf-8"), overwrite)
+
+
+def write_json(path: str | Path, document: Any, overwrite: bool = True, ensure_ascii: bool = False) -> Path:
+    """Write a JSON document (indented, one final newline) atomically; NaN or infinity, which
+    JSON lacks, is an :class:`InputError` and nothing is written."""
+    try:
+        text = json.dumps(document, indent=2, ensure_ascii=ensure_ascii, allow_nan=False) + "\n"
+    except ValueError:
+        raise InputError(f"{str(path)!r} would hold NaN or infinite numbers, which are not JSON; nothing was written") from None
+    return write_text(path, text, overwrite)
+
+
+def copy_file(src: str | Path, dst: str | Path) -> Path:
+    """Copy ``src`` to ``dst`` atomically (replacing ``dst``)."""
+    with atomic_path(dst) as tmp:
+        shutil.copyfile(src, tmp)
+    return Path(dst)
+
+
+def temp_dir(final: str | Path) -> Path:
+    """A new empty folder beside ``final`` with a temporary name, to fill and then :func:`replace_dir`."""
+    final = Path(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}{TEMP_MARK}{os.getpid()}-", dir=final.parent))
+    as_umask_allows(tmp, folder=True)  # mkdtemp makes 0700; the folder is as any other the user makes
+    return tmp
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths atomically (Linux renameat2 RENAME_EXCHANGE); False where unsupported."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    if renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.EINVAL, errno.ENOSYS, errno.EOPNOTSUPP, errno.EXDEV):
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
+def aside_paths(final: Path) -> list[Path]:
+    return sorted(final.parent.glob(f".{final.name}{ASIDE}*")) if final.parent.is_dir() else []
+
+
+def replace_dir(tmp: Path, final: Path) -> None:
+    """Move the finished folder ``tmp`` to ``final``; an old ``final`` is replaced without a moment
+    when the path is missing: in one atomic exchange where the file system has it (Linux
+    ``renameat2(RENAME_EXCHANGE)``); elsewhere the old folder is renamed aside (``.NAME.old-PID``,
+    not a temporary name, so no clean-up deletes it), the new one renamed in, and the old one
+    deleted. A run killed between those two renames leaves the old folder aside, and
+    :func:`semantify.io.folders.recover` puts it back."""
+    tmp, final = Path(tmp), Path(final)
+    if not final.exists():
+        os.replace(tmp, final)
+    elif _exchange(tmp, final):  # final now holds the new folder, tmp the old one
+        shutil.rmtree(tmp, ignore_errors=True)
+    else:
+        aside = final.with_name(f".{final.name}{ASIDE}{os.getpid()}")
+        os.replace(final, aside)
+        os.replace(tmp, final)
+    for old in aside_paths(final):  # this one, and any a killed run left
+        shutil.rmtree(old, ignore_errors=True)
+
+
+@contextmanager
+def atomic_dir(final: str | Path) -> Iterator[Path]:
+    """Yield a temporary folder to fill; on success it replaces ``final``, on error it is removed."""
+    final = Path(final)
+    tmp = temp_dir(final)
+    try:
+        yield tmp
+        replace_dir(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def remove_stale_temps(folder: str | Path) -> list[Path]:
+    """Remove what writes that never finished left in ``folder`` (files and folders with a
+    temporary name); returns what was removed. Call it only on a folder one run owns."""
+    removed = []
+    folder = Path(folder)
+    if not folder.is_dir():
+        return removed
+    for p in folder.iterdir():
+        if is_temp(p.name):
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p, ignore_errors=True)
+            else:
+                p.unlink(missing_ok=True)
+            removed.append(p)
+    return removed

@@ -1,0 +1,1 @@
+"""The mapping stage: the mapper, its training, the bundle, zero-shot fitting."""

@@ -1,0 +1,210 @@
+"""Consistency training: the mapper's meshes, scored again, give back the values asked for.
+
+Plain regression (the paper) fits the mapper to the dataset's samples only. When the
+descriptors correlate, the samples lie along a narrow band of the slider box, and one slider
+moved with the others held leaves that band: there the network extrapolates, and the mesh it
+makes scores something else (on Anny, a smaller volume at the same girths made a larger body).
+
+The consistency loss asks, on settings drawn uniformly over the whole slider box, that the
+scores of the predicted coefficients equal the requested ones (errors in units of each
+slider's range)::
+
+    loss = mse(regression on the samples)
+         + weight * mean(((score(mapper(s)) - s) / range) ** 2)        s ~ U(slider box)
+         + prior * mean(((mapper(s) - mean) / std) ** 2)
+
+``score`` is a :class:`~semantify.selection.surrogate.Surrogate` learnt from the dataset (coefficients ->
+scores) or any differentiable ``(B, D) -> (B, K)`` torch function, e.g. the model's vertices
+through :func:`semantify.scoring.measure.measure_torch`. The regression term and the small
+prior choose, among the coefficients that score right, the typical ones, and the mapper's
+bounded output keeps every coefficient inside the model's bounds.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from semantify.errors import InputError
+
+#: weight of the consistency term against the regression term
+WEIGHT = 20.0
+#: weight of the typicality prior (standardised coefficients, squared)
+PRIOR = 0.01
+#: slider settings drawn per training batch
+BOX_BATCH = 256
+#: rounds of scoring the mapper's meshes for real and learning the surrogate again
+ROUNDS = 2
+#: slider settings whose meshes each round scores for real (at most; see :func:`round_size`)
+ROUND_SETTINGS = 256
+#: the fewest settings a round scores for real
+MIN_ROUND_SETTINGS = 32
+
+
+def round_size(samples: int) -> int:
+    """Settings scored for real per round: a quarter of the dataset, from 32 to 256. The pairs
+    they add weigh a quarter of the dataset; a small dataset gets fewer meshes built, scored
+    (and rendered, for an image scorer) instead of a round that outweighs its data."""
+    return int(min(ROUND_SETTINGS, max(MIN_ROUND_SETTINGS, int(samples) // 4)))
+
+
+def consistency_term(
+    score_fn: Callable[[Any], Any],
+    low: np.ndarray,
+    high: np.ndarray,
+    *,
+    weight: float = WEIGHT,
+    prior: float = PRIOR,
+    batch: int = BOX_BATCH,
+    coef_mean: np.ndarray | None = None,
+    coef_std: np.ndarray | None = None,
+    seed: int = 0,
+) -> Callable[[Any], Any]:
+    """``extra_loss(net)`` for :func:`semantify.mapping.mapper.train_mapper` (see the module docstring)."""
+    import torch
+
+    lo = torch.as_tensor(np.asarray(low, np.float32))
+    span = torch.clamp(torch.as_tensor(np.asarray(high, np.float32)) - lo, min=1e-12)
+    mean = None if coef_mean is None else torch.as_tensor(np.asarray(coef_mean, np.float32))
+    std = None if coef_std is None else torch.as_tensor(np.asarray(coef_std, np.float32))
+    gen = torch.Generator().manual_seed(int(seed) + 101)
+    if not weight >= 0 or not prior >= 0 or batch < 1:
+        raise InputError(f"consistency weight and prior must be >= 0 and the batch positive (got {weight}, {prior}, {batch})")
+
+    def extra_loss(net):
+        s = lo + span * torch.rand(int(batch), lo.shape[0], generator=gen)
+        c = net(s)
+        loss = weight * torch.mean(((score_fn(c) - s) / span) ** 2)
+        if prior > 0 and mean is not None and std is not None:
+            loss = loss + prior * torch.mean(((c - mean) / std) ** 2)
+        return loss
+
+    return extra_loss
+
+
+def train_consistent(
+    scores: np.ndarray,
+    coefficients: np.ndarray,
+    descriptors: Sequence[str],
+    low: np.ndarray,
+    high: np.ndarray,
+    bounds: tuple[np.ndarray, np.ndarray],
+    *,
+    score_fn: Callable[[Any], Any] | None = None,
+    weight: float = WEIGHT,
+    prior: float = PRIOR,
+    box_batch: int = BOX_BATCH,
+    surrogate: Any = None,
+    rescore: Callable[[np.ndarray], np.ndarray] | None = None,
+    rounds: int = ROUNDS,
+    round_settings: int | None = None,
+    seed: int = 0,
+    epochs: int = 50,
+    progress: Callable[[int, int, dict[str, float]], None] | None = None,
+    **train_options: Any,
+):
+    """Train the mapper with the consistency loss over the box ``[low, high]``.
+
+    Without ``score_fn`` a surrogate is learnt from ``(coefficients, scores)`` (or ``surrogate``
+    is used). With ``rescore`` (coefficients -> scores measured on real meshes), half of the
+    epochs run first; then, ``rounds`` times, ``round_settings`` settings (default:
+    :func:`round_size` of the dataset) drawn over the box go
+    through the mapper, their meshes are scored for real, the surrogate learns again with those
+    pairs added (where the mapper goes is where it must be right: the consistency loss otherwise
+    finds the places the surrogate is wrong), and training goes on. Returns the
+    :class:`~semantify.mapping.mapper.TrainResult`, with the consistency settings (and the surrogate's
+    error at the mapper's outputs, per round) in its settings, and the surrogate (or None).
+    """
+    import torch
+
+    from semantify.mapping.mapper import fit_network, safe_std, split_indices, train_mapper, validation_errors
+    from semantify.selection.surrogate import fit_surrogate
+
+    s = np.asarray(scores, np.float32)
+    c = np.asarray(coefficients, np.float32)
+    if score_fn is None and surrogate is None:
+        surrogate = fit_surrogate(c, s, descriptors, seed=seed)
+    given = score_fn is not None
+    rounds = int(rounds) if rescore is not None and not given else 0
+    round_settings = round_size(len(s)) if round_settings is None else int(round_settings)
+    val_fraction = float(train_options.get("val_fraction", 0.2))
+    train_idx, _ = split_indices(len(s), val_fraction, seed)
+    prior_args = {"coef_mean": c[train_idx].mean(0), "coef_std": safe_std(c[train_idx])}
+
+    def term(fn, round_: int):
+        return consistency_term(fn, low, high, weight=weight, prior=prior, batch=box_batch, seed=seed + 1000 * round_,
+                                **prior_args)
+
+    first = epochs if rounds == 0 else max(1, epochs // 2)
+
+    def report_from(offset: int):
+        """One bar over every phase: epochs counted from ``offset``, out of all the epochs."""
+
+        def report(epoch, _total, record):
+            if progress is not None:
+                progress(offset + epoch, epochs, record)
+
+        return report
+
+    result = train_mapper(s, c, bounds=bounds, extra_loss=term(score_fn or surrogate.network, 0), seed=seed,
+                          epochs=first, progress=report_from(0), **train_options)
+    span = np.maximum(np.asarray(high, np.float64) - np.asarray(low, np.float64), 1e-12)
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 17]))
+    rounds_report = []
+    seen_c, seen_s = [c], [s]
+    done = first
+    for round_ in range(1, rounds + 1):
+        settings = rng.uniform(low, high, size=(int(round_settings), len(span))).astype(np.float32)
+        predicted = result.mapper.predict(settings)
+        measured = np.asarray(rescore(predicted), np.float32)
+        before = np.abs(surrogate.predict(predicted) - measured) / span
+        rounds_report.append({"surrogate_error_at_outputs": float(before.mean()),
+                              "consistency_error": float((np.abs(measured - settings) / span).mean())})
+        repeat = max(1, len(s) // (4 * len(predicted)))  # the new pairs weigh a quarter of the dataset
+        seen_c += [predicted] * repeat
+        seen_s += [measured] * repeat
+        surrogate = fit_surrogate(np.concatenate(seen_c), np.concatenate(seen_s), descriptors, seed=seed + round_)
+        count = (epochs - first) // rounds + (1 if round_ <= (epochs - first) % rounds else 0)
+        if count < 1:
+            continue
+        net = result.mapper.network
+        xs, xv = torch.from_numpy(s[result.train_indices]), torch.from_numpy(s[result.val_indices])
+        mean, std = net.coef_mean.numpy(), net.coef_std.numpy()
+        ys = torch.from_numpy((c[result.train_indices] - mean) / std)
+        yv = torch.from_numpy((c[result.val_indices] - mean) / std)
+        history = fit_network(net, xs, ys, xv, yv, epochs=count, batch_size=train_options.get("batch_size", 1500),
+                       lr=train_options.get("lr", 1e-4), generator=torch.Generator().manual_seed(seed + round_),
+                       progress=report_from(done), extra_loss=term(surrogate.network, round_))
+        result.history += [{**h, "epoch": h["epoch"] + done} for h in history]
+        done += count
+    if rounds:
+        val_mse, base_mse = validation_errors(result.mapper, s, c, result.val_indices, c[result.train_indices].mean(0))
+        result.val_mse, result.val_rmse = val_mse, float(np.sqrt(val_mse))
+        result.settings["epochs"] = int(done)
+    result.settings["consistency"] = {
+        "weight": float(weight),
+        "prior": float(prior),
+        "box_batch": int(box_batch),
+        "box": {"low": [float(v) for v in low], "high": [float(v) for v in high]},
+        "score_model": "given" if given else "surrogate",
+        "surrogate_holdout_error": dict(surrogate.holdout_error) if surrogate is not None else None,
+        "rescoring_rounds": rounds_report,
+        "round_settings": int(round_settings) if rounds else 0,
+    }
+    return result, surrogate
+
+
+def score_model_for(selection: Any, words: Sequence[str], coefficients: np.ndarray, scores: np.ndarray, seed: int,
+                    status: Callable[[str], None] | None = None) -> Any:
+    """The selection's score model restricted to ``words`` when it has them all (the
+    controllable selection learnt one for every candidate), else a new one."""
+    from semantify.selection.surrogate import fit_surrogate
+
+    known = getattr(selection, "surrogate", None)
+    if known is not None and all(w in known.descriptors for w in words):
+        return known.restricted(words)
+    if status is not None:
+        status("learning how the scores follow the coefficients")
+    return fit_surrogate(coefficients, scores, words, seed=seed)

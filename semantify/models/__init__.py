@@ -1,0 +1,1 @@
+"""Morphable models' building blocks: skinning, samplers, safe model-file reading."""

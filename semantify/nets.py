@@ -1,0 +1,38 @@
+"""Small torch building blocks of the learnt parts: the selection's score model
+(:mod:`semantify.selection.surrogate`) and the mapper (:mod:`semantify.mapping.mapper`) are built
+and run with these, so the two networks are made the same way."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # pragma: no cover
+    import torch
+
+#: rows per forward pass when many samples are predicted at once (the validation split of a
+#: million samples in one pass would hold ~1 GiB of activations)
+FORWARD_ROWS = 65536
+
+
+def forward_rows(fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor) -> torch.Tensor:
+    """``fn(x)`` computed ``FORWARD_ROWS`` rows at a time (call it under ``torch.no_grad()``)."""
+    import torch
+
+    if len(x) <= FORWARD_ROWS:
+        return fn(x)
+    return torch.cat([fn(x[i : i + FORWARD_ROWS]) for i in range(0, len(x), FORWARD_ROWS)])
+
+
+def mlp(inputs: int, hidden: Sequence[int], outputs: int, activation: Any):
+    """``nn.Sequential`` of ``Linear`` layers through the ``hidden`` widths, ``activation()``
+    after each but the last (state-dict keys ``0.weight``, ``0.bias``, ``2.weight``...)."""
+    from torch import nn
+
+    layers: list[nn.Module] = []
+    width = int(inputs)
+    for h in hidden:
+        layers += [nn.Linear(width, int(h)), activation()]
+        width = int(h)
+    layers.append(nn.Linear(width, int(outputs)))
+    return nn.Sequential(*layers)

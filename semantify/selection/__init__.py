@@ -1,0 +1,1 @@
+"""The selection stage: which descriptors become sliders."""
