@@ -170,7 +170,7 @@ def test_bundle_written_here_gives_identical_outputs_in_another_process(toy_bund
     probe = scores[:6]
     code = (
         "import sys, json, numpy as np\n"
-        "from semantify.mapping.mapper import load_bundle\n"
+        "from semantify.mapping.bundle import load_bundle\n"
         "b = load_bundle(sys.argv[1])\n"
         "x = np.array(json.loads(sys.argv[2]), np.float32)\n"
         "print(json.dumps(b.predict_batch(x).astype(float).tolist()))\n"

@@ -35,11 +35,6 @@ from tests.fixtures.modelfiles import (
 SEMANTIFY = Path(sys.executable).with_name("semantify")
 
 
-# --------------------------------------------------------------------------------------------
-# Formats
-# --------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("protocol", [0, 2])
-
 def find_model_file(
     label: str,
     names: Sequence[str],
@@ -54,6 +49,11 @@ def find_model_file(
         raise ModelFilesNotFoundError(status.message())
     return status.path
 
+
+# --------------------------------------------------------------------------------------------
+# Formats
+# --------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("protocol", [0, 2])
 def test_python2_pickle_gives_chumpy_and_sparse_entries_as_arrays(tmp_path, protocol):
     path, a = write_smpl(tmp_path, protocol=protocol)
     data = load_model_file(path)

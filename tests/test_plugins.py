@@ -200,14 +200,14 @@ def test_a_file_free_third_party_model_is_reported_as_needing_no_files(fresh_plu
     assert rows["lazy-triangle"]["status"] == "not reported"  # a plain function says nothing
 
 
-def test_camera_geometry_lives_with_rendering_and_plugins_still_import_it_from_interfaces():
+def test_camera_geometry_has_one_import_path_in_render_camera():
     import numpy as np
 
     from semantify import interfaces
     from semantify.render import camera
 
     for name in ("Camera", "View", "frame_cameras", "DEFAULT_MARGIN"):
-        assert getattr(interfaces, name) is getattr(camera, name)
-    views = interfaces.View.parse_list("front,side")
-    cams = interfaces.frame_cameras(np.array([[0, 0, 0], [0, 1.7, 0], [0.3, 0.8, 0.2]]), views)
+        assert not hasattr(interfaces, name), f"interfaces.{name} would be a second path to render.camera.{name}"
+    views = camera.View.parse_list("front,side")
+    cams = camera.frame_cameras(np.array([[0, 0, 0], [0, 1.7, 0], [0.3, 0.8, 0.2]]), views)
     assert [c.view.name for c in cams] == ["front", "side"] and cams[0].eye[2] > cams[0].target[2]
