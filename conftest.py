@@ -1,6 +1,16 @@
-"""Root conftest: loads every fixture module in tests/fixtures/ (one module per concern)."""
+"""Root conftest: loads every fixture module in tests/fixtures/ (one module per concern).
 
+It also runs torch, OpenMP and BLAS on one thread (before anything imports them; this process,
+the ``semantify`` processes tests start and Ray's workers alike), unless ``OMP_NUM_THREADS`` is
+set: the tests' batches are tiny, and on a busy machine two threads spend their time waiting for
+each other (on 2 cores at load 12, the toy selection test took 21 s with one thread and more than
+300 s with two).
+"""
+
+import os
 from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 pytest_plugins = sorted(
     f"tests.fixtures.{p.stem}"

@@ -5,12 +5,10 @@ recorded still say what their parts can do."""
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 
 import pytest
 
+from tests.fixtures.cli import one_line_error, run_cli
 from tests.test_plugins import write_distribution
 
 #: a third-party plugin: a mesh-measuring scorer registered as a plain function (no class to inspect)
@@ -42,27 +40,22 @@ EXTENT_PLUGIN = """
 
 
 @pytest.fixture(scope="module")
-def extent_env(tmp_path_factory):
+def extent_site(tmp_path_factory):
+    """A folder holding the plugin as an installed distribution: its commands run with it first
+    on the import path (``path=``), as ``PYTHONPATH`` would put it, and find it by entry point."""
     site = tmp_path_factory.mktemp("site")
     write_distribution(site, "semantify-extent", {"extent": "extent_plugin"}, {"extent_plugin": EXTENT_PLUGIN})
-    env = {k: v for k, v in os.environ.items() if k != "SEMANTIFY_STRICT_PLUGINS"}
-    env["PYTHONPATH"] = os.pathsep.join([str(site), os.environ.get("PYTHONPATH", "")])
-    return env
-
-
-def run_cli(env, *args):
-    return subprocess.run([sys.executable, "-m", "semantify", *args], capture_output=True, text=True, env=env,
-                          timeout=300)
+    return [site]
 
 
 @pytest.fixture(scope="module")
-def extent_run(extent_env, tmp_path_factory):
+def extent_run(extent_site, tmp_path_factory):
     root = tmp_path_factory.mktemp("extent")
-    gen = run_cli(extent_env, "generate", "--plugin", "toy", "--scorer", "extent", "--samples", "300",
-                  "--out", str(root / "dataset"))
+    gen = run_cli("generate", "--plugin", "toy", "--scorer", "extent", "--samples", "300",
+                  "--out", root / "dataset", path=extent_site)
     assert gen.returncode == 0, gen.stderr
-    train = run_cli(extent_env, "train", str(root / "dataset"), "--descriptors", "height,width",
-                    "--epochs", "30", "--batch-size", "64", "--lr", "0.003", "--out", str(root / "bundle"))
+    train = run_cli("train", root / "dataset", "--descriptors", "height,width", "--epochs", "30", "--batch-size",
+                    "64", "--lr", "0.003", "--out", root / "bundle", path=extent_site)
     assert train.returncode == 0, train.stderr
     return root
 
@@ -75,10 +68,10 @@ def test_an_image_free_third_party_scorer_is_recorded_as_such(extent_run):
     assert meta["capabilities"]["scorer"] == {"needs_images": False}
 
 
-def test_evaluate_skips_render_and_recover_for_it_and_says_why(extent_run, extent_env):
+def test_evaluate_skips_render_and_recover_for_it_and_says_why(extent_run, extent_site):
     out = extent_run / "evaluation"
-    result = run_cli(extent_env, "evaluate", str(extent_run / "bundle"), "--targets", "2", "--steps", "60",
-                     "--out", str(out))
+    result = run_cli("evaluate", extent_run / "bundle", "--targets", "2", "--steps", "60", "--out", out,
+                     path=extent_site)
     assert result.returncode == 0, result.stderr
     reason = "render-and-recover skipped: the bundle's scorer 'extent' scores meshes, not images"
     assert reason in " ".join(result.stdout.split())  # the console may wrap the line
@@ -88,15 +81,13 @@ def test_evaluate_skips_render_and_recover_for_it_and_says_why(extent_run, exten
     assert doc["coverage"]["descriptors"] == ["height", "width"]
 
 
-def test_image_to_shape_refuses_it_in_one_line(extent_run, extent_env, tmp_path):
+def test_image_to_shape_refuses_it_in_one_line(extent_run, extent_site, tmp_path):
     from PIL import Image
 
     photo = tmp_path / "photo.png"
     Image.new("RGB", (32, 32), (200, 180, 160)).save(photo)
-    result = run_cli(extent_env, "image-to-shape", str(extent_run / "bundle"), str(photo), "--out", str(tmp_path / "o"))
-    assert result.returncode == 2
-    assert result.stderr.startswith("error: ") and "cannot be read from a photo" in result.stderr
-    assert len(result.stderr.strip().splitlines()) == 1
+    result = run_cli("image-to-shape", extent_run / "bundle", photo, "--out", tmp_path / "o", path=extent_site)
+    one_line_error(result, "cannot be read from a photo")
 
 
 def test_a_bundle_written_before_capabilities_falls_back_to_what_it_records(extent_run, tmp_path):

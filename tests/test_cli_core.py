@@ -1,39 +1,37 @@
-"""The command line as users run it: a separate process, its output and exit status."""
+"""The command line as users run it: its output and exit status, with plugins that fail to load.
+
+``--version`` and ``--help`` run in a process of their own (``python -m semantify``, and what
+``--help`` imports); the rest in this process (:func:`tests.fixtures.cli.run_cli`).
+"""
 
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 import textwrap
 
 import pytest
 
+from tests.fixtures.cli import one_line_error, run_cli
 from tests.test_plugins import write_distribution
-
-
-def run_cli(*args, env=None, check=False):
-    full_env = {k: v for k, v in os.environ.items() if k != "SEMANTIFY_STRICT_PLUGINS"}
-    full_env.update(env or {})
-    return subprocess.run([sys.executable, "-m", "semantify", *args], capture_output=True, text=True,
-                          env=full_env, check=check, timeout=120)
 
 
 @pytest.fixture
 def broken_site(tmp_path):
+    """An installed distribution whose plugin module fails to import, first on the import path."""
     site = tmp_path / "site"
     site.mkdir()
     write_distribution(site, "semantify-broken", {"broken": "broken_plugin"},
                        {"broken_plugin": "raise ImportError('needs a library that is not installed')\n"})
-    return {"PYTHONPATH": os.pathsep.join([str(site), os.environ.get("PYTHONPATH", "")])}
+    return [site]
 
 
 def test_version_prints_the_package_version():
     import semantify
 
-    result = run_cli("--version")
-    assert result.returncode == 0
+    result = subprocess.run([sys.executable, "-m", "semantify", "--version"], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == f"semantify {semantify.__version__}"
 
 
@@ -49,13 +47,13 @@ def test_help_path_does_not_import_torch():
         heavy = [m for m in ("torch", "open_clip", "pyrender", "viser", "sklearn", "matplotlib", "ray") if m in sys.modules]
         print("HEAVY=" + ",".join(heavy))
     """)
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert "HEAVY=\n" in result.stdout, result.stdout + result.stderr
     assert "plugins" in result.stdout and "descriptors" in result.stdout
 
 
 def test_plugins_json_lists_builtins_and_a_broken_plugin_with_its_error(broken_site):
-    result = run_cli("plugins", "--json", env=broken_site)
+    result = run_cli("plugins", "--json", path=broken_site)
     assert result.returncode == 0, result.stderr
     rows = json.loads(result.stdout)["plugins"]
     toy = [r for r in rows if r["kind"] == "model" and r["name"] == "toy"]
@@ -67,24 +65,20 @@ def test_plugins_json_lists_builtins_and_a_broken_plugin_with_its_error(broken_s
 
 
 def test_other_commands_still_work_beside_a_broken_plugin(broken_site):
-    result = run_cli("descriptors", "smal", env=broken_site)
+    result = run_cli("descriptors", "smal", path=broken_site)
     assert result.returncode == 0, result.stderr
     assert "lion" in result.stdout
 
 
 def test_strict_plugins_turns_a_broken_plugin_into_a_clear_failure(broken_site):
-    result = run_cli("plugins", env={**broken_site, "SEMANTIFY_STRICT_PLUGINS": "1"})
-    assert result.returncode == 2
-    assert result.stderr.startswith("error: plugin 'broken' failed")
-    assert "Traceback" not in result.stderr
+    result = run_cli("plugins", path=broken_site, env={"SEMANTIFY_STRICT_PLUGINS": "1"})
+    assert one_line_error(result).startswith("error: plugin 'broken' failed")
 
 
 def test_bad_descriptor_file_is_one_line_and_exit_2(tmp_path):
     bad = tmp_path / "words.txt"
     bad.write_text("fat\nfat\n")
-    result = run_cli("descriptors", str(bad))
-    assert result.returncode == 2
-    assert result.stderr.count("\n") == 1 and "already appears on line 1" in result.stderr
+    one_line_error(run_cli("descriptors", bad), "already appears on line 1")
 
 
 def test_descriptors_shows_a_preset_and_marks_the_papers_choice():

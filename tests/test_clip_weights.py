@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from semantify.errors import ScorerError
+from tests.fixtures.cli import one_line_error, run_cli
 from tests.fixtures.clip import save_hf_snapshot, save_openai_torchscript, save_state_dict, tiny_state
 
 OPENAI_REPO = "timm/vit_base_patch32_clip_224.openai"
@@ -222,16 +223,6 @@ def test_known_architectures_are_named_from_their_shapes():
 # --------------------------------------------------------------------------------------------
 # semantify clip check / fetch
 # --------------------------------------------------------------------------------------------
-def cli(*args):
-    from typer.testing import CliRunner
-
-    from semantify.cli import _add_commands, app
-
-    if not any(g.name == "clip" for g in app.registered_groups):
-        _add_commands()
-    return CliRunner().invoke(app, list(args))
-
-
 def field(output: str, label: str) -> str:
     return next(line.split(":", 1)[1].strip() for line in output.splitlines() if line.startswith(label + ":"))
 
@@ -245,8 +236,8 @@ def test_clip_check_prints_model_activation_hash_scale_and_embeddings(tiny_clip,
 
     archive = tmp_path / "ViT-B-32.pt"
     stored = save_openai_torchscript(tiny_clip, archive)
-    result = cli("clip", "check", str(archive), "--clip-model", tiny_clip.model, "--word", "tall")
-    assert result.exit_code == 0, result.output
+    result = run_cli("clip", "check", str(archive), "--clip-model", tiny_clip.model, "--word", "tall")
+    assert result.returncode == 0, result.stderr
     out = result.stdout
     assert field(out, "sha256") == hashlib.sha256(archive.read_bytes()).hexdigest()
     assert field(out, "model").startswith("tiny-clip") and "OpenAI TorchScript archive" in field(out, "weights")
@@ -280,8 +271,8 @@ def test_clip_check_reads_the_model_from_the_files_config(tiny_clip, tmp_path):
 
 def test_clip_check_warns_when_forced_against_the_weights(tiny_clip, tmp_path):
     path = save_state_dict(tiny_state(tiny_clip), tmp_path / OPENAI_CACHE / "snapshots" / "1" / "open_clip_model.safetensors")
-    result = cli("clip", "check", str(path), "--clip-model", tiny_clip.model, "--no-quick-gelu")
-    assert result.exit_code == 0, result.output
+    result = run_cli("clip", "check", str(path), "--clip-model", tiny_clip.model, "--no-quick-gelu")
+    assert result.returncode == 0, result.stderr
     assert "warning: CLIP weights" in result.stderr and "--no-quick-gelu builds GELU" in result.stderr
     assert field(result.stdout, "activation") == "GELU (set with --no-quick-gelu)"
 
@@ -321,8 +312,8 @@ def test_clip_fetch_downloads_through_open_clip_and_prints_the_file_to_copy(tiny
     hub.served["open_clip_model.safetensors"] = weights.read_bytes()
     config = {"model_cfg": {**json.loads(Path(tiny_clip.model).read_text()), "quick_gelu": True}, "preprocess_cfg": {}}
     hub.served["open_clip_config.json"] = json.dumps(config).encode()
-    result = cli("clip", "fetch")
-    assert result.exit_code == 0, result.output
+    result = run_cli("clip", "fetch")
+    assert result.returncode == 0, result.stderr
     printed = Path(result.stdout.strip())
     assert printed.name == "open_clip_model.safetensors" and OPENAI_CACHE in str(printed)
     assert str(printed).startswith(str(hub.cache)) and printed.read_bytes() == weights.read_bytes()
@@ -331,8 +322,8 @@ def test_clip_fetch_downloads_through_open_clip_and_prints_the_file_to_copy(tiny
     # copied to an offline machine as told, it loads with the activation it was trained with
     copied = tmp_path / "offline" / "clip"
     shutil.copytree(printed.parent, copied)
-    check = cli("clip", "check", str(copied), "--clip-model", tiny_clip.model)
-    assert check.exit_code == 0, check.output
+    check = run_cli("clip", "check", str(copied), "--clip-model", tiny_clip.model)
+    assert check.returncode == 0, check.stderr
     assert field(check.stdout, "activation") == "QuickGELU (the open_clip_config.json beside it sets quick_gelu: true)"
 
 
@@ -343,32 +334,21 @@ def test_clip_fetch_offline_is_one_clear_line(hub):
         raise httpx2.ConnectError("[Errno -3] Temporary failure in name resolution", request=request)
 
     hub.serve(offline)
-    result = cli("clip", "fetch", "ViT-B-32", "openai")
-    assert result.exit_code != 0 and isinstance(result.exception, ScorerError)
-    message = str(result.exception)
-    assert "\n" not in message and "cannot reach huggingface.co" in message
-    assert "semantify clip fetch ViT-B-32 openai" in message and "on a connected machine" in message
+    result = run_cli("clip", "fetch", "ViT-B-32", "openai")
+    one_line_error(result, "cannot reach huggingface.co", "semantify clip fetch ViT-B-32 openai",
+                   "on a connected machine")
     assert not list(hub.cache.glob("**/*.safetensors"))
 
 
 def test_clip_fetch_of_an_unknown_tag_lists_the_tags(hub):
-    result = cli("clip", "fetch", "ViT-B-32", "openia")
-    assert isinstance(result.exception, ScorerError) and "openai" in str(result.exception)
+    one_line_error(run_cli("clip", "fetch", "ViT-B-32", "openia"), "openai")
     assert hub.requests == []  # refused before any download
 
 
 def test_generate_forced_against_the_weights_warns_and_records_the_choice(tiny_clip, tmp_path):
-    import os
-    import subprocess
-    import sys
-
     path = save_state_dict(tiny_state(tiny_clip), tmp_path / OPENAI_CACHE / "snapshots" / "1" / "open_clip_model.safetensors")
-    env = {k: v for k, v in os.environ.items() if k != "SEMANTIFY_STRICT_PLUGINS"}
-    result = subprocess.run(
-        [sys.executable, "-m", "semantify", "generate", "--plugin", "toy", "--samples", "2", "--size", "64",
-         "--clip-model", tiny_clip.model, "--clip-weights", str(path), "--no-quick-gelu", "--out", str(tmp_path / "ds")],
-        capture_output=True, text=True, env=env, timeout=300,
-    )
+    result = run_cli("generate", "--plugin", "toy", "--samples", "2", "--size", "64", "--clip-model", tiny_clip.model,
+                     "--clip-weights", path, "--no-quick-gelu", "--out", tmp_path / "ds")
     assert result.returncode == 0, result.stderr
     assert "trained with QuickGELU" in result.stderr and "--no-quick-gelu builds GELU" in result.stderr
     manifest = json.loads((tmp_path / "ds" / "manifest.json").read_text())

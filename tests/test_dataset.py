@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from semantify.errors import DatasetError
+from tests.fixtures.cli import one_line_error, run_cli
 
 SIZE = 64  # the tiny CLIP's input size
 SMALL = {"samples": 20, "shard_size": 6, "batch_size": 4, "size": SIZE}
@@ -223,12 +224,6 @@ def test_open_dataset_explains_what_is_wrong(tmp_path, toy_model, measure):
         open_dataset(ds.path)
 
 
-def run_cli(*args):
-    env = {k: v for k, v in os.environ.items() if k != "SEMANTIFY_STRICT_PLUGINS"}
-    return subprocess.run([sys.executable, "-m", "semantify", *args], capture_output=True, text=True,
-                          env=env, timeout=300)
-
-
 def test_generate_and_merge_from_the_command_line(tiny_clip, tmp_path):
     from semantify.data.dataset import open_dataset
 
@@ -243,9 +238,7 @@ def test_generate_and_merge_from_the_command_line(tiny_clip, tmp_path):
     assert m.returncode == 0, m.stderr
     ds = open_dataset(tmp_path / "m")
     assert ds.num_samples == 12 and ds.complete and (tmp_path / "m" / "contact_sheet.png").exists()
-    bad = run_cli("generate", *common, "--seed", "5", "--out", str(tmp_path / "m"))
-    assert bad.returncode == 2 and bad.stderr.startswith("error: ") and "Traceback" not in bad.stderr
-    assert len(bad.stderr.strip().splitlines()) == 1
+    one_line_error(run_cli("generate", *common, "--seed", "5", "--out", str(tmp_path / "m")))
 
 
 @pytest.mark.slow
@@ -261,7 +254,7 @@ def test_a_generate_killed_hard_resumes_to_the_files_of_an_uninterrupted_run(toy
     proc = subprocess.Popen([sys.executable, "-m", "semantify", *args], stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, env=env)
     first = tmp_path / "killed" / "shard-00000.npz"
-    deadline = time.monotonic() + 240
+    deadline = time.monotonic() + 900
     while not first.exists() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)

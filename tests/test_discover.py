@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -13,6 +11,7 @@ import pytest
 from semantify.errors import DatasetError, DescriptorSetError, InputError
 from semantify.hookspecs import hookimpl
 from semantify.interfaces import Scorer
+from tests.fixtures.cli import one_line_error, run_cli
 
 #: words planted along the toy's four true factors (its shape coefficients)
 PLANTED = {"tall": 0, "broad": 1, "wide-hipped": 2, "pot-bellied": 3}
@@ -20,10 +19,6 @@ PLANTED = {"tall": 0, "broad": 1, "wide-hipped": 2, "pot-bellied": 3}
 #: the planted word and drop these as correlated with it
 DECOYS = {"lanky": (0, 0.85), "big": (1, 0.7), "pear-shaped": (2, 0.6)}
 DIM = 512
-
-
-def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "semantify", *args], capture_output=True, text=True, timeout=300)
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -216,21 +211,17 @@ def test_cli_discover_refuses_to_replace_a_folder_and_a_measure_dataset(clip_app
     out = tmp_path / "found"
     out.mkdir()
     (out / "mine.txt").write_text("mine")
-    result = run_cli("discover", str(clip_app_bundle.dataset), "--vocabulary", "tall,fat", "--out", str(out))
-    assert result.returncode == 2 and result.stderr.strip().startswith("error:") and "--force" in result.stderr
-    assert len(result.stderr.strip().splitlines()) == 1 and (out / "mine.txt").read_text() == "mine"
-    not_a_dataset = run_cli("discover", str(tmp_path), "--vocabulary", "tall,fat")
-    assert not_a_dataset.returncode == 2 and "not a dataset" in not_a_dataset.stderr
-    assert len(not_a_dataset.stderr.strip().splitlines()) == 1
+    one_line_error(run_cli("discover", clip_app_bundle.dataset, "--vocabulary", "tall,fat", "--out", out), "--force")
+    assert (out / "mine.txt").read_text() == "mine"
+    one_line_error(run_cli("discover", tmp_path, "--vocabulary", "tall,fat"), "not a dataset")
 
 
-def test_cli_discover_on_anny_renders_scored_by_clip(tiny_clip, tmp_path):
-    pytest.importorskip("anny")
+def test_cli_discover_on_anny_renders_scored_by_clip(tiny_clip, anny_model, tmp_path):
     import semantify
     from semantify.data.generate import generate_dataset
 
     scorer = semantify.get_scorer("clip", model=tiny_clip.model, weights=tiny_clip.weights)
-    dataset = generate_dataset(tmp_path / "anny", semantify.get_model("anny"), samples=40, views=("front",),
+    dataset = generate_dataset(tmp_path / "anny", anny_model, samples=40, views=("front",),
                                size=tiny_clip.image_size, scorer=scorer, renderer=semantify.get_renderer("soft", antialias=1))
     words = tmp_path / "words.txt"
     words.write_text("tall\nshort\nfat\nthin\nold\nyoung\nmuscular\nfeminine\nmasculine\nheavy\n")
@@ -244,10 +235,7 @@ def test_cli_discover_on_anny_renders_scored_by_clip(tiny_clip, tmp_path):
 
 
 def test_cli_discover_refuses_an_anny_measure_dataset(anny_measure_bundle):
-    result = run_cli("discover", str(anny_measure_bundle.dataset))
-    assert result.returncode == 2
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and "'measure'" in lines[0] and "--scorer clip" in lines[0], result.stderr
+    one_line_error(run_cli("discover", anny_measure_bundle.dataset), "'measure'", "--scorer clip")
     assert not (anny_measure_bundle.dataset / "discovery").exists()
 
 

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -18,10 +16,7 @@ from semantify.evaluation.evaluate import (
 )
 from semantify.mapping.bundle import load_bundle
 from semantify.models.sampling import held_out_coefficients
-
-
-def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "semantify", *args], capture_output=True, text=True, timeout=300)
+from tests.fixtures.cli import one_line_error, run_cli
 
 
 # -- the maths on plain arrays ---------------------------------------------------------------
@@ -114,15 +109,8 @@ def test_cli_evaluate_prints_tables_and_writes_json_and_heatmap(toy_app_bundle, 
 
 
 def test_cli_evaluate_json_is_parseable(toy_app_bundle, tmp_path):
-    from typer.testing import CliRunner
-
-    from semantify.cli import _add_commands, app
-
-    if not any(c.name == "evaluate" for c in app.registered_commands):
-        _add_commands()
-    result = CliRunner().invoke(app, ["evaluate", str(toy_app_bundle.path), "--targets", "0", "--json",
-                                      "--out", str(tmp_path)])
-    assert result.exit_code == 0, result.output
+    result = run_cli("evaluate", toy_app_bundle.path, "--targets", "0", "--json", "--out", tmp_path)
+    assert result.returncode == 0, result.stderr
     doc = json.loads(result.stdout)
     assert 0.0 < doc["coverage"]["coverage"] <= 1.0 and doc["expressiveness"] == {}
     assert doc == json.loads((tmp_path / "evaluation.json").read_text())
@@ -136,7 +124,4 @@ def test_bundle_from_a_newer_format_is_one_clear_error(toy_app_bundle, tmp_path)
     meta = json.loads((newer / "mapper.json").read_text())
     meta["format_version"] = 99
     (newer / "mapper.json").write_text(json.dumps(meta))
-    result = run_cli("evaluate", str(newer))
-    assert result.returncode == 2
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and "format version 99" in lines[0] and "upgrade" in lines[0]
+    one_line_error(run_cli("evaluate", newer), "format version 99", "upgrade")

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -12,10 +10,7 @@ import pytest
 from semantify.apps.export import export_mesh, parse_assignments, read_mesh_vertices
 from semantify.errors import InputError
 from semantify.mapping.bundle import load_bundle
-
-
-def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "semantify", *args], capture_output=True, text=True, timeout=120)
+from tests.fixtures.cli import one_line_error, run_cli
 
 
 @pytest.fixture(scope="module")
@@ -66,11 +61,9 @@ def test_unknown_descriptor_error_lists_the_bundles_descriptors(bundle, tmp_path
 
 def test_cli_set_with_unknown_descriptor_is_one_clear_line(toy_app_bundle, tmp_path):
     out = tmp_path / "m.glb"
-    result = run_cli("export", str(toy_app_bundle.path), "--set", "fat=30", "--set", "long legs=25", "--out", str(out))
-    assert result.returncode == 2
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and "no descriptor 'fat'" in lines[0] and "'broad shoulders'" in lines[0]
-    assert "Traceback" not in result.stderr and not out.exists()
+    result = run_cli("export", toy_app_bundle.path, "--set", "fat=30", "--set", "long legs=25", "--out", out)
+    one_line_error(result, "no descriptor 'fat'", "'broad shoulders'")
+    assert not out.exists()
 
 
 def test_cli_export_writes_mesh_and_parameters(toy_app_bundle, tmp_path):

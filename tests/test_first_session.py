@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import os
 import stat
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -14,20 +12,12 @@ import pytest
 
 import semantify
 from semantify.errors import InputError, UnknownNameError
-
-SEMANTIFY = Path(sys.executable).with_name("semantify")
-
-
-def run_cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([str(SEMANTIFY), *args], capture_output=True, text=True, timeout=300, cwd=cwd)
+from tests.fixtures.cli import one_line_error, run_cli
 
 
-@pytest.fixture(scope="module")
-def small_bundle(tmp_path_factory):
-    from tests.fixtures.apps import make_toy_bundle
-
-    return make_toy_bundle(tmp_path_factory.mktemp("first") / "bundle", {"tall": 0, "wide hips": 2},
-                           samples=64, epochs=2).path
+@pytest.fixture
+def small_bundle(tiny_toy_bundle):
+    return tiny_toy_bundle
 
 
 # --------------------------------------------------------------------------------------------
@@ -53,16 +43,15 @@ def test_an_unknown_model_names_the_plugin_that_failed_to_load(fresh_plugins):
 
 def test_a_plugins_name_given_for_its_model_is_answered_with_the_models_name():
     result = run_cli("generate", "--plugin", "example", "--scorer", "measure", "--out", "never-made")
-    assert result.returncode == 2
-    assert "it is a plugin; its models: blob" in result.stderr and "did you mean 'blob'" in result.stderr
+    one_line_error(result, "it is a plugin; its models: blob", "did you mean 'blob'")
 
 
 # --------------------------------------------------------------------------------------------
 # Export
 # --------------------------------------------------------------------------------------------
 def test_export_refuses_a_value_far_outside_the_slider_range_unless_asked(small_bundle, tmp_path):
-    result = run_cli("export", str(small_bundle), "--out", str(tmp_path / "tall.obj"), "--set", "tall=28000")
-    assert result.returncode == 2 and "outside the slider's range" in result.stderr and "--extrapolate" in result.stderr
+    result = run_cli("export", small_bundle, "--out", tmp_path / "tall.obj", "--set", "tall=28000")
+    one_line_error(result, "outside the slider's range", "--extrapolate")
     assert not (tmp_path / "tall.obj").exists()
     from semantify.apps.export import export_mesh
 
@@ -138,7 +127,5 @@ def test_semantify_plugins_keeps_whole_names_when_piped():
 def test_a_gender_for_a_model_without_genders_is_one_line_naming_its_options(plugin, tmp_path):
     result = run_cli("generate", "-p", plugin, "--gender", "male", "--scorer", "measure", "--samples", "4",
                      "--out", str(tmp_path / "d"))
-    lines = result.stderr.strip().splitlines()
-    assert result.returncode == 2 and len(lines) == 1, result.stderr[-500:]
-    assert f"model '{plugin}' has no option 'gender'" in lines[0] and "its options:" in lines[0]
+    one_line_error(result, f"model '{plugin}' has no option 'gender'", "its options:")
     assert not (tmp_path / "d").exists()

@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -22,12 +19,7 @@ from semantify.pipeline import (
     run_selection,
     run_training,
 )
-
-
-def run_cli(*args, timeout=240):
-    env = {k: v for k, v in os.environ.items() if k != "SEMANTIFY_STRICT_PLUGINS"}
-    return subprocess.run([sys.executable, "-m", "semantify", *map(str, args)], capture_output=True, text=True,
-                          env=env, timeout=timeout)
+from tests.fixtures.cli import one_line_error, run_cli
 
 
 @pytest.fixture(scope="module")
@@ -161,10 +153,7 @@ def test_cli_fit_model_then_rerun_with_other_descriptors_reuses_the_dataset(tmp_
 )
 def test_cli_bad_inputs_give_one_line_errors(toy_measure, tmp_path, args, message):
     args = [a.format(tmp=tmp_path, data=toy_measure.path) for a in args]
-    r = run_cli(*args)
-    assert r.returncode == 2
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and message in lines[0] and "Traceback" not in r.stderr
+    one_line_error(run_cli(*args), message)
     assert not Path(tmp_path / "b").exists()
 
 

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -14,10 +12,7 @@ from semantify.data.rescore import render_meshes
 from semantify.errors import InputError
 from semantify.mapping.bundle import load_bundle
 from semantify.mapping.zero_shot import fit_images, square_image
-
-
-def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "semantify", *args], capture_output=True, text=True, timeout=180)
+from tests.fixtures.cli import one_line_error, run_cli
 
 
 @pytest.fixture(scope="module")
@@ -90,19 +85,16 @@ def test_measure_bundle_cannot_read_photos(toy_app_bundle, photo, tmp_path):
     with pytest.raises(InputError, match="'measure' scores.*CLIP"):
         image_to_shape_files(bundle, [photo], tmp_path / "out")
     assert not (tmp_path / "out").exists()
-    result = run_cli("image-to-shape", str(toy_app_bundle.path), str(photo), "--out", str(tmp_path / "cli"))
-    assert result.returncode == 2 and len(result.stderr.strip().splitlines()) == 1
-    assert "needs a bundle trained on CLIP scores" in result.stderr
+    result = run_cli("image-to-shape", toy_app_bundle.path, photo, "--out", tmp_path / "cli")
+    one_line_error(result, "needs a bundle trained on CLIP scores")
 
 
 def test_unreadable_image_is_one_clear_error_and_nothing_is_written(clip_app_bundle, photo, tmp_path):
     bad = tmp_path / "holiday.jpg"
     bad.write_text("not a picture")
     out = tmp_path / "out"
-    result = run_cli("image-to-shape", str(clip_app_bundle.path), str(photo), str(bad), "--out", str(out))
-    assert result.returncode == 2
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and "cannot read image" in lines[0] and "holiday.jpg" in lines[0]
+    result = run_cli("image-to-shape", clip_app_bundle.path, photo, bad, "--out", out)
+    one_line_error(result, "cannot read image", "holiday.jpg")
     assert not out.exists()  # every image is checked before any result is written
     with pytest.raises(InputError, match="does not exist"):
         load_image(tmp_path / "missing.png")

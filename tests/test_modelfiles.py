@@ -19,6 +19,7 @@ from semantify.errors import ModelFileError, ModelFilesNotFoundError, UnsafeMode
 from semantify.models.arrays import SparseMatrix, dense
 from semantify.models.files import file_hash, load_model_file, load_npy
 from semantify.models.paths import locate, search_dirs
+from tests.fixtures.cli import run_cli
 from tests.fixtures.modelfiles import (
     Obj,
     Reduce,
@@ -265,15 +266,11 @@ needs_plugins = pytest.mark.skipif(
 )
 
 
-def _cli(*args: str, env_extra: dict | None = None) -> subprocess.CompletedProcess:
-    env = dict(os.environ, **(env_extra or {}))
-    env.pop("SEMANTIFY_MODEL_DIR", None)
-    return subprocess.run([str(SEMANTIFY), *args], capture_output=True, text=True, env=env, timeout=60)
-
-
 @needs_plugins
 def test_semantify_plugins_lists_the_model_plugins():
-    out = _cli("plugins", "--json")
+    """The installed console script (a process of its own) finds every model plugin by entry point."""
+    env = {k: v for k, v in os.environ.items() if k != "SEMANTIFY_MODEL_DIR"}
+    out = subprocess.run([str(SEMANTIFY), "plugins", "--json"], capture_output=True, text=True, env=env)
     assert out.returncode == 0, out.stderr
     models = {r["name"] for r in json.loads(out.stdout)["plugins"] if r["kind"] == "model" and r["status"] == "ok"}
     assert {"flame", "smpl", "smplx", "smal", "anny"} <= models
@@ -283,7 +280,8 @@ def test_semantify_plugins_lists_the_model_plugins():
 def test_semantify_models_shows_found_files_and_what_is_missing(tmp_path):
     write_smplx(tmp_path / "models" / "smplx")
     write_smal(tmp_path / "smal")
-    out = _cli("models", "--json", "--model-path", str(tmp_path), env_extra={"XDG_DATA_HOME": str(tmp_path / "xdg")})
+    out = run_cli("models", "--json", "--model-path", tmp_path,
+                  env={"XDG_DATA_HOME": str(tmp_path / "xdg"), "SEMANTIFY_MODEL_DIR": None})
     assert out.returncode == 0, out.stderr
     rows = {(r["model"], r["variant"].get("gender")): r for r in json.loads(out.stdout)["models"]}
     assert rows[("smplx", "neutral")]["status"] == "found"

@@ -78,7 +78,7 @@ def test_ndarray_over_a_raw_pointer_is_refused_without_crashing(tmp_path):
         "import sys\nfrom semantify.models.files import load_model_file\nfrom semantify.errors import UnsafeModelFileError\n"
         f"try:\n    load_model_file({str(path)!r})\nexcept UnsafeModelFileError as e:\n    print('refused:', e)\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, f"the reader crashed (status {out.returncode}): {out.stderr[-300:]}"
     assert "refused:" in out.stdout and "numpy.ndarray" in out.stdout
 

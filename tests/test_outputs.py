@@ -14,21 +14,7 @@ import numpy as np
 import pytest
 
 from semantify.errors import BundleError, InputError
-
-SEMANTIFY = Path(sys.executable).with_name("semantify")
-
-
-def run_cli(*args: str, timeout: int = 300) -> subprocess.CompletedProcess:
-    return subprocess.run([str(SEMANTIFY), *args], capture_output=True, text=True, timeout=timeout)
-
-
-def one_line_error(result: subprocess.CompletedProcess, *parts: str) -> str:
-    assert result.returncode == 2, result.stderr[-800:]
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr[-800:]
-    for part in parts:
-        assert part in lines[0], lines[0]
-    return lines[0]
+from tests.fixtures.cli import one_line_error, run_cli
 
 
 def tree(folder: Path) -> dict[str, bytes]:
@@ -169,7 +155,7 @@ def test_a_kill_between_the_renames_leaves_the_old_bundle_to_come_back(tmp_path)
     before = tree(final)
     root = str(Path(__file__).resolve().parents[1])
     out = subprocess.run([sys.executable, "-c", KILL_BETWEEN_RENAMES, str(final), root], capture_output=True,
-                         text=True, timeout=300)
+                         text=True, timeout=900)
     assert out.returncode == 9, out.stderr[-500:]
     assert not final.exists() and list(tmp_path.glob(".b.old-*"))  # the moment the fallback has
     bundle = load_bundle(final)  # any reader puts the old one back

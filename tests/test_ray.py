@@ -13,6 +13,7 @@ import sys
 import pytest
 
 from semantify.errors import EngineError
+from tests.fixtures.cli import one_line_error, run_cli
 
 SIZE = 64
 SMALL = {"samples": 20, "shard_size": 6, "batch_size": 4, "size": SIZE}
@@ -171,17 +172,18 @@ def test_a_worker_that_cannot_load_the_model_stops_the_run_with_its_error(ray_cl
                          samples=4, size=32, engine=ray_engine())
 
 
-def run_cli(*args, env=None):
-    env = env or {k: v for k, v in os.environ.items() if k != "SEMANTIFY_STRICT_PLUGINS"}
+def run_process(*args):
+    """``python -m semantify ARGS`` in a process of its own: one that has not connected to Ray
+    (this one has, through ``ray_cluster``, and a run here would use that connection)."""
+    env = {k: v for k, v in os.environ.items() if k != "SEMANTIFY_STRICT_PLUGINS"}
     return subprocess.run([sys.executable, "-m", "semantify", *map(str, args)], capture_output=True, text=True,
-                          env=env, timeout=600)
+                          env=env)
 
 
-def test_anny_on_ray_writes_the_files_of_a_local_run(ray_cluster, tmp_path):
-    import semantify
+def test_anny_on_ray_writes_the_files_of_a_local_run(ray_cluster, anny_model, tmp_path):
     from semantify.data.generate import generate_dataset
 
-    anny = semantify.get_model("anny")
+    anny = anny_model
     settings = {"scorer": "measure", "renderer": None, "samples": 30, "size": 32, "batch_size": 8}
     generate_dataset(tmp_path / "local", anny, **settings)
     generate_dataset(tmp_path / "ray", anny, engine=ray_engine(), **settings)
@@ -192,9 +194,9 @@ def test_anny_on_ray_writes_the_files_of_a_local_run(ray_cluster, tmp_path):
 def test_cli_fit_model_on_ray_writes_the_dataset_of_a_local_generate(ray_cluster, tmp_path):
     common = ["--scorer", "measure", "--samples", "30", "--size", "32", "--batch-size", "8"]
     # the engine is what is tested here: the quickest selection and training
-    fit = run_cli("fit-model", "--plugin", "toy", *common, "--epochs", "3", "--engine", "ray",
-                  "--address", ray_cluster, "--selection", "paper", "--no-consistency", "--no-wordnet",
-                  "--k-range", "2..3", "--out", tmp_path / "fit")
+    fit = run_process("fit-model", "--plugin", "toy", *common, "--epochs", "3", "--engine", "ray",
+                      "--address", ray_cluster, "--selection", "paper", "--no-consistency", "--no-wordnet",
+                      "--k-range", "2..3", "--out", tmp_path / "fit")
     assert fit.returncode == 0, fit.stderr
     assert "30/30" in fit.stdout and "samples/s" in fit.stdout + fit.stderr  # one bar over the workers
     assert (tmp_path / "fit" / "bundle" / "mapper.json").exists()
@@ -204,34 +206,21 @@ def test_cli_fit_model_on_ray_writes_the_dataset_of_a_local_generate(ray_cluster
 
     bad = run_cli("generate", "--plugin", "toy", *common, "--engine", "local", "--address", ray_cluster,
                   "--out", tmp_path / "bad")
-    assert bad.returncode == 2 and bad.stderr.strip() == (
-        "error: --address is the Ray cluster to run on: use it with --engine ray")
+    assert one_line_error(bad) == "error: --address is the Ray cluster to run on: use it with --engine ray"
 
 
-BLOCK_RAY = (
-    "import sys; sys.modules['ray'] = None\n"  # `import ray` now fails, as where it is not installed
-    "from semantify.cli import main; sys.argv = ['semantify'] + sys.argv[1:]; main()\n"
-)
-
-
-def test_without_ray_every_other_command_works_and_ray_says_how_to_install(tmp_path):
-    env = {k: v for k, v in os.environ.items() if k != "SEMANTIFY_STRICT_PLUGINS"}
-
-    def run(*args):
-        return subprocess.run([sys.executable, "-c", BLOCK_RAY, *map(str, args)], capture_output=True, text=True,
-                              env=env, timeout=300)
-
+def test_without_ray_every_other_command_works_and_ray_says_how_to_install(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` now fails, as where it is not installed
     common = ["generate", "--plugin", "toy", "--scorer", "measure", "--samples", "20", "--size", "32"]
-    r = run(*common, "--engine", "ray", "--out", tmp_path / "ray")
-    assert r.returncode == 2
-    assert r.stderr.startswith("error: --engine ray needs Ray, which is not installed here")
-    assert "pip install 'semantify[ray]'" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    r = run_cli(*common, "--engine", "ray", "--out", tmp_path / "ray")
+    assert one_line_error(r, "pip install 'semantify[ray]'").startswith(
+        "error: --engine ray needs Ray, which is not installed here")
     assert not (tmp_path / "ray").exists()
-    ok = run(*common, "--out", tmp_path / "local")
+    ok = run_cli(*common, "--out", tmp_path / "local")
     assert ok.returncode == 0, ok.stderr
-    sel = run("select", tmp_path / "local", "--k-range", "2..3", "--no-wordnet")
+    sel = run_cli("select", tmp_path / "local", "--k-range", "2..3", "--no-wordnet")
     assert sel.returncode == 0, sel.stderr
-    assert "--engine" in run("generate", "--help").stdout
+    assert "--engine" in run_cli("generate", "--help").stdout
 
 
 def test_an_unreachable_cluster_is_one_line_at_once_and_leaves_no_folder(tmp_path):
@@ -240,8 +229,8 @@ def test_an_unreachable_cluster_is_one_line_at_once_and_leaves_no_folder(tmp_pat
     with socket.socket() as sock:  # a port nothing listens on
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
-    r = run_cli("generate", "--plugin", "toy", "--scorer", "measure", "--samples", "10", "--size", "32",
-                "--engine", "ray", "--address", f"127.0.0.1:{port}", "--out", tmp_path / "ds")
+    r = run_process("generate", "--plugin", "toy", "--scorer", "measure", "--samples", "10", "--size", "32",
+                    "--engine", "ray", "--address", f"127.0.0.1:{port}", "--out", tmp_path / "ds")
     assert r.returncode == 2, r.stderr
     lines = r.stderr.strip().splitlines()
     assert lines[-1] == (f"error: cannot reach the Ray cluster at 127.0.0.1:{port} (connection refused); start one "

@@ -158,7 +158,7 @@ def test_osmesa_fallback_renders_and_survives_importing_clip_afterwards():
         pytest.skip("libOSMesa is not installed (Debian: libosmesa6)")
     env = {**os.environ, "PYOPENGL_PLATFORM": "osmesa"}
     result = subprocess.run([sys.executable, "-c", OSMESA_THEN_CLIP], capture_output=True, text=True,
-                            env=env, timeout=180)
+                            env=env, timeout=900)
     assert result.returncode == 0, result.stderr[-2000:]
     line = [ln for ln in result.stdout.splitlines() if ln.startswith("OSMESA_OK")][0]
     _, platform, pixels = line.split()

@@ -8,10 +8,7 @@ from __future__ import annotations
 
 import copy
 import json
-import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -19,21 +16,7 @@ import pytest
 
 from semantify.errors import BundleError, DatasetError, DescriptorSetError, InputError, SemantifyError
 from semantify.io.schema import MAX_JSON_DEPTH, Int, Invalid, List, Obj, Str, parse_json
-
-SEMANTIFY = Path(sys.executable).with_name("semantify")
-
-
-def run_cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([str(SEMANTIFY), *args], capture_output=True, text=True, timeout=300, cwd=cwd,
-                          env=dict(os.environ, SEMANTIFY_STRICT_PLUGINS=""))
-
-
-def assert_one_line(result: subprocess.CompletedProcess, *parts: str) -> None:
-    assert result.returncode == 2, result.stderr[-500:]
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr[-500:]
-    for part in parts:
-        assert part in lines[0]
+from tests.fixtures.cli import one_line_error, run_cli
 
 
 @pytest.fixture(scope="module")
@@ -48,12 +31,9 @@ def toy_dataset(tmp_path_factory):
     return out
 
 
-@pytest.fixture(scope="module")
-def tiny_bundle(tmp_path_factory):
-    from tests.fixtures.apps import make_toy_bundle
-
-    return make_toy_bundle(tmp_path_factory.mktemp("schema") / "bundle", {"tall": 0, "wide hips": 2},
-                           samples=64, epochs=2).path
+@pytest.fixture
+def tiny_bundle(tiny_toy_bundle):
+    return tiny_toy_bundle
 
 
 def copy_of(folder: Path, tmp_path: Path) -> Path:
@@ -139,7 +119,7 @@ def test_damaged_manifest_bytes_are_one_line(toy_dataset, tmp_path, damage):
 def test_merge_with_shard_size_zero_is_one_line_on_the_command_line(toy_dataset, tmp_path):
     ds = copy_of(toy_dataset, tmp_path)
     edit_json(ds / "manifest.json", lambda m: m.__setitem__("shard_size", 0))
-    assert_one_line(run_cli("merge", str(ds), "--out", str(tmp_path / "merged")), "shard_size")
+    one_line_error(run_cli("merge", str(ds), "--out", str(tmp_path / "merged")), "shard_size")
     assert not (tmp_path / "merged").exists()
 
 
@@ -213,7 +193,7 @@ def test_mapper_json_with_invalid_utf8_or_deep_nesting_is_one_line(tiny_bundle, 
     b = copy_of(tiny_bundle, tmp_path)
     for damage in (b'{"format": "semantify-bundle\xff"}', b"[" * 20000 + b"]" * 20000):
         (b / "mapper.json").write_bytes(damage)
-        assert_one_line(run_cli("export", str(b), "--out", str(tmp_path / "x.obj")), "mapper.json")
+        one_line_error(run_cli("export", str(b), "--out", str(tmp_path / "x.obj")), "mapper.json")
 
 
 def test_a_bundle_with_non_finite_weights_does_not_load(tiny_bundle, tmp_path):
@@ -307,7 +287,7 @@ def test_damaged_descriptor_json_is_one_line(tmp_path, content):
     (["--gender", "male"], "model 'toy' has no option 'gender'"),
 ])
 def test_bad_generate_values_are_one_line_errors(tmp_path, args, part):
-    assert_one_line(run_cli("generate", "-p", "toy", "--scorer", "measure", "--out", str(tmp_path / "d"), *args), part)
+    one_line_error(run_cli("generate", "-p", "toy", "--scorer", "measure", "--out", str(tmp_path / "d"), *args), part)
     assert not (tmp_path / "d").exists()
 
 
@@ -332,7 +312,7 @@ def test_export_force_onto_a_folder_is_refused_and_keeps_the_folder(tiny_bundle,
     folder = tmp_path / "out.obj"
     folder.mkdir()
     (folder / "mine.txt").write_text("keep me")
-    assert_one_line(run_cli("export", str(tiny_bundle), "--out", str(folder), "--force"), "is a folder")
+    one_line_error(run_cli("export", str(tiny_bundle), "--out", str(folder), "--force"), "is a folder")
     assert (folder / "mine.txt").read_text() == "keep me"
 
 
@@ -535,4 +515,4 @@ def test_mutated_descriptor_text_files_give_one_line_errors(tmp_path):
 def test_stored_model_options_of_the_wrong_type_or_size_are_one_line(tiny_bundle, tmp_path, options, expected):
     b = copy_of(tiny_bundle, tmp_path)
     edit_json(b / "mapper.json", lambda m: m["model"].__setitem__("options", options))
-    assert_one_line(run_cli("export", str(b), "--out", str(tmp_path / "x.obj")), expected)
+    one_line_error(run_cli("export", str(b), "--out", str(tmp_path / "x.obj")), expected)

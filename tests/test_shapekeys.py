@@ -9,8 +9,6 @@ import http.server
 import io
 import json
 import shutil
-import subprocess
-import sys
 import threading
 from pathlib import Path
 
@@ -20,14 +18,11 @@ import pytest
 from semantify.apps.shapekeys import LOW_SUFFIX, glb_bytes, up_rotation, write_shape_keys
 from semantify.errors import InputError
 from semantify.mapping.bundle import load_bundle
+from tests.fixtures.cli import one_line_error, run_cli
 
 ROOT = Path(__file__).resolve().parent.parent
 ARTIFACTS = ROOT / "test-artifacts"
 THREE = ARTIFACTS / "cache" / "npm" / "node_modules" / "three"
-
-
-def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "semantify", *args], capture_output=True, text=True, timeout=300)
 
 
 # -- reading a GLB with pygltflib ------------------------------------------------------------
@@ -210,10 +205,7 @@ def test_cli_both_directions_on_the_toy(toy_app_bundle, tmp_path):
 )
 def test_cli_bad_shape_key_options_are_one_line(toy_app_bundle, tmp_path, args, message):
     out = tmp_path / "body.glb"
-    result = run_cli("export", str(toy_app_bundle.path), "--out", str(out), *args)
-    assert result.returncode == 2
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error:") and message in lines[0], result.stderr
+    one_line_error(run_cli("export", toy_app_bundle.path, "--out", out, *args), message)
     assert not list(tmp_path.iterdir())  # nothing written
 
 

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import socket
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -16,6 +14,7 @@ from semantify.apps.slider_session import SliderSession
 from semantify.apps.sliders import SlidersApp
 from semantify.errors import InputError
 from semantify.mapping.bundle import load_bundle
+from tests.fixtures.cli import one_line_error, run_cli
 
 ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts"
 
@@ -146,11 +145,8 @@ def test_cli_port_in_use_is_one_line_and_exit_2(toy_app_bundle):
         busy.bind(("127.0.0.1", 0))
         busy.listen()
         port = busy.getsockname()[1]
-        result = subprocess.run([sys.executable, "-m", "semantify", "sliders", str(toy_app_bundle.path),
-                                 "--port", str(port)], capture_output=True, text=True, timeout=120)
-    assert result.returncode == 2
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and "already in use" in lines[0] and "Traceback" not in result.stderr
+        result = run_cli("sliders", toy_app_bundle.path, "--port", port)
+    one_line_error(result, "already in use")
 
 
 # -- a real browser --------------------------------------------------------------------------

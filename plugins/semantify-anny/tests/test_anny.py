@@ -1,4 +1,5 @@
-"""Anny through semantify: vertex count, units and axes, phenotype space, batches, descriptors."""
+"""Anny through semantify: vertex count, units and axes, phenotype space, batches, descriptors
+(``anny_model``: the session's one Anny model, tests/fixtures/anny.py)."""
 
 from __future__ import annotations
 
@@ -10,11 +11,6 @@ import semantify
 from semantify.errors import InputError
 
 pytest.importorskip("anny")
-
-
-@pytest.fixture(scope="module")
-def anny_model():
-    return semantify.get_model("anny")
 
 
 def test_anny_has_its_mesh_in_metres_standing_along_z(anny_model):

@@ -7,24 +7,17 @@ Sample counts and epochs are small (the sliders mean little), but every step is 
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import socket
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
+from tests.fixtures.cli import one_line_error, run_cli
+
 pytest.importorskip("anny")
 
 pytestmark = pytest.mark.slow
-
-
-def run_cli(*args, timeout=600):
-    env = {k: v for k, v in os.environ.items() if k != "SEMANTIFY_STRICT_PLUGINS"}
-    return subprocess.run([sys.executable, "-m", "semantify", *map(str, args)], capture_output=True, text=True,
-                          env=env, timeout=timeout)
 
 
 def ok(result):
@@ -125,8 +118,8 @@ def test_export_an_anny_body_and_refuse_a_coefficient_outside_its_bounds(anny_bu
     params = json.loads((tmp_path / "body.json").read_text())
     assert all(0.0 <= c <= 1.0 for c in params["coefficients"]["phenotype"])
     np.testing.assert_allclose(read_mesh_vertices(tmp_path / "body.obj"), bundle.vertices({name: hi}), atol=1e-5)
-    bad = run_cli("export", anny_bundle, "--raw", "age=1.5", "--out", tmp_path / "bad.obj")
-    assert bad.returncode == 2 and "outside the model's valid range for 'age'" in bad.stderr
+    one_line_error(run_cli("export", anny_bundle, "--raw", "age=1.5", "--out", tmp_path / "bad.obj"),
+                   "outside the model's valid range for 'age'")
     assert not (tmp_path / "bad.obj").exists()
 
 
@@ -135,9 +128,9 @@ def test_image_to_shape_on_a_measure_bundle_explains_why_not(anny_bundle, tmp_pa
 
     photo = tmp_path / "photo.png"
     Image.new("RGB", (32, 32), (200, 180, 160)).save(photo)
-    r = run_cli("image-to-shape", anny_bundle, photo, "--out", tmp_path / "fits")
-    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
-    assert "cannot be read from a photo" in r.stderr and not (tmp_path / "fits").exists()
+    one_line_error(run_cli("image-to-shape", anny_bundle, photo, "--out", tmp_path / "fits"),
+                   "cannot be read from a photo")
+    assert not (tmp_path / "fits").exists()
 
 
 def test_image_to_shape_on_an_anny_clip_bundle(tiny_clip, tmp_path):

@@ -10,6 +10,7 @@ from semantify_smal.model import SMAL, view_axes
 
 import semantify
 from semantify.errors import InputError, ModelFilesNotFoundError
+from tests.fixtures.cli import one_line_error, run_cli
 from tests.fixtures.modelfiles import reference_vertices, write_smal
 
 pytestmark = pytest.mark.usefixtures("no_user_models")
@@ -75,18 +76,10 @@ def test_an_option_smal_does_not_take_is_named(tmp_path):
         SMAL(model_path=tmp_path, gender="male")
 
 
-def _run_cli(*args):
-    import subprocess
-    import sys
-
-    return subprocess.run([sys.executable, "-m", "semantify", *map(str, args)], capture_output=True, text=True,
-                          timeout=600)
-
-
 def test_fit_model_reaches_smal_constructor_options_from_the_cli(tmp_path):
     write_smal(tmp_path / "files")
     out = tmp_path / "run"
-    r = _run_cli("fit-model", "--plugin", "smal", "--model-path", tmp_path / "files", "--model-option", "family=dog",
+    r = run_cli("fit-model", "--plugin", "smal", "--model-path", tmp_path / "files", "--model-option", "family=dog",
                  "--model-option", "num_betas=20", "--scorer", "measure", "--samples", "120", "--views", "front",
                  "--descriptors", "height,volume,chest girth", "--epochs", "3", "--out", out)
     assert r.returncode == 0, r.stderr
@@ -103,10 +96,8 @@ def test_fit_model_reaches_smal_constructor_options_from_the_cli(tmp_path):
     ("family", "--model-option 'family' is not KEY=VALUE"),
 ])
 def test_a_model_option_smal_does_not_take_is_one_line_listing_those_it_does(tmp_path, option, message):
-    r = _run_cli("generate", "--plugin", "smal", "--model-option", option, "--scorer", "measure", "--out", tmp_path / "d")
-    assert r.returncode == 2
-    assert r.stderr.strip() == f"error: {message}" or r.stderr.startswith(f"error: {message}")
-    assert len(r.stderr.strip().splitlines()) == 1
+    r = run_cli("generate", "--plugin", "smal", "--model-option", option, "--scorer", "measure", "--out", tmp_path / "d")
+    assert one_line_error(r).startswith(f"error: {message}")
     assert not (tmp_path / "d").exists()
 
 
