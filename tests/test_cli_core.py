@@ -7,9 +7,11 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import pytest
 
@@ -94,3 +96,16 @@ def test_plugins_json_lists_the_installed_tutorial_plugin():
     rows = json.loads(result.stdout)["plugins"]
     blob = [r for r in rows if r["kind"] == "model" and r["name"] == "blob"]
     assert blob and blob[0]["plugin"] == "example" and blob[0]["distribution"] == "semantify-example"
+
+
+def test_a_run_in_this_process_prints_what_the_installed_command_prints(tmp_path):
+    """The in-process runner the other tests use is faithful: the console script, in a process of
+    its own, gives the same exit status and output, for a success, a usage error and a bad file."""
+    bad = tmp_path / "words.txt"
+    bad.write_text("fat\nfat\n")
+    command = Path(sys.executable).with_name("semantify")
+    env = {k: v for k, v in os.environ.items() if k != "SEMANTIFY_STRICT_PLUGINS"}
+    for args in (["descriptors", "toy"], ["generate", "--samples", "many"], ["descriptors", str(bad)]):
+        process = subprocess.run([str(command), *args], capture_output=True, text=True, env=env)
+        here = run_cli(*args)
+        assert (here.returncode, here.stdout, here.stderr) == (process.returncode, process.stdout, process.stderr)
