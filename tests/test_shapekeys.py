@@ -179,6 +179,32 @@ def test_the_node_stands_the_model_up_in_gltf_axes(anny_keys):
     assert up_rotation((0.0, 1.0, 0.0), (0.0, 0.0, 1.0)) is None  # the toy already stands that way
 
 
+def standing(path: Path):
+    """A GLB as trimesh places it in the scene (its node transform applied)."""
+    import trimesh
+
+    return trimesh.load(str(path), process=False, force="scene").to_mesh()
+
+
+def test_exported_glbs_stand_on_the_ground_y_up_with_the_shape_keys_material(anny, anny_keys, tmp_path):
+    from semantify.apps.export import export_mesh
+
+    tallest = anny.ranges["height"][1]
+    tall = export_mesh(anny, tmp_path / "tall.glb", values={"height": tallest})
+    up, front = np.array(anny.model.up), np.array(anny.model.front)
+    for path, model_vertices in ((tall.mesh_path, tall.vertices), (anny_keys.mesh_path, anny.vertices())):
+        world = standing(path)
+        lo, hi = world.bounds
+        size = hi - lo
+        assert lo[1] == pytest.approx(0.0, abs=1e-5), "the feet are on y = 0"
+        assert size[1] == pytest.approx(float(np.ptp(model_vertices @ up)), abs=1e-5), "Y is the body's height"
+        assert size[1] > size[0] and size[1] > 3 * size[2], "standing (arms out in Anny's T-pose), not lying"
+        # the body faces +Z, glTF's front: the vertex furthest to the model's front is furthest along +Z
+        assert np.argmax(np.asarray(world.vertices)[:, 2]) == np.argmax(model_vertices @ front)
+    materials = [Glb(p).gltf.materials for p in (tall.mesh_path, anny_keys.mesh_path)]
+    assert materials[0] == materials[1] and materials[0][0].name == "skin"
+
+
 # -- the command -----------------------------------------------------------------------------
 def test_cli_prints_each_keys_error_and_writes_it_beside_the_file(anny_measure_bundle, tmp_path):
     out = tmp_path / "body.glb"
@@ -263,6 +289,13 @@ window.renderWith = (weights) => {
   renderer.render(scene, camera);
   return renderer.domElement.toDataURL("image/png");
 };
+window.inspectGlb = (url) => new Promise((resolve, reject) => loader.load(url, (gltf) => {
+  gltf.scene.updateMatrixWorld(true);
+  const box = new THREE.Box3().setFromObject(gltf.scene, true);  // precise: the vertices shown (weights 0)
+  let colour = null;
+  gltf.scene.traverse((o) => { if (o.isMesh) colour = o.material.color.toArray(); });
+  resolve({ min: box.min.toArray(), max: box.max.toArray(), colour });
+}, undefined, (e) => reject(String(e))));
 window.pageReady = true;
 </script></body></html>
 """
@@ -343,3 +376,38 @@ def test_threejs_loads_the_keys_and_a_weight_changes_the_picture(toy, toy_keys, 
         assert _iou(one_mask, end_mask) > 0.97 > _iou(zero_mask, end_mask)  # close to the slider's true end
     finally:
         server.shutdown()
+
+
+@pytest.mark.browser
+@pytest.mark.slow
+@pytest.mark.skipif(not (THREE / "build" / "three.module.js").is_file(),
+                    reason="needs three.js from npm in test-artifacts/cache/npm (run ./scripts/setup)")
+def test_threejs_shows_exported_anny_standing_on_the_ground_in_the_shape_keys_colour(anny, anny_keys, tmp_path,
+                                                                                      chromium):
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    from semantify.apps.export import export_mesh
+
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "three").symlink_to(THREE, target_is_directory=True)
+    (site / "index.html").write_text(PAGE)
+    tallest = anny.ranges["height"][1]
+    tall = export_mesh(anny, site / "tall.glb", values={"height": tallest})
+    height = float(np.ptp(tall.vertices @ np.array(anny.model.up)))
+    shutil.copyfile(anny_keys.mesh_path, site / "keys.glb")
+    server = _serve(site)
+    try:
+        chromium.set_script_timeout(60)
+        chromium.get(f"http://127.0.0.1:{server.server_address[1]}/index.html")
+        WebDriverWait(chromium, 60).until(lambda d: d.execute_script("return window.pageReady === true"))
+        seen = {name: chromium.execute_async_script(
+            "window.inspectGlb(arguments[0]).then(arguments[1], arguments[1]);", name) for name in ("tall.glb", "keys.glb")}
+    finally:
+        server.shutdown()
+    for name, box in seen.items():
+        size = np.subtract(box["max"], box["min"])
+        assert box["min"][1] == pytest.approx(0.0, abs=1e-4), (name, box)  # the feet on the ground
+        assert size[1] > size[0] and size[1] > 3 * size[2], (name, box)  # three.js's +Y is the body's height
+    assert seen["tall.glb"]["max"][1] == pytest.approx(height, abs=1e-4)
+    assert seen["tall.glb"]["colour"] == seen["keys.glb"]["colour"]  # the same skin material

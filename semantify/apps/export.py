@@ -5,8 +5,12 @@ defaults) go through the mapper to coefficients; ``raw`` overrides set single co
 afterwards (the raw-coefficient mode of the sliders); the model turns the coefficients into
 vertices, optionally in one of its named poses.
 
-Files are written with trimesh, with ``process=False`` so the vertex order and count stay
-exactly those of the model (a user can index vertices of the exported file as the model's).
+OBJ and PLY files are written with trimesh, with ``process=False`` so the vertex order and count
+stay exactly those of the model (a user can index vertices of the exported file as the model's),
+in the model's coordinates. A GLB is written as the shape-key GLB is
+(:func:`semantify.apps.shapekeys.glb_bytes`): the vertices in the model's coordinates and order,
+the node's transform standing the body up in glTF's +Y-up convention with its feet on y = 0,
+and the same material (the model's vertex colours, else a skin colour).
 Every file is written to a temporary name in the same folder and renamed, so nothing
 half-written is left behind; an existing file is only replaced when ``overwrite`` is given.
 """
@@ -141,10 +145,20 @@ def mesh_format(path: str | Path) -> str:
     return fmt
 
 
-def mesh_bytes(vertices: np.ndarray, faces: np.ndarray, fmt: str, colors: np.ndarray | None = None) -> bytes:
-    """The file contents of a mesh in ``obj``, ``ply`` or ``glb``; vertices kept in order."""
+#: glTF's axes (+Y up, +Z front): a model that stands this way needs no rotation
+GLTF_UP, GLTF_FRONT = (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)
+
+
+def mesh_bytes(vertices: np.ndarray, faces: np.ndarray, fmt: str, colors: np.ndarray | None = None,
+               up: Sequence[float] = GLTF_UP, front: Sequence[float] = GLTF_FRONT) -> bytes:
+    """The file contents of a mesh in ``obj``, ``ply`` or ``glb``; vertices kept in order. A GLB
+    stands on y = 0, +Y up (the model's ``up`` and ``front`` say how it stands)."""
     import trimesh
 
+    if fmt == "glb":
+        from semantify.apps.shapekeys import glb_bytes, standing_node
+
+        return glb_bytes(vertices, faces, [], colors=colors, **standing_node(vertices, up, front))
     mesh = trimesh.Trimesh(
         vertices=np.asarray(vertices, np.float64),
         faces=np.asarray(faces, np.int64),
@@ -166,12 +180,15 @@ def write_mesh(
     faces: np.ndarray,
     colors: np.ndarray | None = None,
     overwrite: bool = False,
+    model: Any = None,
 ) -> Path:
-    """Write a mesh (format from the suffix: .obj, .ply, .glb) atomically; NaN vertices are an error."""
+    """Write a mesh (format from the suffix: .obj, .ply, .glb) atomically; NaN vertices are an
+    error. ``model`` (its ``up`` and ``front``) stands a GLB up in glTF's axes."""
     fmt = mesh_format(path)
     if not np.isfinite(np.asarray(vertices, np.float64)).all():
         raise InputError(f"the mesh for {str(path)!r} has NaN or infinite vertices (a damaged bundle?); nothing was written")
-    return write_bytes(Path(path), mesh_bytes(vertices, faces, fmt, colors), overwrite)
+    axes = {"up": tuple(model.up), "front": tuple(model.front)} if model is not None else {}
+    return write_bytes(Path(path), mesh_bytes(vertices, faces, fmt, colors, **axes), overwrite)
 
 
 def write_json(path: str | Path, document: Mapping[str, Any], overwrite: bool = False) -> Path:
@@ -180,11 +197,15 @@ def write_json(path: str | Path, document: Mapping[str, Any], overwrite: bool = 
 
 
 def read_mesh_vertices(path: str | Path) -> np.ndarray:
-    """Vertices of an exported file as trimesh loads it (``process=False``), in file order."""
+    """Vertices of an exported file as trimesh reads them (``process=False``), in file order and
+    in the file's own coordinates (the model's: a GLB's node transform is not applied)."""
     import trimesh
 
-    loaded = trimesh.load(str(path), process=False, force="mesh")
-    return np.asarray(loaded.vertices, np.float64)
+    loaded = trimesh.load(str(path), process=False, force="scene")
+    meshes = list(loaded.geometry.values())
+    if len(meshes) != 1:
+        raise InputError(f"{str(path)!r} holds {len(meshes)} meshes; an exported file holds one")
+    return np.asarray(meshes[0].vertices, np.float64)
 
 
 def parameters_document(
@@ -259,6 +280,6 @@ def export_mesh(
     full, coefficients = resolve_coefficients(bundle, values, raw)
     model = bundle.model
     vertices = model.vertices_array(pose=pose, **{bundle.space: coefficients[None]})[0]
-    write_mesh(out, vertices, model.faces, model.vertex_colors, overwrite=overwrite)
+    write_mesh(out, vertices, model.faces, model.vertex_colors, overwrite=overwrite, model=model)
     write_json(params_path, parameters_document(bundle, full, coefficients, raw, pose), overwrite=overwrite)
     return ExportResult(out, params_path, full, coefficients, vertices)

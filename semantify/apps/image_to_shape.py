@@ -147,7 +147,8 @@ def image_to_shape_files(
         files = {
             "json": write_json(out / f"{stem}.json", {"image": str(path), "bundle": str(bundle.path),
                                                       "space": bundle.space, **fit.to_json()}, overwrite=True),
-            "mesh": write_mesh(out / f"{stem}.{mesh_format}", fit.vertices, model.faces, overwrite=True),
+            "mesh": write_mesh(out / f"{stem}.{mesh_format}", fit.vertices, model.faces, model.vertex_colors,
+                               overwrite=True, model=model),
             "png": save_png(out / f"{stem}.png", side_by_side(photo, render), overwrite=True),
         }
         results.append(ImageResult(path, fit, files))

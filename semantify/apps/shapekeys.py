@@ -19,7 +19,9 @@ How faithful that is, in millimetres, is measured on meshes the fit did not see:
 sweep of its weight over its range with the other sliders at their defaults; overall, slider
 values drawn in the box with every target set. :func:`write_shape_keys` writes the GLB and that
 report as JSON beside it. The mesh's vertices stay in the model's coordinates and order; the
-node carries the rotation that stands the model up in glTF's +Y-up, +Z-front convention.
+node carries the rotation that stands the model up in glTF's +Y-up, +Z-front convention and the
+translation that puts the lowest point of the base mesh (the feet) on y = 0 (see
+:func:`standing_node`; ``semantify export --out x.glb`` writes its mesh the same way).
 """
 
 from __future__ import annotations
@@ -306,6 +308,19 @@ def up_rotation(up: Sequence[float], front: Sequence[float]) -> list[float] | No
     return [float(x) for x in q]
 
 
+def standing_node(vertices: np.ndarray, up: Sequence[float], front: Sequence[float]) -> dict[str, list[float]]:
+    """The glTF node transform that stands a model's mesh on the ground: ``rotation`` takes its
+    up to +Y and its front to +Z (absent when it already stands that way), ``translation`` puts
+    the mesh's lowest point along its up (the feet) on y = 0."""
+    u = np.asarray(up, np.float64)
+    lowest = float((np.asarray(vertices, np.float64) @ (u / np.linalg.norm(u))).min())
+    node: dict[str, list[float]] = {"translation": [0.0, -lowest, 0.0]}
+    rotation = up_rotation(up, front)
+    if rotation is not None:
+        node["rotation"] = rotation
+    return node
+
+
 def _srgb_to_linear(colors: np.ndarray) -> np.ndarray:
     c = np.asarray(colors, np.float64)[:, :3] / 255.0
     return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4).astype(np.float32)
@@ -342,11 +357,13 @@ def glb_bytes(
     *,
     colors: np.ndarray | None = None,
     rotation: Sequence[float] | None = None,
+    translation: Sequence[float] | None = None,
     name: str = "semantify",
     extras: dict[str, Any] | None = None,
 ) -> bytes:
     """A binary glTF 2.0 file: one mesh (positions, normals, optional colours) with one morph
-    target per ``(name, offsets)``, named in the mesh's ``extras.targetNames``."""
+    target per ``(name, offsets)``, named in the mesh's ``extras.targetNames``; its node has the
+    ``rotation`` (quaternion x, y, z, w) and ``translation`` given (see :func:`standing_node`)."""
     from semantify.version import __version__
 
     base = np.asarray(base, np.float32)
@@ -382,6 +399,8 @@ def glb_bytes(
     node: dict[str, Any] = {"name": name, "mesh": 0}
     if rotation is not None:
         node["rotation"] = [float(x) for x in rotation]
+    if translation is not None:
+        node["translation"] = [float(x) for x in translation]
     while len(buf.data) % 4:
         buf.data.append(0)
     document = {
@@ -473,8 +492,8 @@ def write_shape_keys(
     extras = {"semantify": {"format": "semantify-shape-keys", "targets": [
         {k: t[k] for k in ("name", "descriptor", "slider_at_weight_0", "slider_at_weight_1")} for t in document["targets"]]}}
     data = glb_bytes(keys.base, keys.faces, [(k.name, k.offsets) for k in keys.keys], colors=model.vertex_colors,
-                     rotation=up_rotation(model.up, model.front), name=str(bundle.model_reference.get("name", "mesh")),
-                     extras=extras)
+                     **standing_node(keys.base, model.up, model.front),
+                     name=str(bundle.model_reference.get("name", "mesh")), extras=extras)
     write_bytes(out, data)
     write_json(report, document)
     return ShapeKeyExport(out, report, keys, document)

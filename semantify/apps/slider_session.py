@@ -238,7 +238,8 @@ class SliderSession:
             while any((folder / f"{stem}.{ext}").exists() for ext in (*formats, "json")):
                 n += 1
                 stem = f"{self.name}-{stamp}-{n}"
-        written = [write_mesh(folder / f"{stem}.{fmt}", self.vertices, self.faces, self.model.vertex_colors)
+        written = [write_mesh(folder / f"{stem}.{fmt}", self.vertices, self.faces, self.model.vertex_colors,
+                              model=self.model)
                    for fmt in formats]
         written.append(write_json(folder / f"{stem}.json", self.parameters()))
         return written
