@@ -196,7 +196,7 @@ def test_cli_fit_model_on_ray_writes_the_dataset_of_a_local_generate(ray_cluster
                   "--address", ray_cluster, "--selection", "paper", "--no-consistency", "--no-wordnet",
                   "--k-range", "2..3", "--out", tmp_path / "fit")
     assert fit.returncode == 0, fit.stderr
-    assert "30/30" in fit.stdout and "samples/s" in fit.stdout + fit.stderr  # one bar over the workers
+    assert "30/30" in fit.stderr and "samples/s" in fit.stderr  # one bar over the workers (progress: stderr)
     assert (tmp_path / "fit" / "bundle" / "mapper.json").exists()
     toy = run_cli("generate", "--plugin", "toy", *common, "--out", tmp_path / "toy")
     assert toy.returncode == 0, toy.stderr

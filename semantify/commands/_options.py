@@ -8,7 +8,7 @@ Not a command module (its name starts with ``_``), so the CLI does not register 
 from __future__ import annotations
 
 import time
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from typing import Annotated, Any
 
 import typer
@@ -96,6 +96,21 @@ def generate_kwargs(
     return {"plugin": plugin, "space": space, "model_path": model_path, "model_options": options, **rest}
 
 
+def check_generate_inputs(out: Any, plugin: str, scorer: str, renderer: str | None = None) -> None:
+    """What ``generate`` and ``fit-model`` can check before a model is built or a weight loaded:
+    the model, scorer and renderer names (an unknown one lists those there are) and the output
+    folder (a file there, or a place this process cannot write, is refused now, not after the
+    first shard)."""
+    from semantify.io.atomic import check_writable
+    from semantify.plugins import registry
+
+    registry("model").entry(plugin)
+    registry("scorer").entry(scorer)
+    if renderer is not None:
+        registry("renderer").entry(renderer)
+    check_writable(out, "--out", folder=True)
+
+
 def table_console():
     """A rich console for tables: the terminal's width, or unlimited when the output is piped or
     redirected (rich would cut cells to 80 columns, and a script reading it would get "semantify-a…")."""
@@ -107,18 +122,22 @@ def table_console():
 
 
 @contextmanager
-def sample_progress(description: str = "generating"):
-    """A rich progress bar with samples per second; yields a ``progress(done, total)`` callback."""
+def sample_progress(description: str = "generating", preparing: str | None = None):
+    """A progress bar with samples per second (plain lines when stderr is not a terminal, see
+    :mod:`semantify.commands._progress`); yields a ``progress(done, total)`` callback.
+    ``preparing`` is shown at once, until the first samples are counted (building a model or
+    loading CLIP weights can take a while before that)."""
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
-        Progress,
         ProgressColumn,
         TextColumn,
         TimeElapsedColumn,
         TimeRemainingColumn,
     )
     from rich.text import Text
+
+    from semantify.commands._progress import progress_bar, status
 
     class RateColumn(ProgressColumn):
         """Samples per second made by this run (samples already on disk do not count)."""
@@ -130,23 +149,27 @@ def sample_progress(description: str = "generating"):
                 return Text("-- samples/s", style="cyan")
             return Text(f"{made / elapsed:.1f} samples/s", style="cyan")
 
-    bar = Progress(
+    bar = progress_bar(
         TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), RateColumn(),
-        TimeElapsedColumn(), TimeRemainingColumn(), transient=False,
+        TimeElapsedColumn(), TimeRemainingColumn(), unit="samples",
     )
     state: dict[str, Any] = {}
+    with ExitStack() as waiting:
+        if preparing:
+            waiting.enter_context(status(preparing, logged=False))
 
-    def progress(done: int, total: int) -> None:
-        if "task" not in state:  # start drawing only once work begins (errors come first, alone)
-            if done >= total:  # everything is on disk already (a reused dataset): nothing to show
-                return
-            bar.start()
-            state["task"] = bar.add_task(description, total=total, completed=done, first=done, t0=time.monotonic())
-        else:
-            bar.update(state["task"], completed=done, total=total)
+        def progress(done: int, total: int) -> None:
+            if "task" not in state:  # start drawing only once work begins (errors come first, alone)
+                waiting.close()
+                if done >= total:  # everything is on disk already (a reused dataset): nothing to show
+                    return
+                bar.start()
+                state["task"] = bar.add_task(description, total=total, completed=done, first=done, t0=time.monotonic())
+            else:
+                bar.update(state["task"], completed=done, total=total)
 
-    try:
-        yield progress
-    finally:
-        if "task" in state:
-            bar.stop()
+        try:
+            yield progress
+        finally:
+            if "task" in state:
+                bar.stop()

@@ -20,6 +20,16 @@ def _load(bundle: Path, model_path: Path | None):
     return load_bundle(bundle, model_path=model_path)
 
 
+def _load_showing(bundle: Path, model_path: Path | None, quiet: bool = False):
+    """:func:`_load` with a spinner (plain line when piped): building a model can take a while."""
+    from contextlib import nullcontext
+
+    from semantify.commands._progress import status
+
+    with nullcontext() if quiet else status(f"loading {bundle} (building its model)", logged=False):
+        return _load(bundle, model_path)
+
+
 def sliders_command(
     bundles: Annotated[list[Path], typer.Argument(help="One or more bundle folders (same model: side by side).",
                                                   show_default=False)],
@@ -27,9 +37,8 @@ def sliders_command(
     port: Annotated[int, typer.Option(min=1, max=65535, help="Port to listen on; a port in use is an error.")] = 8080,
     model_path: ModelPathOpt = None,
     pose: Annotated[str | None, typer.Option(help="Start in a named pose of the model (e.g. a-pose).")] = None,
-    save_dir: Annotated[Path, typer.Option("--save-dir", help="Where the save button writes meshes.")] = Path(
-        "semantify-exports"
-    ),
+    save_dir: Annotated[Path | None, typer.Option("--save-dir", help="Where the save button writes meshes "
+                                                  "[default: ./semantify-exports].")] = None,
     one_at_a_time: Annotated[
         bool, typer.Option("--one-at-a-time", help="Show one bundle at a time (switch in the page).")
     ] = False,
@@ -42,11 +51,21 @@ def sliders_command(
     ] = None,
 ) -> None:
     """Open the web sliders: one slider per descriptor, the mesh updates as you move them."""
-    from semantify.apps.sliders import serve
+    from semantify.apps.sliders import check_port_free, serve
+    from semantify.commands._progress import status
+    from semantify.io.atomic import check_writable
 
-    app = serve(bundles, host=host, port=port, model_path=model_path, pose=pose, save_dir=save_dir,
-                layout="one at a time" if one_at_a_time else "side by side", image=image,
-                allow_origins=allow_origin or ())
+    check_port_free(host, port)  # before the bundles' models are built
+    if save_dir is None:  # the default folder: refused only when a file is in its way
+        save_dir = Path("semantify-exports")
+        if save_dir.exists() and not save_dir.is_dir():
+            check_writable(save_dir, "--save-dir", folder=True)
+    else:
+        check_writable(save_dir, "--save-dir", folder=True)
+    with status(f"starting the sliders for {', '.join(map(str, bundles))} (building the model)", logged=False):
+        app = serve(bundles, host=host, port=port, model_path=model_path, pose=pose, save_dir=save_dir,
+                    layout="one at a time" if one_at_a_time else "side by side", image=image,
+                    allow_origins=allow_origin or ())
     typer.echo(f"sliders for {', '.join(app.names)} at {app.url}  (Ctrl-C to stop)")
     app.serve_forever()
 
@@ -64,12 +83,13 @@ def image_to_shape_command(
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON for scripts.")] = False,
 ) -> None:
     """Zero-shot shape from photos: descriptor scores, coefficients, mesh, and photo | render PNG."""
-    from rich.progress import Progress
-
     from semantify.apps.image_to_shape import image_to_shape_files
+    from semantify.commands._progress import progress_bar
+    from semantify.io.atomic import check_writable
 
-    b = _load(bundle, model_path)
-    with Progress(transient=True, disable=as_json) as bar:
+    check_writable(out, "--out", folder=True)
+    b = _load_showing(bundle, model_path, quiet=as_json)
+    with progress_bar(transient=True, disable=as_json) as bar:
         task = bar.add_task("fitting photos", total=len(images))
         results = image_to_shape_files(
             b, images, out, clamp=not no_clamp, mesh_format=mesh_format, overwrite=force,
@@ -112,6 +132,9 @@ def export_command(
     or, with --shape-keys, a GLB whose morph targets are the sliders."""
     from semantify.apps.export import export_mesh, parse_assignments
     from semantify.errors import InputError
+    from semantify.io.atomic import check_writable
+
+    check_writable(out, "--out")  # before the model is built and the mesh computed
 
     if shape_keys:
         given = [name for name, value in (("--set", set_), ("--raw", raw), ("--pose", pose)) if value]
@@ -130,12 +153,12 @@ def export_command(
 
 def _export_shape_keys(b, out: Path, both_directions: bool, samples: int, seed: int, force: bool) -> None:
     from rich.console import Console
-    from rich.progress import Progress
     from rich.table import Table
 
     from semantify.apps.shapekeys import write_shape_keys
+    from semantify.commands._progress import progress_bar
 
-    with Progress(transient=True) as bar:
+    with progress_bar(transient=True) as bar:
         task = bar.add_task("fitting shape keys", total=None)
         result = write_shape_keys(b, out, both_directions=both_directions, samples=samples, seed=seed, overwrite=force,
                                   progress=lambda done, total: bar.update(task, completed=done, total=total))
@@ -171,17 +194,18 @@ def evaluate_command(
 ) -> None:
     """Coverage and overlap per descriptor, expressiveness against raw coefficients, slider fidelity,
     render-and-recover."""
-    from rich.progress import Progress
-
     from semantify.commands._options import table_console
+    from semantify.commands._progress import progress_bar
     from semantify.evaluation.evaluate import evaluate_bundle
     from semantify.evaluation.report import summary_rows, write_report
+    from semantify.io.atomic import check_writable
     from semantify.io.folders import check_replaceable
 
     out = out if out is not None else Path(bundle) / "evaluation"
     check_replaceable(out, "evaluation", "evaluate --out")  # before the evaluation runs, not after
-    b = _load(bundle, model_path)
-    with Progress(transient=True, disable=as_json) as bar:
+    check_writable(out, "--out", folder=True)
+    b = _load_showing(bundle, model_path, quiet=as_json)
+    with progress_bar(transient=True, disable=as_json) as bar:
         tasks: dict[str, int] = {}
 
         def progress(stage, done, total):

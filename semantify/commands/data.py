@@ -30,6 +30,7 @@ from semantify.commands._options import (
     SizeOpt,
     SpaceOpt,
     ViewsOpt,
+    check_generate_inputs,
     generate_kwargs,
     sample_progress,
 )
@@ -68,6 +69,7 @@ def generate_command(
     from semantify.data.dataset import parse_shard
     from semantify.data.generate import generate
 
+    check_generate_inputs(out, plugin, scorer, renderer)
     kwargs = generate_kwargs(
         plugin=plugin, space=space, gender=gender, model_option=model_option, model_path=model_path,
         samples=samples, views=views,
@@ -76,7 +78,8 @@ def generate_command(
         batch_size=batch_size, save_images=save_images, engine=engine, address=address,
         gpus_per_scorer=gpus_per_scorer,
     )
-    with sample_progress("generating") as progress:
+    with sample_progress("generating", preparing=f"preparing: building the {plugin} model and the {scorer} scorer"
+                         ) as progress:
         ds = generate(out, progress=progress, **kwargs)
     state = "complete" if ds.complete else f"part {shard} done; join the parts with `semantify merge`"
     typer.echo(f"{ds.num_samples} samples in {ds.path} ({state})")

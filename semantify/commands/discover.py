@@ -33,11 +33,13 @@ def discover_command(
 ) -> None:
     """Score thousands of candidate words on the stored sample embeddings and select descriptors among them."""
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeRemainingColumn
     from rich.table import Table
 
+    from semantify.commands._progress import progress_bar
     from semantify.data.dataset import open_dataset
     from semantify.errors import InputError
+    from semantify.io.atomic import check_writable
     from semantify.selection.discover import check_open_vocabulary, discover, load_vocabulary, write_discovery
 
     ds = open_dataset(dataset)
@@ -45,10 +47,10 @@ def discover_command(
     target = out if out is not None else Path(dataset) / "discovery"
     if target.exists() and not force:
         raise InputError(f"{str(target)!r} already exists; choose another --out or pass --force to replace it")
+    check_writable(target, "--out", folder=True)
     words, described = load_vocabulary(vocabulary)
-    console = Console(stderr=True)
-    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                  transient=True, console=console) as bar:
+    with progress_bar(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                      unit="words", transient=True) as bar:
         task = bar.add_task("scoring words", total=len(words))
         result = discover(ds, words, vocabulary_name=described, candidates=candidates, min_spread=min_spread,
                           num_descriptors=num_descriptors, k_range=k_range, seed=seed, use_wordnet=wordnet,

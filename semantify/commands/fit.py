@@ -34,10 +34,12 @@ from semantify.commands._options import (
     SizeOpt,
     SpaceOpt,
     ViewsOpt,
+    check_generate_inputs,
     generate_kwargs,
     sample_progress,
 )
 from semantify.errors import InputError
+from semantify.io.atomic import check_writable
 from semantify.mapping.mapper import check_training_settings
 from semantify.pipeline import (
     FIT_BATCH_SIZE,
@@ -124,9 +126,9 @@ def check_method(method: str) -> str:
 
 
 def _selection_spinner():
-    from rich.console import Console
+    from semantify.commands._progress import status
 
-    return Console(stderr=True).status("selecting descriptors")
+    return status("selecting descriptors")
 
 
 def _print_selection(result: SelectionResult, where: Path | None = None) -> None:
@@ -155,17 +157,12 @@ def _print_selection(result: SelectionResult, where: Path | None = None) -> None
 
 
 def _train_progress(epochs: int):
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
+    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-    bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                   TextColumn("{task.fields[loss]}"), TimeElapsedColumn(), TimeRemainingColumn())
+    from semantify.commands._progress import progress_bar
+
+    bar = progress_bar(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                       TextColumn("{task.fields[loss]}"), TimeElapsedColumn(), TimeRemainingColumn(), unit="epochs")
     task = bar.add_task("training", total=epochs, loss="")
 
     def progress(epoch: int, total: int, record: dict[str, float]) -> None:
@@ -216,6 +213,7 @@ def select_command(
     check_method(method)
     ds = open_dataset(dataset, model_path=model_path)
     dset = resolve_descriptors(ds, descriptors)
+    check_writable(out or Path(dataset) / "selection", "--out", folder=True)
     with _selection_spinner() as status:
         result = run_selection(ds, dset, num_descriptors=num_descriptors, include=include or (),
                                threshold=parse_threshold(threshold), k_range=k_range, seed=seed,
@@ -251,6 +249,7 @@ def train_command(
     check_vocabulary(ds, dset.descriptors)  # a word the scorer cannot score fails before the bar starts
     check_training_settings(epochs, batch_size, lr)
     check_bundle_out(out, overwrite)  # a refused --out fails before the bar starts
+    check_writable(out, "--out", folder=True)
     bar, progress, status = _train_progress(epochs)
     with bar:
         path, metrics = run_training(ds, dset.descriptors, out, templates=templates, epochs=epochs,
@@ -285,6 +284,11 @@ class _FitBars(FitProgress):
         self.close()
         _print_selection(result)
 
+    def starting(self, message: str) -> None:
+        """Shown at once in a terminal, until the first stage reports (not logged: a check that
+        fails after the model is built leaves its error line alone)."""
+        self._enter("starting", _spinner(message, logged=False))
+
     def preparing(self, message: str) -> None:
         if self._stage == "training":  # the epochs have started: nothing else to show
             return
@@ -305,10 +309,10 @@ def _train_bar(epochs: int):
         yield progress
 
 
-def _spinner(message: str):
-    from rich.console import Console
+def _spinner(message: str, logged: bool = True):
+    from semantify.commands._progress import status
 
-    return Console(stderr=True).status(message)
+    return status(message, logged=logged)
 
 
 def fit_model_command(
@@ -355,6 +359,7 @@ def fit_model_command(
     lr 1e-3); --paper-defaults uses the paper's 50 epochs, batch 1500, lr 1e-4.
     """
     check_method(method)
+    check_generate_inputs(out, plugin, scorer, renderer)
     generate_options = generate_kwargs(
         plugin=plugin, space=space, gender=gender, model_option=model_option, model_path=model_path,
         samples=samples, views=views, renderer=renderer, scorer=scorer, clip_model=clip_model,
@@ -363,6 +368,7 @@ def fit_model_command(
         gpus_per_scorer=gpus_per_scorer,
     )
     bars = _FitBars()
+    bars.starting(f"preparing: building the {plugin} model and the {scorer} scorer")  # at once, not after them
     try:
         result = fit_model(
             out, generate_options, descriptors=descriptors, num_descriptors=num_descriptors, include=include or (),

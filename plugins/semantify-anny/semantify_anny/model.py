@@ -11,6 +11,7 @@ a minute; later builds take about a second.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import importlib.metadata
 import importlib.util
@@ -44,14 +45,58 @@ class PackageStatus:
         return "the anny package is not installed; run: pip install anny"
 
 
+def _cuda_driver_loads() -> bool:
+    """Whether this machine has an NVIDIA CUDA driver (the library Warp looks for)."""
+    import ctypes
+    import sys
+
+    for name in ("nvcuda.dll",) if sys.platform == "win32" else ("libcuda.so", "libcuda.so.1"):
+        try:
+            ctypes.CDLL(name)
+            return True
+        except OSError:
+            continue
+    return False
+
+
+@contextlib.contextmanager
+def _native_stderr_silenced():
+    """File descriptor 2 pointed at the null device for a moment (native code prints there)."""
+    import os
+    import sys
+
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError, AttributeError):  # no real stderr (embedded): nothing to silence
+        yield
+        return
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
 def _quiet_warp() -> None:
     """Anny skins with NVIDIA Warp, which prints its start-up banner to stdout at INFO level;
-    library code must not print, so raise Warp's log level to warnings (unless set higher)."""
+    library code must not print, so raise Warp's log level to warnings (unless set higher).
+
+    Warp's start-up also prints "Warp CUDA warning: Could not find or load the NVIDIA CUDA
+    driver" from native code on every machine without one. Anny runs on the CPU here, so on such
+    a machine the warning means nothing: Warp is started with it silenced. Where a driver exists,
+    whatever Warp says about it is left alone."""
     try:
+        import warp
         import warp.config
     except ImportError:
         return
     warp.config.log_level = max(int(getattr(warp.config, "log_level", 0)), 30)  # 30 = warp.LOG_WARNING
+    if not _cuda_driver_loads():
+        with _native_stderr_silenced():
+            warp.init()
 
 
 class AnnyModel(MorphableModel):
