@@ -82,9 +82,14 @@ def test_the_docs_trimesh_call_reads_an_exported_glb(small_bundle, tmp_path):
     bundle = semantify.load_bundle(small_bundle)
     path = export_mesh(bundle, tmp_path / "body.glb", values={}).mesh_path
     docs = (Path(__file__).resolve().parents[1] / "docs" / "apps.md").read_text(encoding="utf-8")
-    assert 'trimesh.load(path, process=False, force="mesh").vertices' in docs
-    vertices = trimesh.load(path, process=False, force="mesh").vertices
-    np.testing.assert_allclose(vertices, bundle.vertices({}), atol=1e-5)
+    assert 'trimesh.load(path, process=False, force="scene").to_mesh()' in docs and "read_mesh_vertices" in docs
+    from semantify.apps.export import read_mesh_vertices
+
+    expected = bundle.vertices({})
+    np.testing.assert_allclose(read_mesh_vertices(path), expected, atol=1e-5)  # the file's own coordinates
+    # as a viewer places it: the toy is +Y-up already, so only lifted until its feet touch y = 0
+    standing = np.asarray(trimesh.load(path, process=False, force="scene").to_mesh().vertices)
+    np.testing.assert_allclose(standing, expected - [0.0, expected[:, 1].min(), 0.0], atol=1e-5)
 
 
 def test_exported_files_and_bundles_have_the_mode_the_umask_gives(small_bundle, tmp_path):

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from semantify.errors import InputError
-from semantify.io.atomic import write_bytes
+from semantify.io.atomic import check_writable, write_bytes
 from semantify.io.atomic import write_json as _write_json
 
 MESH_FORMATS = ("obj", "ply", "glb")
@@ -272,6 +272,7 @@ def export_mesh(
     if not extrapolate:
         check_in_range(bundle, values)
     params_path = parameters_path(out)
+    check_writable(out, "--out")
     for p in (out, params_path):
         if p.is_dir():  # --force replaces files, never a folder
             raise InputError(f"{str(p)!r} is a folder; give --out a file name, e.g. {str(out / 'body.glb')!r}")

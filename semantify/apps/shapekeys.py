@@ -477,12 +477,13 @@ def write_shape_keys(
     Existing files are kept unless ``overwrite``; both files are written under temporary names
     and renamed, after the fit, so a failed fit leaves nothing behind.
     """
-    from semantify.io.atomic import write_bytes, write_json
+    from semantify.io.atomic import check_writable, write_bytes, write_json
 
     out = Path(out).expanduser()
     if out.suffix.lower() != ".glb":
         raise InputError(f"shape keys are written as glTF binary: name the file .glb, not {out.name!r}")
     report = out.with_suffix(".json")  # body.glb -> body.json beside it
+    check_writable(out, "--out")  # before the fit, not after it
     for p in (out, report):
         if p.exists() and not overwrite:
             raise InputError(f"{str(p)!r} already exists; choose another name or pass --force to replace it")

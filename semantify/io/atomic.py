@@ -68,20 +68,62 @@ def check_new(path: Path, overwrite: bool) -> None:
         raise InputError(f"{str(path)!r} already exists; choose another name or pass --force to replace it")
 
 
+def cannot_write(path: Path, exc: OSError, option: str = "") -> InputError:
+    """A file-system refusal (permission, read-only, full, a file where a folder must be) as one line."""
+    reason = (exc.strerror or type(exc).__name__).lower()
+    where = f" ({exc.filename})" if exc.filename and str(exc.filename) != str(path) else ""
+    return InputError(f"cannot write {option + ' ' if option else ''}{str(path)!r}: {reason}{where}")
+
+
+def check_writable(path: str | Path, option: str = "", folder: bool = False) -> None:
+    """An :class:`InputError` now, before any work, when ``path`` (a file, or with ``folder`` a
+    folder) could not be written later: a folder where a file goes or the reverse, a file where a
+    parent folder must be, or a nearest existing folder this process cannot create files in
+    (tried with a nameless temporary file, so root on a read-only or virtual file system is
+    refused too). ``option`` names the flag in the message (``--out``)."""
+    p = Path(path).expanduser()
+    flag = f"{option} " if option else ""
+    if folder and p.exists() and not p.is_dir():
+        raise InputError(f"{flag}{str(p)!r} is a file; give a folder")
+    if not folder and p.is_dir():
+        raise InputError(f"{flag}{str(p)!r} is a folder; give a file name, e.g. {str(p / ('out' + p.suffix))!r}")
+    base = p if folder and p.is_dir() else p.parent
+    while not base.exists() and base != base.parent:
+        base = base.parent
+    if not base.is_dir():
+        raise InputError(f"cannot write {flag}{str(p)!r}: {str(base)!r} is a file, not a folder")
+    try:
+        with tempfile.TemporaryFile(dir=base):
+            pass
+    except OSError as exc:
+        raise cannot_write(p, exc, option) from None
+
+
 @contextmanager
 def atomic_path(path: str | Path, overwrite: bool = True) -> Iterator[Path]:
     """Yield a temporary path to write to; on success it replaces ``path``, on error it is removed.
+    A file system that refuses the write (permission, read-only, full) is one :class:`InputError`
+    line naming the path.
 
     For writers that want a file name (``np.savez``, ``PIL.Image.save`` with ``format=``,
     ``matplotlib``'s ``savefig`` with ``format=``): the temporary name has no useful suffix.
     """
     path = Path(path).expanduser()
     check_new(path, overwrite)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise cannot_write(path, exc) from None
     tmp = temp_path(path)
     try:
         yield tmp
         os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOSPC, errno.EDQUOT, errno.ENOTDIR,
+                         errno.ENOENT, errno.EISDIR):
+            raise cannot_write(path, exc) from None
+        raise
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
