@@ -383,3 +383,16 @@ def test_a_file_that_is_not_clip_says_so(tiny_clip, tmp_path):
     save_file({"encoder.weight": torch.zeros(3, 3)}, str(other))
     with pytest.raises(ScorerError, match=r"are not an open_clip CLIP checkpoint \(its first entries: encoder.weight\)"):
         get_scorer(tiny_clip, other)
+
+
+def test_clip_check_errors_name_its_weights_argument_not_generates_flag(tmp_path):
+    import subprocess
+    import sys
+
+    missing = tmp_path / "ViT-B-32.pt"
+    result = subprocess.run([sys.executable, "-m", "semantify", "clip", "check", str(missing)], capture_output=True,
+                            text=True, timeout=120)
+    assert result.returncode == 2
+    line = result.stderr.strip()
+    assert line.startswith(f"error: CLIP weights file {missing} does not exist") and "\n" not in line
+    assert "as WEIGHTS" in line and "--clip-weights" not in line  # clip check takes the path as its argument

@@ -3,11 +3,13 @@
 
 from __future__ import annotations
 
+import re
 from typing import Annotated
 
 import typer
 
 from semantify.commands._options import ClipModelOpt, DeviceOpt, QuickGeluOpt
+from semantify.errors import SemantifyError
 
 clip_app = typer.Typer(
     help="CLIP weights for offline machines: check a file you copied, or fetch one on a connected machine.",
@@ -18,6 +20,13 @@ clip_app = typer.Typer(
 def _values(vector, n: int = 4) -> str:
     head = ", ".join(f"{float(v):+.4f}" for v in vector[:n])
     return f"[{head}, ...] ({len(vector)} values)"
+
+
+def as_weights_argument(message: str) -> str:
+    """A scorer message that says ``--clip-weights`` (the flag of ``generate``), said for
+    ``clip check``, which takes the weights as its WEIGHTS argument."""
+    message = re.sub(r"\bwith --clip-weights(?: FOLDER or FILE| FILE)?", "as WEIGHTS", message)
+    return message.replace("--clip-weights", "WEIGHTS")
 
 
 @clip_app.command("check")
@@ -40,7 +49,10 @@ def check_command(
 
     with warnings.catch_warnings():  # shown once below, as "warning:" lines
         warnings.simplefilter("ignore", UserWarning)
-        report = check_weights(weights, model=clip_model, quick_gelu=quick_gelu, device=device, word=word)
+        try:
+            report = check_weights(weights, model=clip_model, quick_gelu=quick_gelu, device=device, word=word)
+        except SemantifyError as exc:  # the scorer's messages name generate's flag; here it is WEIGHTS
+            raise type(exc)(as_weights_argument(str(exc))) from None
     for message in report.warnings:
         typer.echo(f"warning: {message}", err=True)
     typer.echo(f"weights:     {report.weights} ({report.format})")
