@@ -93,6 +93,20 @@ def test_descriptors_shows_a_preset_and_marks_the_papers_choice():
     assert "long neck  *" in result.stdout and "fat / thin" in result.stdout
 
 
+def test_descriptors_of_the_measure_scorer_lists_its_measurements_with_units():
+    from semantify.scoring.measure import MEASURES
+
+    result = run_cli("descriptors", "measure")
+    assert result.returncode == 0, result.stderr
+    lines = result.stdout.splitlines()
+    assert lines[0].startswith(f"measure: {len(MEASURES)} descriptors")
+    for name, (unit, _) in MEASURES.items():
+        assert any(line.split("[")[0].strip() == name and f"[{unit}]" in line for line in lines[1:]), name
+    listed = json.loads(run_cli("descriptors", "measure", "--json", check=True).stdout)
+    assert [d["name"] for d in listed["descriptors"]] == list(MEASURES)
+    assert listed["descriptors"][0]["unit"] == MEASURES[listed["descriptors"][0]["name"]][0]
+
+
 def test_plugins_json_lists_the_installed_tutorial_plugin():
     pytest.importorskip("semantify_example", reason="the tutorial plugin is installed by scripts/setup")
     result = run_cli("plugins", "--json")

@@ -95,6 +95,10 @@ def descriptors_command(
             table.add_row(e.name, str(len(ds)), ", ".join(ds.models), ds.description)
         table_console().print(table)
         return
+    vocabulary = _scorer_vocabulary(name)
+    if vocabulary is not None:
+        _print_vocabulary(name, *vocabulary, as_json=as_json)
+        return
     ds = semantify.get_descriptor_set(name)
     if as_json:
         typer.echo(json.dumps(ds.to_json(), indent=2))
@@ -112,6 +116,36 @@ def descriptors_command(
     for kind, pairs in (("antonyms", ds.antonyms), ("synonyms", ds.synonyms)):
         if pairs:
             typer.echo(f"{kind}: " + "; ".join(f"{a} / {b}" for a, b in pairs))
+
+
+def _scorer_vocabulary(name: str):
+    """``(words, units, definitions)`` of a registered scorer with a closed vocabulary (the
+    ``measure`` scorer's measurements) when ``name`` is no descriptor preset; else None."""
+    from semantify.plugins import accepted_options, build, registry
+
+    if name in registry("descriptor_set") or name not in registry("scorer") or accepted_options("scorer", name):
+        return None  # a scorer with options (CLIP's weights) is not built just to list words
+    scorer = build("scorer", name)
+    words = getattr(scorer, "vocabulary", None)
+    if words is None:
+        return None
+    definitions = getattr(scorer, "definitions", None) or {}
+    return tuple(words), dict(getattr(scorer, "units", None) or {}), dict(definitions)
+
+
+def _print_vocabulary(name: str, words, units, definitions, as_json: bool = False) -> None:
+    if as_json:
+        typer.echo(json.dumps({"scorer": name, "descriptors": [
+            {"name": w, "unit": units.get(w), "definition": definitions.get(w)} for w in words]}, indent=2))
+        return
+    typer.echo(f"{name}: {len(words)} descriptors (the {name} scorer's own; train on any of them with "
+               f"--scorer {name} --descriptors \"a,b\")")
+    width = max(len(w) for w in words)
+    unit_width = max((len(u) for u in units.values()), default=0) + 2
+    for w in words:
+        unit = f"[{units[w]}]" if w in units else ""
+        text = definitions.get(w, "")
+        typer.echo(f"  {w.ljust(width)}  {unit.ljust(unit_width)}  {text}".rstrip())
 
 
 def register(app: typer.Typer) -> None:

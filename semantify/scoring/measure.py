@@ -208,6 +208,7 @@ class MeasureScorer(Scorer):
     needs_images = False
     vocabulary = tuple(MEASURES)
     units = {name: unit for name, (unit, _) in MEASURES.items()}
+    definitions = {name: text for name, (_, text) in MEASURES.items()}
     scale = 1.0
 
     def __init__(self):
