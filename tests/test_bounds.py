@@ -136,7 +136,7 @@ def test_slider_labels_carry_units_and_number_boxes_fit_their_digits(bounded_toy
 def test_number_box_precision_drops_decimals_before_it_clips():
     from semantify.apps.sliders import box_precision
 
-    assert box_precision(0.0039, 0.147, 0.001) == 4  # "0.1470": six characters
+    assert box_precision(0.0039, 0.147, 0.001) == 3  # "0.147": five characters (the browser test measures them)
     assert box_precision(15.0, 30.0, 0.1) == 2  # "30.00"
-    assert box_precision(-3.0, 3.0, 0.05) == 3  # "-3.000"
-    assert box_precision(1000.0, 5000.0, 1.0) == 1  # "5000.0"
+    assert box_precision(-3.0, 3.0, 0.05) == 2  # "-3.00"
+    assert box_precision(1000.0, 5000.0, 1.0) == 0  # "5000"

@@ -245,3 +245,46 @@ def test_port_outside_the_tcp_range_is_a_clear_error():
 
     with pytest.raises(InputError, match="not a TCP port; pick one from 1 to 65535"):
         check_port_free("127.0.0.1", 99999)
+
+
+
+BOXES_JS = """
+const ctx = document.createElement("canvas").getContext("2d");
+return [...document.querySelectorAll("input.mantine-NumberInput-input")].filter(e => e.offsetParent !== null).map(e => {
+  const css = getComputedStyle(e);
+  ctx.font = css.font;
+  const spacing = parseFloat(css.letterSpacing) || 0;
+  const text = ctx.measureText(e.value).width + spacing * e.value.length;
+  const room = e.clientWidth - parseFloat(css.paddingLeft) - parseFloat(css.paddingRight);
+  return {value: e.value, text: text, room: room};
+});
+"""
+
+
+@pytest.mark.browser
+@pytest.mark.slow
+def test_browser_number_boxes_hold_every_digit_and_the_thumb_shows_their_precision(anny_measure_bundle, chromium):
+    from selenium.webdriver.common.action_chains import ActionChains
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    app = SlidersApp([load_bundle(anny_measure_bundle.path)], port=free_port()).start()
+    try:
+        driver = chromium
+        driver.get(app.url)
+        WebDriverWait(driver, 60).until(lambda d: len(d.find_elements(By.CSS_SELECTOR, '[role="slider"]')) >= 3)
+        boxes = driver.execute_script(BOXES_JS)
+        assert len(boxes) >= 3 and all(b["value"] for b in boxes), boxes
+        for b in boxes:  # the text's own width, in the box's font, against the room inside its padding
+            assert b["text"] <= b["room"], f"the box clips {b['value']!r}: {b['text']:.1f} px in {b['room']:.1f} px"
+        decimals = [len(b["value"].partition(".")[2]) for b in boxes]
+        assert min(decimals) >= 2, "metres to the centimetre at least"
+        thumb = driver.find_elements(By.CSS_SELECTOR, '[role="slider"]')[0]
+        ActionChains(driver).click_and_hold(thumb).move_by_offset(7, 0).perform()
+        time.sleep(0.5)
+        labels = [e.text for e in driver.find_elements(By.CSS_SELECTOR, ".mantine-Slider-label") if e.text]
+        ActionChains(driver).release().perform()
+        assert labels, "the thumb shows its value while dragged"
+        assert all(len(t.partition(".")[2]) <= decimals[0] for t in labels), (labels, boxes[0])
+    finally:
+        app.stop()

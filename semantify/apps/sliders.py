@@ -94,8 +94,10 @@ def slider_label(name: str, unit: str | None) -> str:
     return f"{name} ({pretty_unit(unit)})" if unit else name
 
 
-#: characters the number box beside a viser slider shows without clipping (its width is fixed)
-NUMBER_BOX_CHARS = 6
+#: characters the number box beside a viser slider shows without clipping (its width is fixed:
+#: 3rem, about 34 px for text at viser's 12 px font, which holds five digits and a point, not six;
+#: measured by tests/test_sliders.py in chromium)
+NUMBER_BOX_CHARS = 5
 
 
 def box_precision(lo: float, hi: float, step: float) -> int:
