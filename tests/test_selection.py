@@ -282,3 +282,24 @@ def test_add_back_takes_an_antonym_or_flat_descriptor_only_when_nothing_else_is_
     assert "short" not in added and "flat" not in added
     everything = run(problem, num_descriptors=12)
     assert {"short", "flat"} <= set(everything.selected)
+
+
+def test_a_sets_reach_is_the_same_alone_or_among_others_and_on_the_restricted_score_model():
+    """The selection tries many sets at once on the score model of every candidate; the slider
+    ranges compute the chosen set alone on its words' columns: the same set gets one figure."""
+    import torch
+
+    from semantify.selection.controllable import independent_reach
+
+    mix = torch.tensor([[1.0, 0.6, 0.0], [0.3, 1.0, 0.5], [0.0, 0.7, 1.0]])
+
+    def scores(c):
+        return torch.tanh(c @ mix)
+
+    base, low, high = np.zeros(3), np.full(3, -0.8), np.full(3, 0.8)
+    bounds = (np.full(3, -0.6), np.full(3, 0.6))  # too tight to reach every end; 60 steps: not converged
+    among = independent_reach(scores, [[1, 2], [0, 1], [0, 2]], base, low, high, bounds, steps=60)[2]
+    alone = independent_reach(lambda c: scores(c)[:, [0, 2]], [[0, 1]], base[[0, 2]], low[[0, 2]], high[[0, 2]],
+                              bounds, steps=60)[0]
+    assert among.shape == (2, 2) and not np.allclose(among, [[0.0, 1.0], [0.0, 1.0]])  # a real limit
+    np.testing.assert_allclose(alone, among, atol=1e-4)

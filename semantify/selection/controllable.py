@@ -86,8 +86,14 @@ def independent_reach(
     member_t = torch.as_tensor(member).repeat_interleave(starts)
     target_t = torch.as_tensor(target, dtype=torch.float32).repeat_interleave(starts)
     mask_t = torch.stack(mask).repeat_interleave(starts, 0)
-    gen = torch.Generator().manual_seed(int(seed))
-    z = (torch.randn(p * starts, blo.shape[0], generator=gen) * 1.5).requires_grad_(True)
+    # every set starts from the same draws (its members in order), so a set's reach does not
+    # depend on the other sets computed with it: the selection (trying many sets at once) and
+    # the slider ranges (the chosen set alone) give the chosen set the same figures
+    draws = []
+    for members in sets:
+        gen = torch.Generator().manual_seed(int(seed))
+        draws.append(torch.randn(len(members) * 2 * starts, blo.shape[0], generator=gen))
+    z = (torch.cat(draws) * 1.5).requires_grad_(True)
     opt = torch.optim.Adam([z], lr=lr)
     rows = torch.arange(p * starts)
     for _ in range(int(steps)):
