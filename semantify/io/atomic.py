@@ -95,8 +95,9 @@ def check_writable(path: str | Path, option: str = "", folder: bool = False) -> 
     try:
         with tempfile.TemporaryFile(dir=base):
             pass
-    except OSError as exc:
-        raise cannot_write(p, exc, option) from None
+    except OSError as exc:  # the probe's own name says nothing to a user: name the folder
+        reason = (exc.strerror or type(exc).__name__).lower()
+        raise InputError(f"cannot write {flag}{str(p)!r}: {str(base)!r} refuses new files ({reason})") from None
 
 
 @contextmanager
