@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import socket
+import time
 
 import numpy as np
 import pytest
@@ -144,3 +145,108 @@ def test_the_app_starts_again_on_its_port_right_after_it_stopped(bundle):
         assert again.port == port and handshake(port, None) == 101
     finally:
         again.stop()
+
+
+# --------------------------------------------------------------------------------------------
+# Text in the page
+# --------------------------------------------------------------------------------------------
+#: script a bundle, a file name or a client could plant: each sets ``top.__pwned`` if it runs
+PAYLOADS = {
+    "folder": "<img src=x onerror=\"top.__pwned=1\">",  # no "/": it is a folder's name
+    "scorer": "<iframe srcdoc=\"<script>top.__pwned=2</script>\"></iframe>",
+    "subfolder": "<iframe srcdoc=\"<script>top.__pwned=3</script>\"></iframe>",
+    "upload": "<img src=x onerror=\"top.__pwned=4\"><iframe srcdoc=\"<script>top.__pwned=4</script>\">",
+}
+
+
+def planted_bundles(toy_app_bundle, tmp_path):
+    """Two copies of the toy bundle: one in a folder named with script, one whose stored
+    scorer name is script."""
+    import shutil
+
+    from semantify.mapping.bundle import load_bundle
+
+    by_folder = tmp_path / PAYLOADS["folder"]
+    shutil.copytree(toy_app_bundle.path, by_folder)
+    by_scorer = tmp_path / "scorer-bundle"
+    shutil.copytree(toy_app_bundle.path, by_scorer)
+    meta = json.loads((by_scorer / "mapper.json").read_text())
+    meta["scorer"] = {"name": PAYLOADS["scorer"], "options": {}}
+    (by_scorer / "mapper.json").write_text(json.dumps(meta))
+    return load_bundle(by_folder), load_bundle(by_scorer)
+
+
+def test_text_from_bundles_files_and_clients_shows_as_text_and_runs_nothing(toy_app_bundle, tmp_path, chromium):
+    """Each text source reaches the page's messages (a save names the bundle folder and the
+    subfolder, a photo's fit names the scorer, a bad upload its file name): the browser shows
+    the characters, builds no element from them and runs none of the script."""
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import WebDriverWait
+    from viser import UploadedFile
+
+    bundles = planted_bundles(toy_app_bundle, tmp_path)
+    app = SlidersApp(list(bundles), port=free_port(), save_dir=tmp_path / "exports").start()
+    try:
+        driver = chromium
+        driver.get(app.url)
+        wait = WebDriverWait(driver, 60)
+        wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, '[role="slider"]')) >= 8)
+        folder_bundle, scorer_bundle = app.names
+
+        def shown(text: str) -> None:
+            wait.until(lambda d: text in d.find_element(By.TAG_NAME, "body").text)
+            time.sleep(0.5)  # an element built from the text would load (and its script run) by now
+            assert driver.execute_script("return window.__pwned || null") is None
+            assert driver.execute_script("return document.querySelectorAll('iframe, img[src=x]').length") == 0
+
+        app._save_dir.value = PAYLOADS["subfolder"]  # what a client types into the subfolder box
+        assert app._save(folder_bundle)  # "saved <folder name>-<time>.glb ... in .../<subfolder>"
+        shown(PAYLOADS["folder"])
+        shown(PAYLOADS["subfolder"].split("/")[0])
+        app._photo(scorer_bundle, UploadedFile(PAYLOADS["upload"], b"not an image"))
+        shown(PAYLOADS["upload"])
+        app._photo(scorer_bundle, UploadedFile("photo.png", png_bytes()))  # the scorer is built: its name
+        shown(PAYLOADS["scorer"])
+    finally:
+        app.stop()
+
+
+def png_bytes() -> bytes:
+    import io
+
+    from PIL import Image
+
+    out = io.BytesIO()
+    Image.new("RGB", (8, 8), (200, 150, 120)).save(out, format="PNG")
+    return out.getvalue()
+
+
+# --------------------------------------------------------------------------------------------
+# Messages a client sends
+# --------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("message, logged", [
+    (b"\xc1 not msgpack", True),
+    ("a text frame", True),
+    (b"\x81\xa4type\xa7Nothing", True),  # {"type": "Nothing"}: no such message
+    (b"\x81\xa4type\xb0GuiUpdateMessage", True),  # a known message without its fields
+    (b"\x83\xa4type\xb0GuiUpdateMessage\xa4uuid\xa1x\xa7updates\x81\xa5value\xa3abc", False),  # no such element
+])
+def test_a_message_the_server_cannot_read_is_one_log_line_and_it_serves_on(app, message, logged, caplog, capfd):
+    import logging
+
+    import viser
+    from websockets.sync.client import connect
+
+    caplog.set_level(logging.WARNING, logger="semantify.sliders")
+    with connect(f"ws://127.0.0.1:{app.port}", subprotocols=[f"viser-v{viser.__version__}"], open_timeout=20) as ws:
+        ws.send(message)
+        try:
+            ws.recv(timeout=1.0)  # what the server sends meanwhile (the page), or its close
+        except Exception:  # noqa: BLE001 - a closed connection or a quiet one: both fine here
+            pass
+        time.sleep(0.5)
+    assert handshake(app.port, None) == 101  # still serving
+    out, err = capfd.readouterr()
+    assert "Traceback" not in out + err
+    lines = [r.getMessage() for r in caplog.records if r.name == "semantify.sliders"]
+    assert len(lines) == int(logged) and all("\n" not in line for line in lines)

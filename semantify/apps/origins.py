@@ -8,11 +8,48 @@ holds it moves every slider and presses *save*. :class:`OriginPolicy` decides, a
 from __future__ import annotations
 
 import contextlib
+import logging
 import socket
 from collections.abc import Sequence
 from typing import Any
 
 from semantify.errors import InputError
+
+#: where the server reports a client's message it cannot read: one line each, it keeps serving
+LOG = logging.getLogger("semantify.sliders")
+
+
+def one_line(exc: BaseException) -> str:
+    """``TypeName: message`` on one line, at most 300 characters (a client chose the message)."""
+    text = " ".join(f"{type(exc).__name__}: {exc}".split())
+    return text if len(text) <= 300 else text[:297] + "..."
+
+
+def _log_task_error(_loop, context: dict) -> None:
+    """The event loop's handler for a failed task (viser dispatches each client message as one):
+    one line in the log instead of asyncio's traceback."""
+    exc = context.get("exception")
+    LOG.warning("sliders: a client's message was not applied (%s)",
+                one_line(exc) if exc is not None else " ".join(str(context.get("message", "")).split())[:300])
+
+
+def guarded(handler):
+    """viser's connection handler, for which a client's unreadable message (not msgpack, not a
+    known message, values of the wrong type) ends that client's connection with one log line,
+    never a traceback on the server's terminal; other clients are served on."""
+
+    async def handle(connection):
+        import asyncio
+
+        loop = asyncio.get_running_loop()
+        if loop.get_exception_handler() is not _log_task_error:
+            loop.set_exception_handler(_log_task_error)
+        try:
+            await handler(connection)
+        except Exception as exc:  # noqa: BLE001 - a client's message, reported in one line
+            LOG.warning("sliders: closed a client's connection: its message could not be read (%s)", one_line(exc))
+
+    return handle
 
 
 class OriginPolicy:
@@ -101,7 +138,7 @@ def origin_checked(policy: OriginPolicy):
             return process_request(connection, request) if process_request is not None else None
 
         installed.append(True)
-        return real(handler, *args, process_request=checked, **kwargs)
+        return real(guarded(handler), *args, process_request=checked, **kwargs)
 
     ws_server.serve = serve
     try:

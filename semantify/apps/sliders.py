@@ -27,6 +27,7 @@ import math
 import socket
 import threading
 import time
+import unicodedata
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -82,6 +83,26 @@ def _nice_step(lo: float, hi: float, count: int = 200) -> float:
 
 def _decimals(step: float) -> int:
     return max(0, -math.floor(math.log10(step))) if step > 0 else 2
+
+
+def page_text(text: Any) -> str:
+    """``text`` as markdown that shows exactly its characters and nothing else.
+
+    viser renders markdown with raw HTML (script included), and the page's messages carry text
+    from bundles (folder and scorer names), file names and clients (the save subfolder, an
+    upload's name): every ASCII punctuation character becomes a numeric character reference,
+    which markdown shows as that character and never reads as HTML or markup; line breaks and
+    other control characters become spaces. The one way any such text reaches a markdown sink.
+    """
+    out = []
+    for ch in str(text):
+        if ch.isascii() and not ch.isalnum() and ch != " ":
+            out.append(" " if ord(ch) < 32 or ord(ch) == 127 else f"&#{ord(ch)};")
+        elif unicodedata.category(ch) in ("Cc", "Zl", "Zp"):
+            out.append(" ")
+        else:
+            out.append(ch)
+    return "".join(out)
 
 
 def pretty_unit(unit: str) -> str:
@@ -351,7 +372,7 @@ class SlidersApp:
                                     initial_value=self.sessions[self.names[0]].pose or "rest")
             pose.on_update(lambda _e: self._set_pose(None if pose.value == "rest" else pose.value))
         with gui.add_folder("save", expand_by_default=False):
-            gui.add_markdown(f"Saves go to `{self.save_dir}`.")
+            gui.add_markdown(f"Saves go to {page_text(self.save_dir)}.")
             self._save_dir = gui.add_text("subfolder", "", hint=f"a folder inside {self.save_dir} (empty: that folder)")
             self._save_format = gui.add_dropdown("mesh format", ["glb", "obj", "ply"], initial_value="glb")
         for name in self.names:
@@ -449,7 +470,7 @@ class SlidersApp:
             self._local.quiet = False
         if c.status is not None:
             note = f"fit to the raw mesh: {s.fit_error_mm:.1f} mm" if s.fit_error_mm is not None else ""
-            c.status.content = note
+            c.status.content = page_text(note)
 
     def _locked(self, name: str, action: Callable[[], Any]) -> bool:
         """Run a button's action under the bundle's lock; an error is shown in the page."""
@@ -470,7 +491,7 @@ class SlidersApp:
         self.errors.append(message)
         c = self._controls[name]
         if c.status is not None:
-            c.status.content = f"**error:** {message}"
+            c.status.content = f"**error:** {page_text(message)}"
 
     def _button(self, name: str, which: str) -> None:
         s = self.sessions[name]
@@ -513,13 +534,13 @@ class SlidersApp:
             paths.extend(s.save(folder, formats=(fmt,)))
 
         if self._locked(name, save):
-            c.status.content = "saved " + ", ".join(p.name for p in paths) + f" in {paths[0].parent}"
+            c.status.content = page_text("saved " + ", ".join(p.name for p in paths) + f" in {paths[0].parent}")
         return paths
 
     def _photo(self, name: str, uploaded: Any) -> None:
         s, c = self.sessions[name], self._controls[name]
         if self._locked(name, lambda: s.load_photo(bytes(uploaded.content), name=uploaded.name)):
-            c.status.content = f"started from the photo {uploaded.name}"
+            c.status.content = page_text(f"started from the photo {uploaded.name}")
 
 
 def serve(
