@@ -180,6 +180,115 @@ def test_a_kill_between_the_renames_leaves_the_old_bundle_to_come_back(tmp_path)
 # --------------------------------------------------------------------------------------------
 # One run per output folder
 # --------------------------------------------------------------------------------------------
+def test_overwrite_refuses_a_folder_of_hidden_files_and_keeps_them(tmp_path):
+    """Hidden files are a user's: a folder holding only them is not empty."""
+    users = tmp_path / "b"
+    users.mkdir()
+    (users / ".git").mkdir()
+    (users / ".git" / "HEAD").write_text("ref: refs/heads/main")
+    (users / ".notes").write_text("mine")
+    before = tree(users)
+    with pytest.raises(InputError, match="not a bundle"):
+        save_again(users)
+    assert tree(users) == before
+
+
+def test_overwrite_refuses_a_bundle_holding_a_users_hidden_file(tmp_path):
+    final = tiny_bundle(tmp_path / "b")
+    (final / ".my-settings").write_text("keep me")
+    with pytest.raises(InputError, match="'.my-settings', which semantify did not write"):
+        save_again(final)
+    assert (final / ".my-settings").read_text() == "keep me"
+
+
+@pytest.mark.parametrize("planted", ["marker only", "marker and weights", "evaluation subfolder", "link"])
+def test_a_marker_copied_into_a_users_folder_does_not_make_it_replaceable(tmp_path, planted):
+    """Only the whole set of files semantify writes, each a regular file, proves a bundle."""
+    bundle = tiny_bundle(tmp_path / "real")
+    users = tmp_path / "users"
+    users.mkdir()
+    (users / "mapper.json").write_bytes((bundle / "mapper.json").read_bytes())
+    if planted == "marker and weights":
+        (users / "mapper.safetensors").write_bytes(b"my data")
+        (users / "evaluation").write_text("a file where semantify writes a folder")
+    elif planted == "evaluation subfolder":
+        (users / "mapper.safetensors").write_bytes((bundle / "mapper.safetensors").read_bytes())
+        (users / "evaluation").mkdir()
+        (users / "evaluation" / "results.csv").write_text("a,b")
+    elif planted == "link":
+        (users / "data").mkdir()
+        (users / "data" / "thesis.txt").write_text("years of work")
+        (users / "mapper.safetensors").symlink_to(users / "data" / "thesis.txt")
+    before = tree(users)
+    with pytest.raises(InputError, match="--overwrite would delete it") as info:
+        save_again(users)
+    assert "\n" not in str(info.value)
+    assert tree(users) == before
+
+
+def test_reading_a_bundle_never_deletes_a_folder_beside_it(tmp_path):
+    """A read-only command leaves every folder beside the bundle alone, even one named like a
+    replacement's leftover; a writer removes only a leftover that is wholly semantify's."""
+    from semantify.mapping.bundle import load_bundle
+
+    final = tiny_bundle(tmp_path / "b")
+    users = [tmp_path / ".b.old-1234", tmp_path / ".b.old-drafts", tmp_path / ".b.tmp-99-mine"]
+    for folder in users:
+        folder.mkdir()
+        (folder / "notes.txt").write_text("mine")
+    leftover = tmp_path / ".b.old-4321"
+    tiny_bundle(leftover)  # a finished replacement's old copy, wholly semantify's
+    result = run_cli("export", str(final), "--out", str(tmp_path / "body.obj"))
+    assert result.returncode == 0, result.stderr[-800:]
+    load_bundle(final)
+    assert all((folder / "notes.txt").read_text() == "mine" for folder in users)
+    assert leftover.is_dir()  # a reader deletes nothing at all
+    save_again(final)
+    assert all((folder / "notes.txt").read_text() == "mine" for folder in users)
+    assert not leftover.exists()
+
+
+def test_a_link_at_the_lock_path_is_refused_and_not_written_through(tmp_path, toy_model):
+    from semantify.data.generate import generate_dataset
+    from semantify.io.folders import lock_path
+
+    out = tmp_path / "ds"
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious")
+    lock_path(out).symlink_to(victim)
+    with pytest.raises(InputError, match="lock path .* is a symbolic link") as info:
+        generate_dataset(out, toy_model, samples=4, scorer="measure", renderer=None, size=32)
+    assert "\n" not in str(info.value) and victim.read_text() == "precious" and not out.exists()
+    lock_path(out).unlink()
+    lock_path(out).symlink_to(tmp_path / "elsewhere" / "made.txt")  # dangling
+    with pytest.raises(InputError, match="symbolic link"):
+        generate_dataset(out, toy_model, samples=4, scorer="measure", renderer=None, size=32)
+    assert not (tmp_path / "elsewhere").exists()
+
+
+def test_a_fifo_at_the_lock_path_is_refused_without_blocking(tmp_path):
+    import os
+
+    from semantify.io.folders import folder_lock, lock_path
+
+    out = tmp_path / "ds"
+    os.mkfifo(lock_path(out))
+    outcome: list[BaseException | None] = []
+
+    def take() -> None:
+        try:
+            with folder_lock(out):
+                outcome.append(None)
+        except BaseException as exc:  # noqa: BLE001 - handed to the test's thread
+            outcome.append(exc)
+
+    worker = threading.Thread(target=take, daemon=True)
+    worker.start()
+    worker.join(timeout=10)
+    assert not worker.is_alive(), "taking the lock blocked on a FIFO"
+    assert isinstance(outcome[0], InputError) and "not a regular file" in str(outcome[0])
+
+
 HOLD_LOCK = """
 import sys, time
 from semantify.io.folders import folder_lock

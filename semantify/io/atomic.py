@@ -13,6 +13,7 @@ import ctypes
 import errno
 import json
 import os
+import re
 import secrets
 import shutil
 import sys
@@ -56,9 +57,13 @@ def temp_path(path: str | Path) -> Path:
     return path.with_name(f".{path.name}{TEMP_MARK}{os.getpid()}-{secrets.token_hex(4)}")
 
 
+_TEMP_NAME = re.compile(r"\..+" + re.escape(TEMP_MARK) + r"[0-9]+-[0-9A-Za-z_]+")
+
+
 def is_temp(name: str) -> bool:
-    """Whether a file name is one of :func:`temp_path`'s (or :func:`temp_dir`'s)."""
-    return name.startswith(".") and TEMP_MARK in name
+    """Whether a file name is one of :func:`temp_path`'s (or :func:`temp_dir`'s): exactly their
+    pattern, so a user's ``.notes.tmp-old`` is never taken for one."""
+    return _TEMP_NAME.fullmatch(name) is not None
 
 
 def check_new(path: Path, overwrite: bool) -> None:
@@ -145,7 +150,11 @@ def _exchange(a: Path, b: Path) -> bool:
 
 
 def aside_paths(final: Path) -> list[Path]:
-    return sorted(final.parent.glob(f".{final.name}{ASIDE}*")) if final.parent.is_dir() else []
+    """Folders :func:`replace_dir` set aside for ``final`` (``.NAME.old-PID``, PID digits only)."""
+    if not final.parent.is_dir():
+        return []
+    prefix = f".{final.name}{ASIDE}"
+    return sorted(p for p in final.parent.glob(f"{prefix}*") if p.name[len(prefix):].isdigit())
 
 
 def replace_dir(tmp: Path, final: Path) -> None:
@@ -154,7 +163,8 @@ def replace_dir(tmp: Path, final: Path) -> None:
     ``renameat2(RENAME_EXCHANGE)``); elsewhere the old folder is renamed aside (``.NAME.old-PID``,
     not a temporary name, so no clean-up deletes it), the new one renamed in, and the old one
     deleted. A run killed between those two renames leaves the old folder aside, and
-    :func:`semantify.io.folders.recover` puts it back."""
+    :func:`semantify.io.folders.recover` puts it back (or, in a later writer, deletes it once it
+    is sure the folder is wholly semantify's)."""
     tmp, final = Path(tmp), Path(final)
     if not final.exists():
         os.replace(tmp, final)
@@ -164,8 +174,7 @@ def replace_dir(tmp: Path, final: Path) -> None:
         aside = final.with_name(f".{final.name}{ASIDE}{os.getpid()}")
         os.replace(final, aside)
         os.replace(tmp, final)
-    for old in aside_paths(final):  # this one, and any a killed run left
-        shutil.rmtree(old, ignore_errors=True)
+        shutil.rmtree(aside, ignore_errors=True)  # only its own: others' go through folders.recover
 
 
 @contextmanager

@@ -23,8 +23,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from semantify.errors import BundleError, InputError
-from semantify.io.atomic import TEMP_MARK, atomic_dir
-from semantify.io.folders import check_replaceable, folder_lock, recover
+from semantify.io.atomic import TEMP_MARK, atomic_dir, is_temp
+from semantify.io.folders import check_replaceable, folder_lock, foreign_entry, recover
 from semantify.io.schema import jsonable
 from semantify.mapping.mapper import Mapper, TrainResult, build_network
 from semantify.nets import forward_rows
@@ -114,7 +114,8 @@ def save_bundle(
             raise BundleError(f"{str(final)!r} already exists; choose another folder or pass --overwrite to replace it")
         check_replaceable(final, "bundle")
         for stale in final.parent.glob(f".{final.name}{TEMP_MARK}*"):  # left by a killed run (we hold the lock)
-            shutil.rmtree(stale, ignore_errors=True)
+            if is_temp(stale.name) and foreign_entry(stale, "bundle", complete=False) is None:
+                shutil.rmtree(stale, ignore_errors=True)
         with atomic_dir(final) as tmp:
             (tmp / WEIGHTS_FILE).write_bytes(weights_bytes(m.state_dict()))
             (tmp / META_FILE).write_text(json.dumps(meta, indent=2, allow_nan=False) + "\n", encoding="utf-8")
@@ -398,7 +399,7 @@ def load_bundle(path: str | Path, model_path: str | Path | None = None) -> Bundl
     from semantify.io.schema import read_checked
 
     folder = Path(path).expanduser()
-    recover(folder)  # a replacement killed half-way: the old bundle comes back
+    recover(folder, "bundle", delete=False)  # a replacement killed half-way: the old bundle comes back
     meta_path = folder / META_FILE
     if not folder.is_dir():
         raise BundleError(f"no bundle at {str(folder)!r}; train one with `semantify train` or `semantify fit-model`")
