@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import html
 import json
 import subprocess
 import sys
@@ -157,7 +158,7 @@ def test_unreadable_upload_in_the_sliders_page_is_shown_and_the_app_keeps_runnin
         app._photo(name, UploadedFile("person.png", photo.read_bytes()))  # a good one still works
         fit = fit_images(clip_bundle, [load_image(photo)])[0]
         np.testing.assert_allclose(app.mesh_vertices(), fit.vertices, atol=1e-5)
-        assert "person.png" in app._controls[name].status.content
+        assert "person.png" in html.unescape(app._controls[name].status.content)  # the page shows it as text
     finally:
         app.stop()
 

@@ -33,9 +33,12 @@ def load_image(source: str | Path | bytes, name: str | None = None) -> np.ndarra
 
     from PIL import Image, UnidentifiedImageError
 
+    from semantify.io.schema import open_regular
+
     label = name or (str(source) if not isinstance(source, bytes) else "the uploaded file")
     try:
-        handle = io.BytesIO(source) if isinstance(source, bytes) else Path(source).expanduser().open("rb")
+        handle = io.BytesIO(source) if isinstance(source, bytes) else \
+            open_regular(Path(source).expanduser(), InputError, "image file", "; give a PNG or JPEG file")
         with handle, Image.open(handle) as img:
             if img.width * img.height > MAX_IMAGE_PIXELS:  # before decoding: a small file can declare a huge image
                 raise InputError(f"image {label!r} is {img.width} x {img.height} pixels, more than semantify reads "

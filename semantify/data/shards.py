@@ -15,6 +15,7 @@ A million CLIP samples with two views are 4 GiB of embeddings; the downstream st
 from __future__ import annotations
 
 import math
+import os
 import struct
 import zipfile
 from collections.abc import Iterator, Sequence
@@ -69,13 +70,15 @@ def shard_members(path: str | Path) -> dict[str, Member]:
     and a compressed member is read whole by the checked reader instead of mapped.
     """
     from semantify.errors import ModelFileError
+    from semantify.io.schema import open_regular
     from semantify.models.arrays import NUMERIC_KINDS
     from semantify.models.files import NPY_MAGIC, npy_header
 
     path = Path(path)
     members: dict[str, Member] = {}
     try:
-        with zipfile.ZipFile(path) as zf, open(path, "rb") as raw:
+        with open_regular(path, DatasetError, "shard file", f"; {_FIX}") as raw, zipfile.ZipFile(raw) as zf:
+            real = os.fstat(raw.fileno()).st_size
             for info in zf.infolist():
                 if info.is_dir() or not info.filename.endswith(".npy"):
                     continue
@@ -100,6 +103,8 @@ def shard_members(path: str | Path) -> dict[str, Member]:
                 if fields[0] != b"PK\x03\x04":
                     raise zipfile.BadZipFile("bad local file header")
                 offset = info.header_offset + _LOCAL_HEADER.size + fields[9] + fields[10] + header_len
+                if offset + need > real:  # the directory's sizes are the file's word; its real size is not
+                    raise ValueError(f"{info.filename} reaches past the end of the file ({real:,} bytes)")
                 members[key] = Member(path, key, dtype, tuple(int(n) for n in shape), bool(fortran), offset)
     except DatasetError:
         raise

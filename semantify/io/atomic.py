@@ -57,7 +57,7 @@ def temp_path(path: str | Path) -> Path:
     return path.with_name(f".{path.name}{TEMP_MARK}{os.getpid()}-{secrets.token_hex(4)}")
 
 
-_TEMP_NAME = re.compile(r"\..+" + re.escape(TEMP_MARK) + r"[0-9]+-[0-9A-Za-z_]+")
+_TEMP_NAME = re.compile(r"\..+" + re.escape(TEMP_MARK) + r"[0-9]+(-[0-9A-Za-z_]+)?")
 
 
 def is_temp(name: str) -> bool:

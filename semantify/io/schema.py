@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import stat
 import unicodedata
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -244,17 +246,62 @@ class OneOf(Schema):
 # --------------------------------------------------------------------------------------------
 # Reading and checking
 # --------------------------------------------------------------------------------------------
-def read_bytes(path: Path, error: type[SemantifyError], what: str = "file", size: int = -1, fix: str = "") -> bytes:
-    """The first ``size`` bytes of ``path`` (all with -1); a missing file or a folder is ``error``."""
+_SPECIAL = ((stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISCHR, "a device"), (stat.S_ISBLK, "a device"),
+            (stat.S_ISSOCK, "a socket"))
+
+
+def _not_regular(path: Path, mode: int, error: type[SemantifyError], what: str, fix: str) -> SemantifyError:
+    if stat.S_ISDIR(mode):
+        return error(f"{path} is a folder, not a {what}{fix}")
+    kind = next((name for test, name in _SPECIAL if test(mode)), "not a regular file")
+    via = f" (a link to {os.path.realpath(path)})" if os.path.islink(path) else ""
+    return error(f"{path}{via} is {kind}, not a {what}; semantify reads only regular files{fix}")
+
+
+def regular_file(path: str | Path, error: type[SemantifyError], what: str = "file", fix: str = "") -> Path:
+    """``path`` when it is, or links to, a regular file: a missing file, a dangling link, a
+    folder, a FIFO, a device (``/dev/zero``) or a socket is ``error`` in one line. Nothing is
+    opened, so a FIFO cannot block. Every path semantify reads is checked so (or opened with
+    :func:`open_regular`)."""
+    path = Path(path)
     try:
-        with open(path, "rb") as fh:
-            return fh.read(size)
+        mode = os.stat(path).st_mode  # follows links: the target is what would be read
     except FileNotFoundError:
+        if os.path.islink(path):
+            raise error(f"{path} is a link to {os.readlink(path)}, which does not exist{fix}") from None
         raise error(f"{path} does not exist{fix}") from None
-    except IsADirectoryError:
-        raise error(f"{path} is a folder, not a {what}{fix}") from None
     except OSError as exc:
-        raise error(f"cannot read {path}: {exc.strerror or exc}") from None
+        raise error(f"cannot read {path}: {exc.strerror or exc}{fix}") from None
+    if not stat.S_ISREG(mode):
+        raise _not_regular(path, mode, error, what, fix)
+    return path
+
+
+def open_regular(path: str | Path, error: type[SemantifyError], what: str = "file", fix: str = ""):
+    """``path`` opened for reading (binary) when it is, or links to, a regular file (see
+    :func:`regular_file`): opened without blocking and checked on the open file, so nothing
+    can be swapped in between the check and the read."""
+    path = regular_file(path, error, what, fix)
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    except OSError as exc:
+        raise error(f"cannot read {path}: {exc.strerror or exc}{fix}") from None
+    mode = os.fstat(fd).st_mode
+    if not stat.S_ISREG(mode):
+        os.close(fd)
+        raise _not_regular(path, mode, error, what, fix)
+    os.set_blocking(fd, True)
+    return os.fdopen(fd, "rb")
+
+
+def read_bytes(path: Path, error: type[SemantifyError], what: str = "file", size: int = -1, fix: str = "") -> bytes:
+    """The first ``size`` bytes of ``path`` (all with -1); a missing file, a folder or anything
+    but a regular file is ``error``."""
+    with open_regular(path, error, what, fix) as fh:
+        try:
+            return fh.read(size)
+        except OSError as exc:
+            raise error(f"cannot read {path}: {exc.strerror or exc}") from None
 
 
 def read_json(path: str | Path, error: type[SemantifyError], fix: str, what: str = "file") -> Any:
@@ -354,7 +401,8 @@ def format_version(name: str, newest: int, error: type[SemantifyError], source: 
         if isinstance(version, bool) or not isinstance(version, int) or version < 1:
             raise Invalid("format_version", f"must be a whole number such as {newest}, not {_got(version)}")
         if version > newest:
-            raise error(f"{source} has format version {version}, newer than this semantify reads ({newest}); {upgrade}")
+            raise error(f"{source} was made by a newer semantify (format {version}; this one reads up to {newest}); "
+                        f"{upgrade}")
 
     return rule
 
@@ -491,3 +539,38 @@ DESCRIPTOR_SET = Obj(
         "description": Str(),
     },
 )
+
+
+# --------------------------------------------------------------------------------------------
+# open_clip model configs (--clip-model FILE.json, a snapshot's open_clip_config.json)
+# --------------------------------------------------------------------------------------------
+#: a ViT's patch grid holds at most this many patches (ViT-L/14 at 336 px: 576); it sizes the
+#: position embedding open_clip allocates before any weight is read
+MAX_CLIP_PATCHES = 4096
+_SIZE2 = OneOf(Int(1, MAX_IMAGE_SIZE), List(Int(1, MAX_IMAGE_SIZE), min_len=2, max_len=2),
+               text=f"a whole number from 1 to {MAX_IMAGE_SIZE} or a pair of them")
+
+
+def _vision_rules(data: dict, at: str) -> None:
+    size, patch = data.get("image_size", 224), data.get("patch_size", 16)
+    sides = size if isinstance(size, list) else [size, size]
+    patches = (sides[0] // patch) * (sides[1] // patch)
+    if patches > MAX_CLIP_PATCHES:
+        raise Invalid(f"{at}.image_size" if at else "image_size",
+                      f"{size} at patch size {patch} makes {patches:,} patches, more than {MAX_CLIP_PATCHES:,}")
+
+
+_TOWER = {"width": Int(1, 16_384), "heads": Int(1, 1024), "head_width": Int(1, 16_384), "mlp_ratio": Num(0, 64, gt=True),
+          "timm_model_name": Nullable(Str(max_len=200)), "hf_model_name": Nullable(Str(max_len=200))}
+CLIP_MODEL_CONFIG = Obj(
+    {"embed_dim": Int(1, 16_384), "vision_cfg": Obj({}, {
+        **_TOWER, "image_size": _SIZE2, "patch_size": Int(1, 1024),
+        "layers": OneOf(Int(1, 256), List(Int(1, 256), min_len=1, max_len=8),
+                        text="a whole number from 1 to 256 or a list of them (a ResNet)")},
+        rules=(_vision_rules,)),
+     "text_cfg": Obj({}, {**_TOWER, "layers": Int(1, 256), "context_length": Int(1, 4096),
+                          "vocab_size": Int(1, 1_000_000)})},
+    {"quick_gelu": Bool()},
+)
+#: a Hugging Face snapshot's ``open_clip_config.json``
+OPEN_CLIP_CONFIG = Obj({"model_cfg": CLIP_MODEL_CONFIG}, {"preprocess_cfg": Map(AnyValue())})

@@ -396,7 +396,7 @@ def load_bundle(path: str | Path, model_path: str | Path | None = None) -> Bundl
     from safetensors.torch import load_file
 
     from semantify.io.schema import bundle_meta as bundle_schema
-    from semantify.io.schema import read_checked
+    from semantify.io.schema import read_checked, regular_file
 
     folder = Path(path).expanduser()
     recover(folder, "bundle", delete=False)  # a replacement killed half-way: the old bundle comes back
@@ -411,8 +411,9 @@ def load_bundle(path: str | Path, model_path: str | Path | None = None) -> Bundl
     dim = int(meta["coefficient_dim"])
     hidden = tuple(int(h) for h in meta.get("hidden", (800, 500)))
     weights = folder / meta.get("weights_file", WEIGHTS_FILE)
-    if not weights.is_file():
+    if not weights.exists() and not weights.is_symlink():
         raise BundleError(f"bundle {str(folder)!r} has no {weights.name}; it is incomplete, retrain it")
+    regular_file(weights, BundleError, "weights file", "; retrain the bundle")  # no FIFO, device or dangling link
     widths = [len(descriptors), *hidden, dim]
     parameters = sum((a + 1) * b for a, b in zip(widths, widths[1:], strict=False))
     if 4 * parameters > weights.stat().st_size:  # float32: checked before the network is built

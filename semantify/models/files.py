@@ -18,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import io
 import math
+import os
 import struct
 import zipfile
 from pathlib import Path
@@ -112,8 +113,11 @@ def read_npz_arrays(path: str | Path, source: str | None = None, error: type[Exc
     path = Path(path)
     source = source or path.name
     out: dict[str, np.ndarray] = {}
+    from semantify.io.schema import open_regular
+
     try:
-        with zipfile.ZipFile(path) as archive:
+        with open_regular(path, error, "model file") as fh, zipfile.ZipFile(fh) as archive:
+            real = os.fstat(fh.fileno()).st_size
             for info in archive.infolist():
                 if info.is_dir() or not info.filename.endswith(".npy"):
                     continue
@@ -129,8 +133,7 @@ def read_npz_arrays(path: str | Path, source: str | None = None, error: type[Exc
                     if dtype.hasobject or dtype.kind not in NUMERIC_KINDS or dtype.fields is not None:
                         continue  # e.g. joint2num / part2num: not needed and never unpickled
                     need = math.prod(shape) * dtype.itemsize
-                    limit = info.file_size if info.compress_type == zipfile.ZIP_STORED else \
-                        min(info.file_size, MAX_DEFLATE_RATIO * max(info.compress_size, 1))
+                    limit = member_limit(info, real)
                     if need > limit:
                         raise error(
                             f"{source}: {info.filename} declares shape {shape} ({need:,} bytes) but the archive "
@@ -191,11 +194,24 @@ def load_model_file(path: str | Path) -> ModelData:
     return ModelData(items, source=path.name)
 
 
+def member_limit(info: zipfile.ZipInfo, archive_size: int, ratio: int = MAX_DEFLATE_RATIO) -> int:
+    """The most bytes a zip member can expand to, from the archive's real size (not the sizes its
+    directory declares): its compressed bytes must lie in the file, a stored member holds exactly
+    them, a deflated one at most ``ratio`` times them. Readers refuse a member declaring more."""
+    if info.compress_size > archive_size or info.header_offset > archive_size:
+        return 0
+    if info.compress_type == zipfile.ZIP_STORED:
+        return min(info.file_size, info.compress_size)
+    return min(info.file_size, ratio * max(info.compress_size, 1))
+
+
 def file_hash(*paths: str | Path, length: int = 16) -> str:
     """``"sha256:<hex>"`` of the files' bytes (in order), shortened to ``length`` hex digits."""
+    from semantify.io.schema import open_regular
+
     h = hashlib.sha256()
     for p in paths:
-        with open(p, "rb") as fh:
+        with open_regular(p, ModelFileError, "model file") as fh:
             for block in iter(lambda: fh.read(1 << 20), b""):
                 h.update(block)
     return "sha256:" + h.hexdigest()[:length]

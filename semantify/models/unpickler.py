@@ -29,6 +29,7 @@ import io
 import math
 import pickle
 import re
+import struct
 import warnings
 from collections import OrderedDict
 from typing import Any
@@ -303,12 +304,27 @@ class RestrictedUnpickler(pickle._Unpickler):  # the Python implementation: its 
     def _no_extensions(self):
         raise self.refuse("uses the copyreg extension registry")
 
+    def load_bytearray8(self):
+        """BYTEARRAY8 as the file holds it: Python's reader allocates the declared length first
+        (a 15-byte pickle would take a gigabyte); here the bytes are read, then copied."""
+        (length,) = struct.unpack("<Q", self.read(8))
+        data = self.read(length)  # a file object gives at most what is there: nothing is allocated up front
+        if len(data) != length:
+            raise EOFError(f"a byte array declares {length:,} bytes but the pickle holds {len(data):,}")
+        self.append(bytearray(data))
+
+    def _no_buffers(self):
+        raise self.refuse("uses out-of-band buffers")
+
     dispatch[pickle.REDUCE[0]] = load_reduce
     dispatch[pickle.NEWOBJ[0]] = load_newobj
     dispatch[pickle.NEWOBJ_EX[0]] = load_newobj_ex
     dispatch[pickle.BUILD[0]] = load_build
     for _op in (pickle.EXT1, pickle.EXT2, pickle.EXT4):
         dispatch[_op[0]] = _no_extensions
+    dispatch[pickle.BYTEARRAY8[0]] = load_bytearray8
+    dispatch[pickle.NEXT_BUFFER[0]] = _no_buffers
+    dispatch[pickle.READONLY_BUFFER[0]] = _no_buffers
 
 
 class _SafeUnpickler(RestrictedUnpickler):

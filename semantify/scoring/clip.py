@@ -186,9 +186,10 @@ class ClipScorer(Scorer):
             path = Path(arg).expanduser()
             if not path.is_file():
                 raise ScorerError(f"CLIP model config {path} does not exist; pass an open_clip model name or a config JSON")
-            from semantify.io.schema import read_json
+            from semantify.io.schema import CLIP_MODEL_CONFIG, read_json, validate
 
-            cfg = read_json(path, ScorerError, "pass a valid open_clip model config JSON", "CLIP model config")
+            fix = "pass a valid open_clip model config JSON"
+            cfg = read_json(path, ScorerError, fix, "CLIP model config")
             if isinstance(cfg, dict) and "model_cfg" in cfg:
                 raise ScorerError(
                     f"{path} is a Hugging Face open_clip_config.json; pass the folder holding it with --clip-weights "
@@ -196,6 +197,7 @@ class ClipScorer(Scorer):
                 )
             if not isinstance(cfg, dict) or not all(k in cfg for k in ("embed_dim", "vision_cfg", "text_cfg")):
                 raise ScorerError(f"{path} is not an open_clip model config (needs embed_dim, vision_cfg, text_cfg)")
+            validate(cfg, CLIP_MODEL_CONFIG, str(path), ScorerError, fix)
             open_clip.add_model_config(path)
             return path.stem
         name = arg.replace("/", "-")

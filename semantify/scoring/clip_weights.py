@@ -73,8 +73,10 @@ class WeightsFile:
 
 def sha256_of(path: str | Path) -> str:
     """The hex sha256 of a file, read in blocks."""
+    from semantify.io.schema import open_regular
+
     h = hashlib.sha256()
-    with open(path, "rb") as f:
+    with open_regular(path, ScorerError, "CLIP weights file") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
@@ -89,19 +91,18 @@ def looks_like_path(weights: str, tags: tuple[str, ...] = ()) -> bool:
 
 def locate(weights: str | Path) -> WeightsFile:
     """The checkpoint a path names (a file, or a snapshot folder), its format and HF config."""
+    from semantify.io.schema import regular_file
+
     given = Path(weights).expanduser()
-    if given.is_dir():
-        path = _checkpoint_in(given)
-    elif given.is_file():
-        path = given
-    else:
-        raise ScorerError(f"CLIP weights file {given} does not exist; pass an existing file or snapshot folder with --clip-weights")
+    fix = "; pass an existing file or snapshot folder with --clip-weights"
+    path = _checkpoint_in(given) if given.is_dir() else given
+    regular_file(path, ScorerError, "CLIP weights file", fix)  # a dangling link, a FIFO or /dev/zero says so
     return WeightsFile(path=path, given=given, format=file_format(path), hf_config=_read_hf_config(path.parent))
 
 
 def _checkpoint_in(folder: Path) -> Path:
     for name in HF_WEIGHT_NAMES:
-        if (folder / name).is_file():
+        if (folder / name).exists():
             return folder / name
     found = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix in WEIGHT_SUFFIXES)
     if len(found) == 1:
@@ -115,8 +116,10 @@ def _checkpoint_in(folder: Path) -> Path:
 
 def file_format(path: Path) -> str:
     """``safetensors``, ``torch`` or ``torchscript``, from the file's first bytes."""
+    from semantify.io.schema import open_regular
+
     try:
-        with open(path, "rb") as f:
+        with open_regular(path, ScorerError, "CLIP weights file") as f:
             head = f.read(9)
     except OSError as exc:
         raise ScorerError(f"cannot read CLIP weights {path} ({exc.strerror}); check the path and its permissions") from None
@@ -139,14 +142,12 @@ def file_format(path: Path) -> str:
 
 def _read_hf_config(folder: Path) -> dict[str, Any] | None:
     path = folder / HF_CONFIG
-    if not path.is_file():
+    if not path.exists() and not path.is_symlink():
         return None
-    from semantify.io.schema import read_json
+    from semantify.io.schema import OPEN_CLIP_CONFIG, read_checked
 
-    cfg = read_json(path, ScorerError, "copy it again from the same snapshot or delete it", "open_clip config")
-    if not isinstance(cfg, dict) or not isinstance(cfg.get("model_cfg"), dict):
-        raise ScorerError(f"{path} has no model_cfg; copy open_clip_config.json again from the same snapshot or delete it")
-    return cfg
+    return read_checked(path, OPEN_CLIP_CONFIG, ScorerError, "copy open_clip_config.json again from the same "
+                        "snapshot or delete it", "open_clip config")
 
 
 def registry_entries(path: Path) -> tuple[str, list[tuple[str, str, dict[str, Any]]]]:
@@ -384,14 +385,40 @@ def mismatch_message(wf: WeightsFile, model_name: str) -> str:
 _RESIZABLE = ("image_size", "context_length")
 
 
+def least_parameters(cfg: dict[str, Any]) -> int:
+    """A lower bound of the weights an open_clip config builds (its ViT and text transformers and
+    the token table; 0 for towers it does not describe, such as timm or ResNet ones)."""
+    total = 0
+    for tower, ratio in (("vision_cfg", 4.0), ("text_cfg", 4.0)):
+        t = cfg.get(tower) or {}
+        layers, width = t.get("layers"), t.get("width", 768 if tower == "vision_cfg" else 512)
+        if isinstance(layers, int) and isinstance(width, int) and not (t.get("timm_model_name") or t.get("hf_model_name")):
+            total += layers * int((4 + 2 * float(t.get("mlp_ratio", ratio))) * width * width)
+    text = cfg.get("text_cfg") or {}
+    if not text.get("hf_model_name"):
+        total += int(text.get("vocab_size", 49408)) * int(text.get("width", 512))
+    return total
+
+
 def check_architecture(wf: WeightsFile, model_name: str, model_cfg: dict[str, Any] | None) -> None:
-    """Raise one clear :class:`ScorerError` when the weights' shapes are another architecture."""
+    """Raise one clear :class:`ScorerError` when the weights' shapes are another architecture, or
+    when the config would build a model larger than the weights file can fill (checked before
+    open_clip allocates it: a config's widths and layers size the model, not the file)."""
     want = signature_of_config(model_cfg or {})
-    if want is None:
-        return  # timm or Hugging Face towers: open_clip's own load reports the mismatch
-    have = signature_of_shapes(weight_shapes(wf))  # None: another layout, which open_clip's load judges
+    have = signature_of_shapes(weight_shapes(wf)) if want is not None else None  # None: open_clip's load judges
     if have is not None and any(have[k] != want[k] for k in want if k not in _RESIZABLE):
         raise ScorerError(mismatch_message(wf, model_name))
+    if have is not None and any(want[k] > 2 * have[k] for k in _RESIZABLE):  # open_clip resizes, within reason
+        key = next(k for k in _RESIZABLE if want[k] > 2 * have[k])
+        raise ScorerError(f"the config of {model_name} (--clip-model) asks for {key} {want[key]}, more than twice the "
+                          f"{have[key]} CLIP weights {wf.given} were trained at; pass the config they were trained with")
+    least = least_parameters(model_cfg or {})
+    size = wf.path.stat().st_size
+    if 2 * least > size + (8 << 20):  # every weight takes at least 2 bytes (float16) in the file
+        raise ScorerError(
+            f"the config of {model_name} (--clip-model) builds at least {least:,} weights, but CLIP weights {wf.given} "
+            f"hold {size:,} bytes; pass the --clip-model the weights were trained as"
+        )
 
 
 def guess_model(wf: WeightsFile) -> tuple[str | None, str]:

@@ -13,6 +13,7 @@ archive was traced with (``QuickGELU`` or ``GELU``).
 from __future__ import annotations
 
 import io
+import os
 import zipfile
 import zlib
 from dataclasses import dataclass
@@ -118,17 +119,44 @@ class TorchScriptWeights:
         return {k: v.size if isinstance(v, _TensorRef) else tuple(v.shape) for k, v in self.state_dict.items()}
 
 
+#: the archive's pickle is at most this large (OpenAI's ViT-L/14 has about 100 kB)
+MAX_PICKLE_BYTES = 64 << 20
+#: a deflated storage expands at most this many times (weights barely compress; torch stores them)
+MAX_STORAGE_RATIO = 64
+
+
+def _member(zf: zipfile.ZipFile, name: str, path: Path, what: str, limit: int, ratio: int) -> bytes:
+    """A member's bytes, its size checked before anything is read or allocated: at most
+    ``limit`` bytes and what its compressed bytes in the real file can hold (``member_limit``)."""
+    from semantify.models.files import member_limit
+
+    info = zf.getinfo(name)
+    real = os.fstat(zf.fp.fileno()).st_size
+    most = min(limit, member_limit(info, real, ratio))
+    if info.file_size > most:
+        raise ScorerError(f"TorchScript archive {path}: {what} declares {info.file_size:,} bytes, more than its "
+                          f"{info.compress_size:,} stored bytes can hold (at most {most:,}); copy it again")
+    with zf.open(info) as member:
+        data = member.read(most + 1)
+    if len(data) > most:
+        raise ScorerError(f"TorchScript archive {path}: {what} expands beyond what it declares; copy it again")
+    return data
+
+
 def read_torchscript(path: Path, tensors: bool = True) -> TorchScriptWeights:
     """Read a TorchScript archive's module types and weights (``tensors=False``: only their shapes)."""
+    from semantify.io.schema import open_regular
+
     try:
-        with zipfile.ZipFile(path) as zf:
+        with open_regular(path, ScorerError, "CLIP weights file") as fh, zipfile.ZipFile(fh) as zf:
             roots = [n for n in zf.namelist() if n.count("/") == 1 and n.endswith("/data.pkl")]
             if len(roots) != 1:
                 raise ScorerError(f"{path} is not a TorchScript archive (no single data.pkl); pass an open_clip state dict instead")
             prefix = roots[0][: -len("data.pkl")]
-            if prefix + "byteorder" in zf.namelist() and zf.read(prefix + "byteorder").strip() not in (b"", b"little"):
+            if prefix + "byteorder" in zf.namelist() and \
+                    _member(zf, prefix + "byteorder", path, "byteorder", 64, 64).strip() not in (b"", b"little"):
                 raise ScorerError(f"TorchScript archive {path} is big-endian; convert it to safetensors on the machine that made it")
-            unpickler = _ArchiveUnpickler(zf.read(roots[0]), path)
+            unpickler = _ArchiveUnpickler(_member(zf, roots[0], path, "data.pkl", MAX_PICKLE_BYTES, MAX_STORAGE_RATIO), path)
             try:
                 root = unpickler.load()
                 refs = _flatten(root)
@@ -170,12 +198,9 @@ def _materialise(zf: zipfile.ZipFile, prefix: str, ref: _TensorRef, path: Path, 
     if base is None:
         name = f"{prefix}data/{ref.storage.key}"
         try:
-            info = zf.getinfo(name)
+            raw = bytearray(_member(zf, name, path, f"storage {ref.storage.key}", 1 << 40, MAX_STORAGE_RATIO))
         except KeyError:
             raise ScorerError(f"TorchScript archive {path} lacks storage {ref.storage.key}; copy it again") from None
-        if info.compress_type != zipfile.ZIP_STORED and info.file_size > 1100 * max(info.compress_size, 1):
-            raise ScorerError(f"TorchScript archive {path}: storage {ref.storage.key} expands beyond what it holds")
-        raw = bytearray(zf.read(name))
         if len(raw) % dtype.itemsize:
             raise ScorerError(f"TorchScript archive {path}: storage {ref.storage.key} is cut short; copy it again")
         base = storages[ref.storage.key] = torch.frombuffer(raw, dtype=dtype) if raw else torch.empty(0, dtype=dtype)

@@ -17,7 +17,14 @@ from semantify.interfaces import DescriptorSet
 
 def read_descriptor_file(path: str | Path) -> DescriptorSet:
     """Read a text or JSON descriptor file; problems raise :class:`DescriptorSetError` naming the line."""
-    from semantify.io.schema import DESCRIPTOR_SET, invisible_character, read_json, validate
+    from semantify.io.schema import (
+        DESCRIPTOR_SET,
+        MAX_JSON_BYTES,
+        invisible_character,
+        read_bytes,
+        read_json,
+        validate,
+    )
 
     path = Path(path).expanduser()
     fix = "fix the file (one descriptor a line, or a JSON list)"
@@ -29,14 +36,14 @@ def read_descriptor_file(path: str | Path) -> DescriptorSet:
             raise DescriptorSetError(f"descriptor file {str(path)!r} must hold an object or a list")
         data = validate(data, DESCRIPTOR_SET, str(path), DescriptorSetError, fix)
         return DescriptorSet.from_json(data, name=data.get("name") or path.stem)
+    raw = read_bytes(path, DescriptorSetError, "descriptor file", MAX_JSON_BYTES + 1)  # a regular file only
+    if len(raw) > MAX_JSON_BYTES:
+        raise DescriptorSetError(f"descriptor file {str(path)!r} is larger than {MAX_JSON_BYTES >> 20} MB; "
+                                 "give a list of words, one a line")
     try:
-        text = path.read_bytes().decode("utf-8")
-    except FileNotFoundError:
-        raise DescriptorSetError(f"descriptor file {str(path)!r} does not exist") from None
+        text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise DescriptorSetError(f"descriptor file {str(path)!r} is not UTF-8 text (invalid byte at offset {exc.start})") from None
-    except OSError as exc:
-        raise DescriptorSetError(f"cannot read descriptor file {str(path)!r}: {exc.strerror or exc}") from None
     words: list[str] = []
     lines: dict[str, int] = {}
     for number, raw in enumerate(text.removeprefix("\ufeff").split("\n"), start=1):
