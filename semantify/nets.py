@@ -4,6 +4,7 @@ and run with these, so the two networks are made the same way."""
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any
 
@@ -22,6 +23,21 @@ def forward_rows(fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor) ->
     if len(x) <= FORWARD_ROWS:
         return fn(x)
     return torch.cat([fn(x[i : i + FORWARD_ROWS]) for i in range(0, len(x), FORWARD_ROWS)])
+
+
+@contextlib.contextmanager
+def torch_threads(count: int = 1):
+    """torch's intra-op threads set to ``count`` for a ``with`` block (then put back). Small
+    networks on small batches (the score model, the reach search) run several times faster on
+    one thread, and many times faster on a busy machine, than on all cores."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(int(count))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def mlp(inputs: int, hidden: Sequence[int], outputs: int, activation: Any):

@@ -282,3 +282,27 @@ def test_add_back_takes_an_antonym_or_flat_descriptor_only_when_nothing_else_is_
     assert "short" not in added and "flat" not in added
     everything = run(problem, num_descriptors=12)
     assert {"short", "flat"} <= set(everything.selected)
+
+
+def test_the_reach_search_on_a_few_columns_of_many_gives_what_the_whole_score_model_gives():
+    """With thousands of candidates the reach search computes only the columns it tries (the
+    score model's last layer cut to them): the same reach as through the whole model."""
+    import torch
+
+    from semantify.selection.controllable import independent_reach
+    from semantify.selection.surrogate import fit_surrogate
+
+    rng = np.random.default_rng(0)
+    c = rng.uniform(-1, 1, (200, 4))
+    s = np.concatenate([np.sin(c @ rng.normal(size=(4, 20))), (c @ rng.normal(size=(4, 20))) ** 2], axis=1)
+    model = fit_surrogate(c, s, [f"w{i}" for i in range(40)], steps=100)
+    x = torch.from_numpy(rng.uniform(-1, 1, (8, 4)).astype(np.float32))
+    with torch.no_grad():
+        np.testing.assert_allclose(model.columns([3, 27])(x).numpy(), model.network(x)[:, [3, 27]].numpy(), atol=1e-5)
+    lo, hi, base = np.percentile(s, 1, axis=0), np.percentile(s, 99, axis=0), np.median(s, axis=0)
+    bounds = (np.full(4, -1.0), np.full(4, 1.0))
+    sets = [[3, 27], [5], [27, 30, 3]]
+    whole = independent_reach(model.network, sets, base, lo, hi, bounds, starts=4, steps=60)
+    cut = independent_reach(model.network, sets, base, lo, hi, bounds, starts=4, steps=60, restrict=model.columns)
+    for a, b in zip(whole, cut, strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-3)

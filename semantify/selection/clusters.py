@@ -130,6 +130,10 @@ class Clusters:
         return np.bincount(self.labels, minlength=self.k).tolist()
 
 
+#: K-means on fewer values than this (rows x embedding size) runs on one thread
+SMALL_KMEANS = 8_000_000
+
+
 def choose_clusters(
     features: np.ndarray,
     k_range: tuple[int, int] = DEFAULT_K_RANGE,
@@ -142,6 +146,7 @@ def choose_clusters(
     """
     from sklearn.cluster import KMeans
     from sklearn.metrics import silhouette_score
+    from threadpoolctl import threadpool_limits
 
     x = np.asarray(features, np.float64)
     lo, hi = parse_k_range(k_range)
@@ -154,9 +159,13 @@ def choose_clusters(
     hi = min(hi, n - 1)
     best: Clusters | None = None
     scores: dict[int, float] = {}
+    # a small K-means (thousands of rows) is fastest on one thread: OpenMP's start-up and, on a
+    # busy machine, its waiting cost 100 times the work (300 samples: 20 s on 2 busy cores, 0.2 s on one)
+    small = n * x.shape[1] < SMALL_KMEANS
     for k in range(lo, hi + 1):
         km = KMeans(n_clusters=k, n_init=4, random_state=seed)
-        labels = km.fit_predict(x)
+        with threadpool_limits(1 if small else None):
+            labels = km.fit_predict(x)
         if len(np.unique(labels)) < 2:  # all samples identical
             scores[k] = -1.0
             continue

@@ -36,6 +36,10 @@ MIN_REACH = 0.7
 TOLERANCE = 0.03
 #: candidates the surrogate cannot predict within this share of their range are left out
 MAX_NOISE = 0.02
+#: the controllable selection tries at most this many steady candidates (the best-ranked by the
+#: paper's order), and starts from the best pair among the first MAX_PAIRED of them
+MAX_TRIED = 48
+MAX_PAIRED = 16
 
 
 def independent_reach(
@@ -52,9 +56,13 @@ def independent_reach(
     penalty: float = 30.0,
     tolerance: float = TOLERANCE,
     seed: int = 0,
+    restrict: Callable[[list[int]], Callable[[Any], Any]] | None = None,
 ) -> list[np.ndarray]:
     """For each set (indices into the score columns) the ends of the range each member reaches
     with the others held: ``(len(set), 2)`` shares of its slider range, in [0, 1].
+
+    :param restrict: ``columns -> score_fn`` giving only those columns' scores; the search then
+        computes only the columns the sets hold (among 1,500 candidates, a few dozen)
 
     :param score_fn: torch ``(B, D) coefficients -> (B, M) scores`` (differentiable)
     :param base: ``(M,)`` the values the other members are held at (the defaults)
@@ -63,6 +71,12 @@ def independent_reach(
     """
     import torch
 
+    union = sorted({int(k) for members in sets for k in members})
+    if restrict is not None and len(union) < len(np.asarray(base)):
+        where = {k: i for i, k in enumerate(union)}
+        return independent_reach(restrict(union), [[where[int(k)] for k in members] for members in sets],
+                                 np.asarray(base)[union], np.asarray(low)[union], np.asarray(high)[union], bounds,
+                                 starts=starts, steps=steps, lr=lr, penalty=penalty, tolerance=tolerance, seed=seed)
     base_t = torch.as_tensor(np.asarray(base, np.float32))
     lo_t = torch.as_tensor(np.asarray(low, np.float32))
     span = torch.clamp(torch.as_tensor(np.asarray(high, np.float32)) - lo_t, min=1e-12)
@@ -141,6 +155,7 @@ def select_controllable(
     max_count: int | None = None,
     seed: int = 0,
     progress: Callable[[str], None] | None = None,
+    restrict: Callable[[list[int]], Callable[[Any], Any]] | None = None,
 ) -> tuple[list[int], dict[int, str], dict[int, float]]:
     """Greedy controllable selection (see the module docstring).
 
@@ -149,6 +164,7 @@ def select_controllable(
     :param noise: ``(M,)`` the surrogate's hold-out error per candidate (share of its range)
     :param count: stop at this many (``--num-descriptors``), even below ``min_reach``
     :param max_count: never more than this (the number of coefficients)
+    :param restrict: passed to :func:`independent_reach` (the score model cut to some columns)
     :returns: the picks (in pick order), ``{index: reason}`` for those left out, and each
         pick's reach in the final set
     """
@@ -169,15 +185,23 @@ def select_controllable(
     wanted = (limit if count is not None else 1) - len(picked)
     while unsteady and len(pool) < wanted:
         pool.append(unsteady.pop(0))
+    # the reach search costs per candidate tried: only the best-ranked steady ones are tried
+    pool.sort(key=lambda i: order.get(i, 0))
+    for i in pool[MAX_TRIED:]:
+        reasons[i] = f"not tried: the controllable selection tries the {MAX_TRIED} best-ranked steady candidates"
+    pool = pool[:MAX_TRIED]
     for i in unsteady:
         reasons[i] = (f"unsteady: its score jumps between similar shapes (the score model misses it by "
                       f"{noise[i]:.1%} of its range, more than {limit_noise:.1%})")
     if not picked and len(pool) >= 2 and limit >= 2:
         # every descriptor alone reaches its whole range: start from the best pair instead
-        pairs = [[a, b] for i, a in enumerate(pool) for b in pool[i + 1:]]
+        # (among the MAX_PAIRED best-ranked: the pairs grow with the square of the pool)
+        paired = pool[:MAX_PAIRED]
+        pairs = [[a, b] for i, a in enumerate(paired) for b in paired[i + 1:]]
         if progress is not None:
             progress(f"controllable selection: trying {len(pairs)} pairs")
-        reaches = [reach_share(e) for e in independent_reach(score_fn, pairs, base, low, high, bounds, seed=seed)]
+        reaches = [reach_share(e) for e in independent_reach(score_fn, pairs, base, low, high, bounds, seed=seed,
+                                                             restrict=restrict)]
         best = max(range(len(pairs)), key=lambda t: (round(float(reaches[t].min()), 2),
                                                      -min(order.get(j, 0) for j in pairs[t])))
         if float(reaches[best].min()) >= min_reach or count is not None:
@@ -191,7 +215,8 @@ def select_controllable(
         if progress is not None:
             progress(f"controllable selection: trying {len(pool)} candidates with {len(picked)} picked")
         trials = [picked + [c] for c in pool]
-        reaches = [reach_share(e) for e in independent_reach(score_fn, trials, base, low, high, bounds, seed=seed)]
+        reaches = [reach_share(e) for e in independent_reach(score_fn, trials, base, low, high, bounds, seed=seed,
+                                                             restrict=restrict)]
         worst = [float(r.min()) for r in reaches]
         best = max(range(len(pool)), key=lambda t: (round(worst[t], 2), -order.get(pool[t], 0)))
         if worst[best] < min_reach and (count is None or len(picked) >= count):
@@ -250,6 +275,7 @@ def apply_to_selection(
     votes and synonyms/antonyms, then :func:`select_controllable`. The report keeps what the
     paper would have picked (``paper_selected``) and says why each descriptor was kept or left
     out; ``result.surrogate`` is the score model of every candidate (for training)."""
+    from semantify.nets import torch_threads
     from semantify.selection.surrogate import fit_surrogate
 
     names = list(result.candidates)
@@ -257,7 +283,8 @@ def apply_to_selection(
     s = np.asarray(scores, np.float64)
     if progress is not None:
         progress("learning how the scores follow the coefficients")
-    surrogate = fit_surrogate(coefficients, s, names, seed=seed)
+    with torch_threads(1):  # small networks, small batches: one thread is fastest (and on a busy machine, by far)
+        surrogate = fit_surrogate(coefficients, s, names, seed=seed)
     noise = np.array([surrogate.holdout_error.get(n, 0.0) for n in names])
     cand = report["candidates"]
     forced = [names.index(w) for w in dict.fromkeys(include)]
@@ -268,11 +295,13 @@ def apply_to_selection(
     lo, hi = np.percentile(s, 1.0, axis=0), np.percentile(s, 99.0, axis=0)
     base = np.median(s, axis=0)
     dim = int(np.asarray(coefficients).shape[1])
-    picked, reasons, reach = select_controllable(
-        names, [i for i in eligible if not any(frozenset((names[i], names[f])) in related for f in forced)],
-        rank, surrogate.network, noise, base, lo, hi, bounds, forced=forced, count=num_descriptors,
-        min_reach=min_reach, max_noise=max_noise, max_count=max(dim, len(forced)), seed=seed, progress=progress,
-    )
+    with torch_threads(1):
+        picked, reasons, reach = select_controllable(
+            names, [i for i in eligible if not any(frozenset((names[i], names[f])) in related for f in forced)],
+            rank, surrogate.network, noise, base, lo, hi, bounds, forced=forced, count=num_descriptors,
+            min_reach=min_reach, max_noise=max_noise, max_count=max(dim, len(forced)), seed=seed, progress=progress,
+            restrict=surrogate.columns,
+        )
     # a synonym/antonym of a pick would be a second slider for one word: say so rather than reach
     for i in list(reasons):
         partner = next((names[p] for p in picked if frozenset((names[i], names[p])) in related), None)

@@ -75,6 +75,26 @@ class Surrogate:
             raise InputError(f"the score model has no descriptor {missing[0]!r}; it has {', '.join(self.descriptors)}")
         return [self.descriptors.index(n) for n in names]
 
+    def columns(self, indices: Sequence[int]):
+        """The torch network giving only the scores at ``indices``: its last layer cut to those
+        rows, so a search over a few descriptors of thousands costs what a few do."""
+        import copy
+
+        import torch
+        from torch import nn
+
+        index = torch.as_tensor(list(indices), dtype=torch.long)
+        net = copy.deepcopy(self.network)
+        last = net.net[-1]
+        cut = nn.Linear(last.in_features, len(index))
+        with torch.no_grad():
+            cut.weight.copy_(last.weight[index])
+            cut.bias.copy_(last.bias[index])
+        net.net[-1] = cut
+        net.s_mean = net.s_mean[index].clone()
+        net.s_std = net.s_std[index].clone()
+        return net.eval()
+
     def restricted(self, names: Sequence[str]) -> Surrogate:
         """The same model giving only the scores of ``names`` (in that order)."""
         import torch
