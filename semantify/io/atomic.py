@@ -9,6 +9,7 @@ recognises and removes when a run resumes in a folder a killed run left.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import errno
 import json
@@ -73,6 +74,29 @@ def check_new(path: Path, overwrite: bool) -> None:
         raise InputError(f"{str(path)!r} already exists; choose another name or pass --force to replace it")
 
 
+def write_error(exc: OSError, path: Path) -> InputError:
+    """An OSError while writing ``path`` as one line naming it and the fix (a full disk, a parent
+    that is a file, a read-only or special file system such as /proc)."""
+    path = Path(path)
+    fix = "choose another --out"
+    if exc.errno == errno.ENOSPC or exc.errno == getattr(errno, "EDQUOT", -1):
+        return InputError(f"cannot write {path}: the disk is full; free some space or {fix}")
+    if exc.errno in (errno.ENOTDIR, errno.EEXIST):
+        parent = next((p for p in (path, *path.parents) if p.exists() and not p.is_dir()), path.parent)
+        return InputError(f"cannot write {path}: {parent} is a file, not a folder; {fix}")
+    if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+        return InputError(f"cannot write {path}: {exc.strerror} (no permission, or a read-only file system); {fix}")
+    return InputError(f"cannot write {path}: {exc.strerror or type(exc).__name__}; {fix}")
+
+
+def make_parent(path: Path) -> None:
+    """``path``'s folder, made when missing; a failure is one line (:func:`write_error`)."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise write_error(exc, path) from None
+
+
 @contextmanager
 def atomic_path(path: str | Path, overwrite: bool = True) -> Iterator[Path]:
     """Yield a temporary path to write to; on success it replaces ``path``, on error it is removed.
@@ -82,13 +106,18 @@ def atomic_path(path: str | Path, overwrite: bool = True) -> Iterator[Path]:
     """
     path = Path(path).expanduser()
     check_new(path, overwrite)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    make_parent(path)
     tmp = temp_path(path)
     try:
         yield tmp
         os.replace(tmp, path)
+    except OSError as exc:  # a full disk, a file system that refuses: one line, nothing half-written
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
+        raise write_error(exc, path) from None
     except BaseException:
-        tmp.unlink(missing_ok=True)
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
         raise
 
 
@@ -125,8 +154,11 @@ def copy_file(src: str | Path, dst: str | Path) -> Path:
 def temp_dir(final: str | Path) -> Path:
     """A new empty folder beside ``final`` with a temporary name, to fill and then :func:`replace_dir`."""
     final = Path(final)
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}{TEMP_MARK}{os.getpid()}-", dir=final.parent))
+    make_parent(final)
+    try:
+        tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}{TEMP_MARK}{os.getpid()}-", dir=final.parent))
+    except OSError as exc:
+        raise write_error(exc, final) from None
     as_umask_allows(tmp, folder=True)  # mkdtemp makes 0700; the folder is as any other the user makes
     return tmp
 
@@ -185,6 +217,9 @@ def atomic_dir(final: str | Path) -> Iterator[Path]:
     try:
         yield tmp
         replace_dir(tmp, final)
+    except OSError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise write_error(exc, final) from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -107,14 +107,15 @@ class Num(Schema):
         if hi is not None:
             parts.append(f"at most {hi:g}")
         self.text = "a finite number" + (f" {' and '.join(parts)}" if parts else "")
+        self.range = "a number " + " and ".join(parts)
 
     def check(self, value, at):
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
             raise self.fail(value, at)
-        if self.lo is not None and (value <= self.lo if self.gt else value < self.lo):
-            raise self.fail(value, at)
-        if self.hi is not None and value > self.hi:
-            raise self.fail(value, at)
+        out_of_range = (self.lo is not None and (value <= self.lo if self.gt else value < self.lo)) or \
+            (self.hi is not None and value > self.hi)
+        if out_of_range:  # finite, only too large or too small: 1e308 is not called "not finite"
+            raise Invalid(at, f"must be {self.range}, not {_got(value)}")
         return value
 
 
@@ -408,6 +409,9 @@ def format_version(name: str, newest: int, error: type[SemantifyError], source: 
 
 
 WORD = Str(word=True, max_len=200)
+#: what a scorer and a renderer can do, as the manifest and the bundle record it: true or false
+#: only (the text "false" would read as true)
+CAPABILITIES = Obj({}, {"scorer": Nullable(Map(Bool())), "renderer": Nullable(Map(Bool()))})
 NAME = Str(nonempty=True, max_len=200)
 REFERENCE = Obj({"name": NAME}, {"options": Map(AnyValue())})
 VIEW = Obj({"name": NAME, "azimuth": Num(-3600, 3600), "elevation": Num(-90, 90)})
@@ -449,6 +453,7 @@ def dataset_manifest(newest: int, source: str, error: type[SemantifyError], upgr
             "vocabulary": Nullable(List(WORD, min_len=1, max_len=100_000)),
             "shard": Nullable(List(Int(0), min_len=2, max_len=2)),
             "embedding_dim": Nullable(Int(1, 1 << 16)),
+            "capabilities": CAPABILITIES,
         },
         first=format_version("semantify-dataset", newest, error, source, upgrade), rules=(_dataset_rules,),
     )
@@ -508,6 +513,7 @@ def bundle_meta(newest: int, source: str, error: type[SemantifyError], upgrade: 
                                    {"output": Str(max_len=50)})),
             "random_pool": Nullable(List(List(Num(), max_len=10_000), max_len=100_000)),
             "units": Nullable(Map(Str(max_len=50))),
+            "capabilities": CAPABILITIES,
         },
         first=format_version("semantify-bundle", newest, error, source, upgrade), rules=(_bundle_rules,),
     )

@@ -281,7 +281,25 @@ def decide_activation(
 # Which architecture a checkpoint is
 # --------------------------------------------------------------------------------------------
 def weight_shapes(wf: WeightsFile) -> dict[str, tuple[int, ...]]:
-    """``{name: shape}`` of a checkpoint's tensors, without loading them where the format allows."""
+    """``{name: shape}`` of a checkpoint's tensors, without loading them where the format allows;
+    what safetensors or torch refuse (a damaged header, torch's weights-only refusal of a pickle
+    that asks for code) is one :class:`ScorerError` naming the file."""
+    import pickle
+
+    from safetensors import SafetensorError
+
+    try:
+        return _weight_shapes(wf)
+    except ScorerError:
+        raise
+    except (SafetensorError, pickle.UnpicklingError, RuntimeError, OSError, ValueError, EOFError, KeyError,
+            AttributeError, TypeError, IndexError) as exc:
+        first = next((line.strip() for line in str(exc).splitlines() if line.strip()), type(exc).__name__)[:200]
+        raise ScorerError(f"CLIP weights {wf.path} cannot be read as {FORMAT_LABELS[wf.format]} ({first}); "
+                          "copy them again, or pass an open_clip .safetensors file") from None
+
+
+def _weight_shapes(wf: WeightsFile) -> dict[str, tuple[int, ...]]:
     if wf.format == "torchscript":
         return read_torchscript(wf.path, tensors=False).shapes()
     if wf.format == "safetensors":

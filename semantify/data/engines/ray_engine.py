@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import time
 from collections import deque
 from collections.abc import Iterable, Iterator
@@ -118,17 +119,32 @@ def _assigned_cpus() -> int:
 CONNECT_TIMEOUT = 10.0
 
 
+_HOST = re.compile(r"[A-Za-z0-9]([A-Za-z0-9.-]*[A-Za-z0-9])?|\[[0-9A-Fa-f:.]+\]|[0-9A-Fa-f:.]+")
+
+
+def check_address(address: str) -> tuple[str, int]:
+    """``(host, port)`` of ``HOST:PORT`` or ``ray://HOST:PORT``; anything else (too long, no
+    port, a port out of range, characters no host name has) is an :class:`EngineError` in one
+    line, before Ray sees it."""
+    shown = address if len(address) <= 80 else address[:77] + "..."
+    fix = "give auto, HOST:PORT (e.g. 10.0.0.5:6379) or ray://HOST:10001 to --address, or leave it out"
+    rest = address.removeprefix("ray://")
+    host, sep, port = rest.rpartition(":")
+    if len(address) > 300 or not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535 \
+            or len(host) > 255 or _HOST.fullmatch(host) is None:
+        raise EngineError(f"--address {shown!r} is not a Ray address; {fix}")
+    return host.strip("[]"), int(port)
+
+
 def _check_reachable(address: str, timeout: float = CONNECT_TIMEOUT) -> None:
     """An :class:`EngineError` at once when ``HOST:PORT`` (or ``ray://HOST:PORT``) does not
     accept a connection: Ray itself retries an unreachable address for minutes, printing
     warnings. ``auto`` and other forms are left to Ray."""
     import socket
 
-    rest = address.removeprefix("ray://")
-    host, sep, port = rest.rpartition(":")
-    if not sep or not port.isdigit() or not host:
+    if address == "auto":
         return
-    host = host.strip("[]")
+    host, port = check_address(address)
     try:
         with socket.create_connection((host, int(port)), timeout=timeout):
             return
