@@ -9,10 +9,12 @@ recognises and removes when a run resumes in a folder a killed run left.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import errno
 import json
 import os
+import re
 import secrets
 import shutil
 import sys
@@ -56,9 +58,13 @@ def temp_path(path: str | Path) -> Path:
     return path.with_name(f".{path.name}{TEMP_MARK}{os.getpid()}-{secrets.token_hex(4)}")
 
 
+_TEMP_NAME = re.compile(r"\..+" + re.escape(TEMP_MARK) + r"[0-9]+(-[0-9A-Za-z_]+)?")
+
+
 def is_temp(name: str) -> bool:
-    """Whether a file name is one of :func:`temp_path`'s (or :func:`temp_dir`'s)."""
-    return name.startswith(".") and TEMP_MARK in name
+    """Whether a file name is one of :func:`temp_path`'s (or :func:`temp_dir`'s): exactly their
+    pattern, so a user's ``.notes.tmp-old`` is never taken for one."""
+    return _TEMP_NAME.fullmatch(name) is not None
 
 
 def check_new(path: Path, overwrite: bool) -> None:
@@ -66,13 +72,6 @@ def check_new(path: Path, overwrite: bool) -> None:
         raise InputError(f"{str(path)!r} is a folder; give a file name, e.g. {str(path / ('out' + path.suffix))!r}")
     if path.exists() and not overwrite:
         raise InputError(f"{str(path)!r} already exists; choose another name or pass --force to replace it")
-
-
-def cannot_write(path: Path, exc: OSError, option: str = "") -> InputError:
-    """A file-system refusal (permission, read-only, full, a file where a folder must be) as one line."""
-    reason = (exc.strerror or type(exc).__name__).lower()
-    where = f" ({exc.filename})" if exc.filename and str(exc.filename) != str(path) else ""
-    return InputError(f"cannot write {option + ' ' if option else ''}{str(path)!r}: {reason}{where}")
 
 
 def check_writable(path: str | Path, option: str = "", folder: bool = False) -> None:
@@ -100,6 +99,29 @@ def check_writable(path: str | Path, option: str = "", folder: bool = False) -> 
         raise InputError(f"cannot write {flag}{str(p)!r}: {str(base)!r} refuses new files ({reason})") from None
 
 
+def write_error(exc: OSError, path: Path) -> InputError:
+    """An OSError while writing ``path`` as one line naming it and the fix (a full disk, a parent
+    that is a file, a read-only or special file system such as /proc)."""
+    path = Path(path)
+    fix = "choose another --out"
+    if exc.errno == errno.ENOSPC or exc.errno == getattr(errno, "EDQUOT", -1):
+        return InputError(f"cannot write {path}: the disk is full; free some space or {fix}")
+    if exc.errno in (errno.ENOTDIR, errno.EEXIST):
+        parent = next((p for p in (path, *path.parents) if p.exists() and not p.is_dir()), path.parent)
+        return InputError(f"cannot write {path}: {parent} is a file, not a folder; {fix}")
+    if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+        return InputError(f"cannot write {path}: {exc.strerror} (no permission, or a read-only file system); {fix}")
+    return InputError(f"cannot write {path}: {exc.strerror or type(exc).__name__}; {fix}")
+
+
+def make_parent(path: Path) -> None:
+    """``path``'s folder, made when missing; a failure is one line (:func:`write_error`)."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise write_error(exc, path) from None
+
+
 @contextmanager
 def atomic_path(path: str | Path, overwrite: bool = True) -> Iterator[Path]:
     """Yield a temporary path to write to; on success it replaces ``path``, on error it is removed.
@@ -111,22 +133,18 @@ def atomic_path(path: str | Path, overwrite: bool = True) -> Iterator[Path]:
     """
     path = Path(path).expanduser()
     check_new(path, overwrite)
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise cannot_write(path, exc) from None
+    make_parent(path)
     tmp = temp_path(path)
     try:
         yield tmp
         os.replace(tmp, path)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOSPC, errno.EDQUOT, errno.ENOTDIR,
-                         errno.ENOENT, errno.EISDIR):
-            raise cannot_write(path, exc) from None
-        raise
+    except OSError as exc:  # a full disk, a file system that refuses: one line, nothing half-written
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
+        raise write_error(exc, path) from None
     except BaseException:
-        tmp.unlink(missing_ok=True)
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
         raise
 
 
@@ -163,8 +181,11 @@ def copy_file(src: str | Path, dst: str | Path) -> Path:
 def temp_dir(final: str | Path) -> Path:
     """A new empty folder beside ``final`` with a temporary name, to fill and then :func:`replace_dir`."""
     final = Path(final)
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}{TEMP_MARK}{os.getpid()}-", dir=final.parent))
+    make_parent(final)
+    try:
+        tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}{TEMP_MARK}{os.getpid()}-", dir=final.parent))
+    except OSError as exc:
+        raise write_error(exc, final) from None
     as_umask_allows(tmp, folder=True)  # mkdtemp makes 0700; the folder is as any other the user makes
     return tmp
 
@@ -188,7 +209,11 @@ def _exchange(a: Path, b: Path) -> bool:
 
 
 def aside_paths(final: Path) -> list[Path]:
-    return sorted(final.parent.glob(f".{final.name}{ASIDE}*")) if final.parent.is_dir() else []
+    """Folders :func:`replace_dir` set aside for ``final`` (``.NAME.old-PID``, PID digits only)."""
+    if not final.parent.is_dir():
+        return []
+    prefix = f".{final.name}{ASIDE}"
+    return sorted(p for p in final.parent.glob(f"{prefix}*") if p.name[len(prefix):].isdigit())
 
 
 def replace_dir(tmp: Path, final: Path) -> None:
@@ -197,7 +222,8 @@ def replace_dir(tmp: Path, final: Path) -> None:
     ``renameat2(RENAME_EXCHANGE)``); elsewhere the old folder is renamed aside (``.NAME.old-PID``,
     not a temporary name, so no clean-up deletes it), the new one renamed in, and the old one
     deleted. A run killed between those two renames leaves the old folder aside, and
-    :func:`semantify.io.folders.recover` puts it back."""
+    :func:`semantify.io.folders.recover` puts it back (or, in a later writer, deletes it once it
+    is sure the folder is wholly semantify's)."""
     tmp, final = Path(tmp), Path(final)
     if not final.exists():
         os.replace(tmp, final)
@@ -207,8 +233,7 @@ def replace_dir(tmp: Path, final: Path) -> None:
         aside = final.with_name(f".{final.name}{ASIDE}{os.getpid()}")
         os.replace(final, aside)
         os.replace(tmp, final)
-    for old in aside_paths(final):  # this one, and any a killed run left
-        shutil.rmtree(old, ignore_errors=True)
+        shutil.rmtree(aside, ignore_errors=True)  # only its own: others' go through folders.recover
 
 
 @contextmanager
@@ -219,6 +244,9 @@ def atomic_dir(final: str | Path) -> Iterator[Path]:
     try:
         yield tmp
         replace_dir(tmp, final)
+    except OSError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise write_error(exc, final) from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
