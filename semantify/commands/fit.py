@@ -157,7 +157,13 @@ def _print_selection(result: SelectionResult, where: Path | None = None) -> None
 
 
 def _train_progress(epochs: int):
-    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     from semantify.commands._progress import progress_bar
 
