@@ -235,6 +235,22 @@ def random_pool(scores: Any, ranges: dict[str, tuple[float, float]], words: Sequ
     return s[pick]
 
 
+#: bodies sampled in the model's bounds and scored by the score model for the reachable ranges
+REACH_SAMPLES = 12_000
+
+
+def reachable_points(scores: Any, surrogate: Any, sampler: Any, seed: int, count: int = REACH_SAMPLES) -> Any:
+    """``(N + count, K)`` scores of bodies the model makes: the dataset's own, and ``count`` more
+    drawn by the dataset's sampler from indices no dataset uses, scored by the score model (the
+    bundle's reachable ranges, :meth:`semantify.mapping.bundle.Bundle.reachable`)."""
+    import numpy as np
+
+    from semantify.models.sampling import HELD_OUT_OFFSET
+
+    extra = sampler.sample(np.arange(HELD_OUT_OFFSET, HELD_OUT_OFFSET + count), int(seed) + 11)
+    return np.concatenate([np.asarray(scores, np.float64), np.asarray(surrogate.predict(extra), np.float64)])
+
+
 def evaluate(dataset: Dataset, train_result: Any, scores: Any, model: Any = None) -> dict[str, float]:
     """Validation errors: coefficient RMSE and mean per-vertex distance (mm), and the same for
     always predicting the training mean (the "mean shape" baseline)."""
@@ -331,9 +347,11 @@ def run_training(
 
         mesh = MeshScorer.from_facts(model, dataset.space, dataset.scorer(), dataset.manifest)
         rescore = mesh.rescore(words, templates)
-        result, _ = train_consistent(scores, dataset.coefficients, words, low, high, bounds, surrogate=surrogate,
-                                     rescore=rescore, seed=seed, **options)
+        result, final = train_consistent(scores, dataset.coefficients, words, low, high, bounds, surrogate=surrogate,
+                                         rescore=rescore, seed=seed, **options)
+        reach_points = reachable_points(scores, final or surrogate, model.spaces[dataset.space].sampler, seed)
     else:
+        reach_points = None
         result = train_mapper(scores, dataset.coefficients, bounds=bounds, seed=seed, **options)
     seconds = time.perf_counter() - t0
     metrics = evaluate(dataset, result, scores, model)
@@ -354,7 +372,7 @@ def run_training(
             space=dataset.space, scorer_reference=dataset.manifest["scorer"], templates=templates,
             selection=report, plots=plots, overwrite=overwrite, ranges=ranges,
             random_pool=random_pool(scores, ranges or score_ranges(scores, words)[0], words, seed),
-            units=dataset_units(dataset, words),
+            units=dataset_units(dataset, words), reachable=reach_points,
             extra={"evaluation": metrics, "dataset": dataset_facts(dataset), "capabilities": dataset.capabilities,
                    "training_seconds": round(seconds, 2), "honest": honest},
         )

@@ -106,6 +106,16 @@ def check_in_range(bundle: Any, values: Mapping[str, float] | None, option: str 
                 f"{option} {name}={value:g} is outside the slider's range {lo:.4g} .. {hi:.4g} (the scores it was "
                 "trained on); give a value in it, or pass --extrapolate to use it anyway"
             )
+    check_reachable(bundle, values, option)
+
+
+def check_reachable(bundle: Any, values: Mapping[str, float] | None, option: str = "--set") -> None:
+    """An :class:`InputError` for values the model cannot make together (outside the reachable
+    range the other values leave, :meth:`~semantify.mapping.bundle.Bundle.reachable`)."""
+    lines = bundle.unreachable(dict(values or {})) if values else []
+    if lines:
+        raise InputError(f"{option}: {lines[0]} (the model makes no such body; give a value in reach, "
+                         "or pass --extrapolate to use it anyway)")
 
 
 def resolve_coefficients(

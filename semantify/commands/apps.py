@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -166,6 +166,8 @@ def evaluate_command(
                                            "meshes again with the bundle's scorer.")] = True,
     fidelity_steps: Annotated[int, typer.Option(min=2, help="Settings per slider sweep.")] = 21,
     fidelity_shapes: Annotated[int, typer.Option(min=0, help="Held-out shapes the sweeps also start from.")] = 3,
+    fidelity_starts: Annotated[int, typer.Option(min=0, help="Random reachable starting bodies every slider "
+                                                 "also steps from (0 to skip).")] = 50,
     as_json: Annotated[bool, typer.Option("--json", help="Print the JSON report instead of tables.")] = False,
     model_path: ModelPathOpt = None,
 ) -> None:
@@ -191,7 +193,7 @@ def evaluate_command(
 
         report = evaluate_bundle(b, theta=theta, targets=targets, steps=steps, seed=seed, recover=recover,
                                  fidelity=fidelity, fidelity_steps=fidelity_steps, fidelity_shapes=fidelity_shapes,
-                                 progress=progress)
+                                 fidelity_starts=fidelity_starts, progress=progress)
         write_report(report, out, model=b.model)
     if as_json:
         typer.echo(json.dumps(report.to_json(), indent=2))
@@ -232,6 +234,8 @@ def evaluate_command(
                       f"{'met' if sm['targets_met'] else 'not met'}; coefficients out of bounds: "
                       f"{sm['bounds_outside']:.0%}; whole-box consistency error "
                       f"{f['box']['consistency_error_mean']:.1%} of the ranges")
+        if f.get("starts"):
+            print_starts(console, f["starts"])
     rr = report.render_and_recover
     if rr:
         console.print(f"render-and-recover ({rr['targets']} shapes, views {', '.join(rr['views'])}): "
@@ -240,6 +244,32 @@ def evaluate_command(
         console.print(f"note: {note}")
     pictures = [report.files[k] for k in ("heatmap", "fidelity") if k in report.files]
     console.print(f"wrote {report.files.get('json')}" + (f" and {', '.join(pictures)}" if pictures else ""))
+
+
+def print_starts(console: Any, st: dict[str, Any]) -> None:
+    """The table of responses from many starting bodies and which of their targets are met."""
+    from rich.table import Table
+
+    t = Table("slider", "own median", "own p5", "own p95", "cross p95", "cross max",
+              title=f"from {st['starts']} random reachable starting bodies: each slider stepped by "
+                    f"{st['step']:.0%} of its range, meshes scored again")
+    for name, row in st["sliders"].items():
+        t.add_row(name, f"{row['own_median']:.2f}", f"{row['own_p5']:.2f}", f"{row['own_p95']:.2f}",
+                  f"{row['cross_p95']:.2f}", f"{row['cross_max']:.2f}")
+    console.print(t)
+    tg, met = st["targets"], st["targets_met"]
+    checks = [
+        (f"own p5 >= {tg['own_p5_min']}", met["own_p5"]),
+        (f"own median {tg['own_median_low']}..{tg['own_median_high']}", met["own_median"]),
+        (f"cross p95 <= {tg['cross_p95_max']}", met["cross_p95"]),
+        (f"consistency error mean {st['consistency_error_mean']:.1%} <= {tg['consistency_mean_max']:.0%}",
+         met["consistency_mean"]),
+        (f"p95 {st['consistency_error_p95']:.1%} <= {tg['consistency_p95_max']:.0%}", met["consistency_p95"]),
+        (f"out of bounds {st['bounds']['outside']:.0%}", met["bounds"]),
+    ]
+    console.print("targets from many starting bodies ("
+                  f"{st['settings']} reachable settings): " + "; ".join(f"{text}: {'met' if ok else 'NOT met'}"
+                                                                    for text, ok in checks))
 
 
 def register(app: typer.Typer) -> None:

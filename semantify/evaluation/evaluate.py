@@ -317,12 +317,14 @@ def evaluate_bundle(
     fidelity: bool = True,
     fidelity_steps: int = 21,
     fidelity_shapes: int = 3,
+    fidelity_starts: int = 50,
     progress: Callable[[str, int, int], None] | None = None,
 ) -> EvaluationReport:
     """Coverage/overlap, expressiveness (+ raw baseline), slider fidelity and, for CLIP bundles,
     render-and-recover.
 
     :param fidelity: sweep the sliders and score their meshes again (:mod:`semantify.evaluation.fidelity`)
+    :param fidelity_starts: reachable starting bodies every slider also steps from (0: none)
     :param recover: run render-and-recover; ``None`` = only for bundles whose scorer reads images
     :param renderer: a renderer name or instance for render-and-recover (``None``: the dataset's)
     :param progress: ``progress(stage, done, total)``
@@ -350,7 +352,7 @@ def evaluate_bundle(
 
         try:
             report.fidelity = bundle_fidelity(bundle, steps=fidelity_steps, shapes=fidelity_shapes, seed=seed,
-                                              renderer=renderer, progress=tick("slider fidelity"))
+                                              starts=fidelity_starts, renderer=renderer, progress=tick("slider fidelity"))
         except SemantifyError as exc:
             report.notes.append(f"slider fidelity skipped: {exc}")
     if recover is None:

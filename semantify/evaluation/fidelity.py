@@ -26,6 +26,16 @@ random button gives) and settings drawn uniformly over the whole slider box are 
 and the box settings' re-scored values give the mean consistency error (in units of the
 ranges).
 
+**From many starting bodies** (:func:`start_responses`). Sweeps through the defaults cannot see
+corners of the slider box the model cannot make. So from random *reachable* settings (real
+samples' scores inside the ranges: the random pool), each slider steps by 10% of its range (up,
+or down where up leaves its reachable range at that start, see ``Bundle.reachable``) with the
+others held, and the meshes are scored again: the *own response* (measured change / asked
+change, 1 = honest) and the *cross response* (another descriptor's change, in units of its
+range, per unit step in units of the slider's range) per slider, as median, p5 and p95; and
+the consistency error of the starting settings themselves (|measured - asked| in units of the
+ranges, mean and p95). :data:`START_TARGETS` are what the main job is held to.
+
 Pure functions on arrays (:func:`sweep_settings`, :func:`sweep_metrics`) do the maths;
 :func:`measure_fidelity` runs them for a mapper given as functions, and
 :func:`bundle_fidelity` for a bundle.
@@ -50,6 +60,14 @@ DEFAULT_SHAPES = 3
 DEFAULT_BOX = 64
 #: the targets the main job is held to (docs/apps.md)
 TARGETS = {"own_slope_min": 0.9, "max_abs_cross": 0.15, "right_way_min": 0.95}
+#: starting bodies the steps start from, and settings the consistency error is measured on
+DEFAULT_STARTS = 50
+DEFAULT_CONSISTENCY_SETTINGS = 128
+#: a step from a starting body, as a share of the slider's range
+START_STEP = 0.1
+#: the targets from many starting bodies (issue 18; docs/apps.md)
+START_TARGETS = {"own_p5_min": 0.8, "own_median_low": 0.9, "own_median_high": 1.1, "cross_p95_max": 0.15,
+                 "consistency_mean_max": 0.03, "consistency_p95_max": 0.08, "outside_max": 0.0}
 
 
 
@@ -226,6 +244,103 @@ def summarise(report: dict[str, Any]) -> dict[str, Any]:
     return summary
 
 
+def start_responses(
+    predict: Callable[[np.ndarray], np.ndarray],
+    rescore: Rescore,
+    descriptors: Sequence[str],
+    low: np.ndarray,
+    high: np.ndarray,
+    settings: np.ndarray,
+    *,
+    reachable: Callable[[np.ndarray], np.ndarray] | None = None,
+    starts: int = DEFAULT_STARTS,
+    step: float = START_STEP,
+    bounds: tuple[np.ndarray, np.ndarray] | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict[str, Any]:
+    """Own and cross responses of a ``step`` (share of the range) of each slider from the first
+    ``starts`` of ``settings`` (reachable ``(S, K)`` settings), and the consistency error of
+    every setting; see the module docstring.
+
+    :param reachable: ``(K,)`` setting -> ``(K, 2)`` reachable low/high of each slider there
+        (None: the whole ranges)
+    """
+    names = [str(d) for d in descriptors]
+    low, high = np.asarray(low, np.float64), np.asarray(high, np.float64)
+    span = np.maximum(high - low, 1e-12)
+    base = np.clip(np.asarray(settings, np.float64), low, high)
+    n, k = len(base), len(names)
+    first = base[: min(int(starts), n)]
+    stepped, signs = [], []
+    for s0 in first:
+        reach = np.stack([low, high], 1) if reachable is None else np.asarray(reachable(s0), np.float64)
+        for j in range(k):
+            up = s0[j] + step * span[j] <= reach[j, 1] + 1e-9 or s0[j] - step * span[j] < reach[j, 0] - 1e-9
+            sign = 1.0 if up else -1.0
+            s1 = s0.copy()
+            s1[j] += sign * step * span[j]
+            stepped.append(s1)
+            signs.append(sign)
+    asked = np.concatenate([base, np.asarray(stepped).reshape(-1, k)])
+    coefficients = np.asarray(predict(asked.astype(np.float32)), np.float64)
+    measured = rescore_in_chunks(rescore, coefficients, progress)
+    m0, m1 = measured[:n], measured[n:].reshape(len(first), k, k)
+    sign = np.asarray(signs).reshape(len(first), k)
+    change = (m1 - m0[: len(first), None, :]) / span  # (S, K stepped, K measured), in range units
+    consistency = np.abs(m0 - base) / span
+    b_low, b_high = (None, None) if bounds is None else (np.asarray(bounds[0]), np.asarray(bounds[1]))
+    sliders = {}
+    for j, name in enumerate(names):
+        own = change[:, j, j] * sign[:, j] / step
+        cross = np.abs(np.delete(change[:, j, :], j, axis=1)) / step
+        sliders[name] = {
+            "own_median": float(np.median(own)), "own_p5": float(np.percentile(own, 5)),
+            "own_p95": float(np.percentile(own, 95)), "own_min": float(own.min()),
+            "cross_p95": float(np.percentile(cross, 95)) if cross.size else 0.0,
+            "cross_max": float(cross.max()) if cross.size else 0.0,
+            "steps_down": int((sign[:, j] < 0).sum()),
+        }
+    report = {
+        "starts": int(len(first)), "step": float(step), "settings": int(n), "sliders": sliders,
+        "consistency_error_mean": float(consistency.mean()), "consistency_error_p95": float(np.percentile(consistency, 95)),
+        "consistency_error_per_descriptor": {names[i]: float(consistency[:, i].mean()) for i in range(k)},
+        "bounds": bounds_violations(coefficients, b_low, b_high),
+        "targets": dict(START_TARGETS),
+    }
+    report["targets_met"] = start_targets_met(report)
+    return report
+
+
+def start_targets_met(report: dict[str, Any]) -> dict[str, bool]:
+    """Which of :data:`START_TARGETS` a :func:`start_responses` report meets."""
+    t, s = START_TARGETS, report["sliders"].values()
+    return {
+        "own_p5": all(v["own_p5"] >= t["own_p5_min"] for v in s),
+        "own_median": all(t["own_median_low"] <= v["own_median"] <= t["own_median_high"] for v in s),
+        "cross_p95": all(v["cross_p95"] <= t["cross_p95_max"] for v in s),
+        "consistency_mean": report["consistency_error_mean"] <= t["consistency_mean_max"],
+        "consistency_p95": report["consistency_error_p95"] <= t["consistency_p95_max"],
+        "bounds": report["bounds"]["outside"] <= t["outside_max"],
+    }
+
+
+def reachable_settings(bundle: Any, count: int, seed: int) -> np.ndarray:
+    """``(count, K)`` settings the model can make, inside the slider ranges: real samples' scores
+    (the random pool; the reachable points or, for an old bundle, the box where it has none)."""
+    names = list(bundle.descriptors)
+    low = np.array([bundle.ranges[d][0] for d in names], np.float64)
+    high = np.array([bundle.ranges[d][1] for d in names], np.float64)
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 18]))
+    for pool in (random_pool(bundle), getattr(bundle, "reach_points", None)):
+        if pool is None:
+            continue
+        pool = np.asarray(pool, np.float64)
+        pool = pool[np.all((pool >= low) & (pool <= high), axis=1)]
+        if len(pool):
+            return pool[rng.choice(len(pool), size=int(count), replace=len(pool) < count)]
+    return rng.uniform(low, high, size=(int(count), len(names)))
+
+
 def rescorer(bundle: Any, scorer: Any = None, renderer: Any = None) -> Rescore:
     """``(B, D)`` coefficients of the bundle's space -> ``(B, K)`` scores of its descriptors,
     measured on the meshes as the bundle's dataset was scored (:mod:`semantify.data.rescore`)."""
@@ -243,12 +358,15 @@ def bundle_fidelity(
     steps: int = DEFAULT_STEPS,
     shapes: int = DEFAULT_SHAPES,
     box: int = DEFAULT_BOX,
+    starts: int = DEFAULT_STARTS,
     seed: int = 0,
     scorer: Any = None,
     renderer: Any = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> dict[str, Any]:
-    """:func:`measure_fidelity` of a bundle through its own scorer (see the module docstring)."""
+    """:func:`measure_fidelity` of a bundle through its own scorer, and (``starts`` > 0)
+    :func:`start_responses` from that many reachable starting bodies, as ``report["starts"]``
+    (see the module docstring)."""
     from semantify.models.sampling import held_out_coefficients
 
     rescore = rescorer(bundle, scorer, renderer)
@@ -265,6 +383,14 @@ def bundle_fidelity(
         bundle.predict_batch, rescore, names, low, high, defaults, shapes=shape_scores, bounds=bounds,
         random_settings=random_settings, steps=steps, box=box, seed=seed, progress=progress,
     )
+    if starts > 0:
+        def reach(values: np.ndarray) -> np.ndarray:
+            r = bundle.reachable(dict(zip(names, (float(v) for v in values), strict=True)))
+            return np.array([r[d] for d in names], np.float64)
+
+        settings = reachable_settings(bundle, max(int(starts), DEFAULT_CONSISTENCY_SETTINGS), seed)
+        report["starts"] = start_responses(bundle.predict_batch, rescore, names, low, high, settings,
+                                           reachable=reach, starts=starts, bounds=bounds, progress=progress)
     report["scorer"] = dict(bundle.scorer_reference or {})
     return report
 

@@ -421,9 +421,10 @@ def _bundle_rules(data: dict, at: str) -> None:
         dim, low, high = data["coefficient_dim"], bounds["low"], bounds["high"]
         if not len(low) == len(high) == dim or any(a > b for a, b in zip(low, high, strict=True)):
             raise Invalid("bounds", f"must give a low <= high for each of the {dim} coefficients")
-    for i, row in enumerate(data.get("random_pool") or ()):
-        if len(row) != len(descriptors):
-            raise Invalid(f"random_pool[{i}]", f"has {len(row)} scores for {len(descriptors)} descriptors")
+    for key, rows in (("random_pool", data.get("random_pool")), ("reachable.points", (data.get("reachable") or {}).get("points"))):
+        for i, row in enumerate(rows or ()):
+            if len(row) != len(descriptors):
+                raise Invalid(f"{key}[{i}]", f"has {len(row)} scores for {len(descriptors)} descriptors")
     weights = data.get("weights_file", "mapper.safetensors")
     if Path(weights).name != weights or weights in (".", ".."):
         raise Invalid("weights_file", f"must be a file name inside the bundle, not {weights!r}")
@@ -460,6 +461,9 @@ def bundle_meta(newest: int, source: str, error: type[SemantifyError], upgrade: 
                                    {"output": Str(max_len=50)})),
             "random_pool": Nullable(List(List(Num(), max_len=10_000), max_len=100_000)),
             "units": Nullable(Map(Str(max_len=50))),
+            "reachable": Nullable(Obj({"points": List(List(Num(), max_len=10_000), min_len=1, max_len=200_000),
+                                       "tolerance": Num(0, 1, gt=True)},
+                                      {"min_points": Int(1, 10_000), "source": Str(max_len=1000)})),
         },
         first=format_version("semantify-bundle", newest, error, source, upgrade), rules=(_bundle_rules,),
     )

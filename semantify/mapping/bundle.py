@@ -35,8 +35,14 @@ if TYPE_CHECKING:  # pragma: no cover
     from semantify.interfaces import MorphableModel, Scorer
 
 FORMAT = "semantify-bundle"
-#: 2: the mapper's output is bounded (``bounds`` in mapper.json); version-1 bundles still load
-FORMAT_VERSION = 2
+#: 2: the mapper's output is bounded (``bounds`` in mapper.json); 3: ``reachable`` (the bodies
+#: the model can make, in score space, for :meth:`Bundle.reachable`); older bundles still load
+FORMAT_VERSION = 3
+#: a slider's reachable range is the span of the reachable points whose other sliders lie
+#: within this share of their ranges of the values asked for
+REACH_TOLERANCE = 0.03
+#: ... or, where fewer points lie that close, of this many nearest points
+REACH_MIN_POINTS = 5
 WEIGHTS_FILE = "mapper.safetensors"
 META_FILE = "mapper.json"
 SELECTION_FILE = "selection.json"
@@ -74,6 +80,7 @@ def save_bundle(
     ranges: Mapping[str, Sequence[float]] | None = None,
     random_pool: np.ndarray | None = None,
     units: Mapping[str, str] | None = None,
+    reachable: np.ndarray | None = None,
 ) -> Path:
     """Write a bundle folder atomically (a temporary folder beside it, then a rename).
 
@@ -88,6 +95,8 @@ def save_bundle(
         them each slider can sweep alone); the percentiles are kept as ``data_ranges``
     :param random_pool: ``(R, K)`` real samples' scores the random button picks from
     :param units: descriptor -> unit of its scores (``"m"``, ``"m^3"``), shown in the apps
+    :param reachable: ``(R, K)`` scores of bodies the model makes (real samples, and more scored
+        by the score model): what :meth:`Bundle.reachable` reads the reachable ranges from
     """
     train = mapper if isinstance(mapper, TrainResult) else None
     m = train.mapper if train is not None else mapper
@@ -103,6 +112,14 @@ def save_bundle(
         if pool.ndim != 2 or pool.shape[1] != len(descriptors):
             raise InputError(f"the random pool must be (R, {len(descriptors)}) scores, got shape {pool.shape}")
         meta["random_pool"] = [[float(v) for v in row] for row in pool]
+    if reachable is not None and len(reachable):
+        points = np.asarray(reachable, np.float64)
+        if points.ndim != 2 or points.shape[1] != len(descriptors) or not np.isfinite(points).all():
+            raise InputError(f"the reachable points must be finite (R, {len(descriptors)}) scores, got shape {points.shape}")
+        meta["reachable"] = {"points": [[float(f"{v:.5g}") for v in row] for row in points],
+                             "tolerance": REACH_TOLERANCE, "min_points": REACH_MIN_POINTS,
+                             "source": "the dataset's samples and bodies sampled in the model's bounds, "
+                                       "scored by the score model"}
     if units:
         meta["units"] = {d: str(units[d]) for d in descriptors if units.get(d)}
     if train is not None:
@@ -271,6 +288,11 @@ class Bundle:
         self.random_pool: np.ndarray | None = np.asarray(pool, np.float64) if pool else None
         #: descriptor -> unit of its scores (``"m"``, ``"m^3"``), where it has one
         self.units: dict[str, str] = {str(k): str(v) for k, v in (meta.get("units") or {}).items()}
+        reach = meta.get("reachable") or {}
+        #: ``(R, K)`` scores of bodies the model makes (None: a bundle written before format 3)
+        self.reach_points: np.ndarray | None = np.asarray(reach["points"], np.float64) if reach else None
+        self.reach_tolerance = float(reach.get("tolerance", REACH_TOLERANCE))
+        self.reach_min_points = int(reach.get("min_points", REACH_MIN_POINTS))
 
     def __repr__(self) -> str:
         return f"Bundle({str(self.path)!r}, model={self.model_reference.get('name')!r}, descriptors={self.descriptors})"
@@ -365,6 +387,53 @@ class Bundle:
         if not np.isfinite(vec).all():
             raise InputError("descriptor values must be finite numbers")
         return vec
+
+    def reachable(self, values: Mapping[str, float] | None = None) -> dict[str, tuple[float, float]]:
+        """For each slider, the part of its range the model can reach with the other sliders at
+        ``values`` (missing ones at their defaults): the span of the bodies it makes whose
+        other scores lie within :data:`REACH_TOLERANCE` of their ranges of ``values`` (or of the
+        :data:`REACH_MIN_POINTS` nearest, where fewer lie that close), cut to the slider range.
+        A bundle without reachable points (written before format 3) reaches its whole ranges."""
+        vec = self.values_vector(values).astype(np.float64)
+        if self.reach_points is None:
+            return dict(self.ranges)
+        low = np.array([self.ranges[d][0] for d in self.descriptors])
+        high = np.array([self.ranges[d][1] for d in self.descriptors])
+        gap = np.abs(self.reach_points - vec) / np.maximum(high - low, 1e-12)  # (R, K)
+        out: dict[str, tuple[float, float]] = {}
+        for k, name in enumerate(self.descriptors):
+            others = np.delete(gap, k, axis=1)
+            far = others.max(1) if others.shape[1] else np.zeros(len(gap))
+            near = far <= self.reach_tolerance
+            if near.sum() < self.reach_min_points:
+                near = np.argsort(far, kind="stable")[: self.reach_min_points]
+            column = self.reach_points[near, k]
+            lo, hi = max(float(column.min()), low[k]), min(float(column.max()), high[k])
+            out[name] = (lo, hi) if hi >= lo else (float(np.clip(column.mean(), low[k], high[k])),) * 2
+        return out
+
+    def unreachable(self, values: Mapping[str, float]) -> list[str]:
+        """One line for each value in ``values`` outside its reachable range (see :meth:`reachable`),
+        e.g. ``waist girth 1.10 m is not possible at height 1.20 m: nearest 0.78 m``; empty when
+        every value can be made."""
+        reach = self.reachable(values)
+        full = {**self.defaults, **{k: float(v) for k, v in values.items()}}
+        lines = []
+        for name in values:
+            lo, hi = reach[name]
+            value = float(values[name])
+            if lo - 1e-9 <= value <= hi + 1e-9:
+                continue
+            others = ", ".join(f"{d} {self.format_value(d, full[d])}" for d in self.descriptors if d != name)
+            nearest = min(max(value, lo), hi)
+            lines.append(f"{name} {self.format_value(name, value)} is not possible"
+                         f"{' at ' + others if others else ''}: nearest {self.format_value(name, nearest)}")
+        return lines
+
+    def format_value(self, name: str, value: float) -> str:
+        """``1.2 m``, ``0.45 ratio``: a value with its unit, three decimals."""
+        unit = self.units.get(name, "")
+        return f"{value:.3f}{' ' + unit if unit else ''}"
 
     def predict(self, values: Mapping[str, float] | None = None) -> np.ndarray:
         """``(D,)`` float32 coefficients for descriptor values (missing ones take their default)."""

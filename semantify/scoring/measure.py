@@ -15,7 +15,14 @@ Measures (see :data:`MEASURES`):
   the perimeter of its convex hull, as a tape measure would read it. Fractions (of the sample's
   own height) follow standing adult proportions: ``head girth`` 0.94, ``neck girth`` 0.85,
   ``chest girth`` 0.72, ``waist girth`` 0.62, ``hip girth`` 0.51, ``thigh girth`` 0.42,
-  ``calf girth`` 0.19.
+  ``calf girth`` 0.19;
+- scale-free ratios of those (unit ``ratio``, see :data:`RATIOS`): ``waist to height``,
+  ``waist to hip``, ``hip to height``, ``width to height``, ``depth to height`` and ``build
+  index`` (volume / height^3). Every absolute measure follows body size; these do not, so a
+  ratio slider held while height moves keeps the body's build instead of its girth.
+
+The embeddings hold the base measures (:data:`MEASURES`); a ratio is computed from them when
+scored (:meth:`MeasureScorer.scores`), so datasets made before the ratios existed score them too.
 """
 
 from __future__ import annotations
@@ -51,6 +58,37 @@ MEASURES: dict[str, tuple[str, str]] = {
         for name, frac in GIRTH_LEVELS.items()
     },
 }
+
+
+#: scale-free measure -> (numerator, denominator, power of the denominator, definition)
+RATIOS: dict[str, tuple[str, str, int, str]] = {
+    "waist to height": ("waist girth", "height", 1, "waist girth / height"),
+    "waist to hip": ("waist girth", "hip girth", 1, "waist girth / hip girth"),
+    "hip to height": ("hip girth", "height", 1, "hip girth / height"),
+    "width to height": ("width", "height", 1, "width (fingertip to fingertip in Anny's pose) / height"),
+    "depth to height": ("depth", "height", 1, "depth (back to front) / height"),
+    "build index": ("volume", "height", 3, "volume / height^3: how heavily built, whatever the size"),
+}
+
+#: every name the scorer knows, base measures first (their order is the embeddings' columns)
+VOCABULARY: tuple[str, ...] = (*MEASURES, *RATIOS)
+#: every name's unit
+UNITS: dict[str, str] = {**{name: unit for name, (unit, _) in MEASURES.items()}, **{name: "ratio" for name in RATIOS}}
+
+
+def ratio_scores(base: np.ndarray, names: Sequence[str]) -> np.ndarray:
+    """``(..., len(names))`` scores from ``(..., len(MEASURES))`` base measures (in
+    :data:`MEASURES` order): a base measure is its column, a ratio is computed from two."""
+    base = np.asarray(base, np.float64)
+    column = {name: base[..., i] for i, name in enumerate(MEASURES)}
+    out = []
+    for name in names:
+        if name in RATIOS:
+            top, bottom, power, _ = RATIOS[name]
+            out.append(column[top] / np.maximum(column[bottom], 1e-9) ** power)
+        else:
+            out.append(column[name])
+    return np.stack(out, -1) if out else np.zeros((*base.shape[:-1], 0))
 
 
 def normalise_name(text: str) -> str:
@@ -206,8 +244,8 @@ class MeasureScorer(Scorer):
 
     name = "measure"
     needs_images = False
-    vocabulary = tuple(MEASURES)
-    units = {name: unit for name, (unit, _) in MEASURES.items()}
+    vocabulary = VOCABULARY
+    units = UNITS
     scale = 1.0
 
     def __init__(self):
@@ -236,21 +274,37 @@ class MeasureScorer(Scorer):
         if self._faces is None:
             raise ScorerError("the measure scorer needs the mesh faces: call scorer.bind(model) or pass faces")
         v = vertices.detach().cpu().numpy() if hasattr(vertices, "detach") else np.asarray(vertices)
-        values = measure_meshes(v, self._faces, self.up, self.front, self.vocabulary, self._topology)
+        values = measure_meshes(v, self._faces, self.up, self.front, tuple(MEASURES), self._topology)
         return values[:, None, :]
 
-    def embed_descriptors(self, descriptors, templates=None) -> np.ndarray:
-        """One-hot rows selecting each named measure; ``templates`` are ignored."""
-        index = {name: i for i, name in enumerate(self.vocabulary)}
-        rows = np.zeros((len(descriptors), len(self.vocabulary)), np.float32)
-        for k, word in enumerate(descriptors):
-            key = normalise_name(str(word))
-            if key not in index:
+    def _names(self, descriptors) -> list[str]:
+        names = [normalise_name(str(word)) for word in descriptors]
+        for word, key in zip(descriptors, names, strict=True):
+            if key not in self.units:
                 raise ScorerError(
                     f"the measure scorer has no measure {word!r}; it knows: {', '.join(self.vocabulary)}"
                 )
+        return names
+
+    def embed_descriptors(self, descriptors, templates=None) -> np.ndarray:
+        """One-hot rows selecting each named base measure; ``templates`` are ignored. A ratio
+        is not a linear function of the measures: :meth:`scores` computes it."""
+        index = {name: i for i, name in enumerate(MEASURES)}
+        rows = np.zeros((len(descriptors), len(MEASURES)), np.float32)
+        for k, key in enumerate(self._names(descriptors)):
+            if key in RATIOS:
+                raise ScorerError(f"{key!r} is a ratio of two measures, not a column of the embeddings; "
+                                  "score it with scorer.scores(embeddings, names)")
             rows[k, index[key]] = 1.0
         return rows
+
+    def scores(self, sample_embeddings, descriptors, templates=None) -> np.ndarray:
+        """``(B, K)`` measures and ratios of ``(B, views, len(MEASURES))`` embeddings."""
+        names = self._names(descriptors)
+        emb = np.asarray(sample_embeddings, np.float64)
+        if emb.shape[-1] != len(MEASURES):
+            raise ScorerError(f"measure embeddings hold {len(MEASURES)} measures, got {emb.shape[-1]} columns")
+        return ratio_scores(emb, names).mean(axis=1).astype(np.float32)
 
     @property
     def options(self) -> dict[str, Any]:

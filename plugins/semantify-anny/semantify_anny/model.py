@@ -27,6 +27,15 @@ from semantify.models.sampling import Uniform
 
 LABELS = ("gender", "age", "muscle", "weight", "height", "proportions")
 
+#: ``population`` option -> Anny's age phenotype range. Anny's own calibration
+#: (``data/shape_calibration``) maps its age to years: 0 = newborn, 0.05 = 1, 0.215 = 4,
+#: 0.415 = 11, 0.67 = 16, 0.77 = 18, 0.83 = 64, 1.0 = 110 years.
+POPULATIONS: dict[str, tuple[float, float]] = {
+    "all": (0.0, 1.0),  # newborn to 110 years: children, adults and the elderly
+    "adults": (0.77, 1.0),  # 18 years and older
+}
+AGE = LABELS.index("age")
+
 
 @dataclasses.dataclass(frozen=True)
 class PackageStatus:
@@ -73,12 +82,17 @@ class AnnyModel(MorphableModel):
         where = Path(spec.origin).parent / "data" if spec is not None and spec.origin else None
         return [PackageStatus("Anny data (in the anny package)", where)]
 
-    def __init__(self, batch_size: int = 256, model_path=None, **unknown):
-        """``batch_size``: samples per call into Anny; ``model_path`` is accepted and unused (no files)."""
-        reject_options(self.name, unknown, ("batch_size", "model_path"))
+    def __init__(self, batch_size: int = 256, model_path=None, population: str = "all", **unknown):
+        """``batch_size``: samples per call into Anny; ``model_path`` is accepted and unused (no
+        files); ``population``: ``all`` (every age) or ``adults`` (18 years and older: the age
+        phenotype sampled and bounded to 0.77..1, see :data:`POPULATIONS`)."""
+        reject_options(self.name, unknown, ("batch_size", "model_path", "population"))
         self.batch_size = int(batch_size)
         if self.batch_size < 1:
             raise InputError("batch_size must be at least 1")
+        self.population = str(population).strip().lower()
+        if self.population not in POPULATIONS:
+            raise InputError(f"model 'anny' has no population {population!r}; populations: {', '.join(POPULATIONS)}")
         try:
             _quiet_warp()
             import anny
@@ -97,14 +111,20 @@ class AnnyModel(MorphableModel):
 
     @cached_property
     def spaces(self) -> dict[str, CoefficientSpace]:
+        young, old = POPULATIONS[self.population]
+        low, high = [0.0] * len(LABELS), [1.0] * len(LABELS)
+        low[AGE], high[AGE] = young, old
+        neutral = [0.5] * len(LABELS)
+        neutral[AGE] = min(max(0.5, young), old)
+        ages = "" if self.population == "all" else f" (age {young:g}..{old:g}: {self.population})"
         return {"phenotype": CoefficientSpace(
-            "phenotype", len(LABELS), Uniform(len(LABELS), 0.0, 1.0), LABELS, (0.5,) * len(LABELS),
-            description="gender, age, muscle, weight, height, proportions in [0, 1]",
-            bounds=((0.0,) * len(LABELS), (1.0,) * len(LABELS)))}
+            "phenotype", len(LABELS), Uniform(len(LABELS), low, high), LABELS, tuple(neutral),
+            description=f"gender, age, muscle, weight, height, proportions in [0, 1]{ages}",
+            bounds=(tuple(low), tuple(high)))}
 
     @property
     def options(self) -> dict[str, Any]:
-        return {}
+        return {} if self.population == "all" else {"population": self.population}
 
     @property
     def file_hash(self) -> str:
