@@ -173,3 +173,25 @@ def test_evaluate_prints_the_responses_from_starting_bodies_and_the_targets(anny
     starts = json.loads((tmp_path / "ev" / "evaluation.json").read_text())["fidelity"]["starts"]
     assert starts["starts"] == 6 and set(starts["sliders"]) == set(anny_measure_bundle.descriptors)
     assert 0.0 <= starts["consistency_error_mean"] <= starts["consistency_error_p95"]
+
+
+def test_a_requested_anny_height_is_met_within_a_centimetre_floor_to_crown(anny, anny_measure_bundle, tmp_path):
+    """``height`` is floor to crown (the sole is the lowest vertex, the crown the highest, on the
+    body's mid-line), and ``export --exact`` makes a body of the height asked, within 1 cm."""
+    from semantify.apps.export import read_mesh_vertices
+
+    lo, hi = anny.reachable({})["height"]
+    for share in (0.1, 0.5, 0.9):
+        height = lo + share * (hi - lo)
+        _, measured = anny.solve({"height": height})
+        assert abs(measured["height"] - height) <= 0.01, (height, measured)
+    out = tmp_path / "body.obj"
+    result = run_cli("export", str(anny_measure_bundle.path), "--set", f"height={height}", "--exact", "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    v = read_mesh_vertices(out)
+    extent = v.max(0) - v.min(0)
+    up = 2 if extent[2] >= extent[1] else 1  # Anny is z-up; a y-up file has the height along y
+    assert abs(float(extent[up]) - height) <= 0.01
+    v = v[:, [0, 1, 2] if up == 2 else [0, 2, 1]]
+    crown = v[v[:, 2].argmax()]
+    assert abs(crown[0]) < 0.01  # on the mid-line: the top of the head, not a hand

@@ -122,12 +122,15 @@ def resolve_coefficients(
     bundle: Any,
     values: Mapping[str, float] | None = None,
     raw: Mapping[str | int, float] | None = None,
+    exact: bool = False,
 ) -> tuple[dict[str, float], np.ndarray]:
     """Full descriptor values (defaults filled in) and the ``(D,)`` coefficients they give,
-    with ``raw`` coefficient overrides applied after the mapper."""
+    with ``raw`` coefficient overrides applied after the mapper. ``exact``: the coefficients of
+    :meth:`~semantify.mapping.bundle.Bundle.solve`, whose mesh measures what was asked."""
     values = check_descriptors(bundle, values)
     full = {name: float(values.get(name, bundle.defaults[name])) for name in bundle.descriptors}
-    coefficients = np.asarray(bundle.predict(full), np.float32).reshape(-1).copy()
+    found = bundle.solve(full)[0] if exact else bundle.predict(full)
+    coefficients = np.asarray(found, np.float32).reshape(-1).copy()
     bounds = getattr(bundle, "bounds", None)
     for name, value in (raw or {}).items():
         index = coefficient_index(bundle, name)
@@ -250,12 +253,14 @@ def export_mesh(
     pose: Any = None,
     overwrite: bool = False,
     extrapolate: bool = False,
+    exact: bool = False,
 ) -> ExportResult:
     """Write the mesh for ``values`` (+ ``raw`` overrides, ``pose``) to ``out`` and its
     parameters to ``out`` with a ``.json`` suffix. Returns what was written.
 
     A value outside its slider's range (the scores the mapper was trained on) is an error
-    unless ``extrapolate``: ``height=28`` in metres is not a CLIP score."""
+    unless ``extrapolate``: ``height=28`` in metres is not a CLIP score. ``exact``: the request
+    is corrected until the mesh measures it (:meth:`~semantify.mapping.bundle.Bundle.solve`)."""
     out = Path(out).expanduser()
     mesh_format(out)
     if not extrapolate:
@@ -266,7 +271,7 @@ def export_mesh(
             raise InputError(f"{str(p)!r} is a folder; give --out a file name, e.g. {str(out / 'body.glb')!r}")
         if p.exists() and not overwrite:
             raise InputError(f"{str(p)!r} already exists; choose another name or pass --force to replace it")
-    full, coefficients = resolve_coefficients(bundle, values, raw)
+    full, coefficients = resolve_coefficients(bundle, values, raw, exact)
     model = bundle.model
     vertices = model.vertices_array(pose=pose, **{bundle.space: coefficients[None]})[0]
     write_mesh(out, vertices, model.faces, model.vertex_colors, overwrite=overwrite)

@@ -106,7 +106,10 @@ def export_command(
     seed: Annotated[int, typer.Option("--seed", help="With --shape-keys: seed of the slider settings.")] = 0,
     force: Annotated[bool, typer.Option("--force", help="Replace existing files.")] = False,
     model_path: ModelPathOpt = None,
-    extrapolate: Annotated[bool, typer.Option("--extrapolate", help="Accept --set values outside the slider ranges.")] = False,
+    extrapolate: Annotated[bool, typer.Option("--extrapolate", help="Accept --set values outside the slider ranges "
+                                              "or out of reach of each other.")] = False,
+    exact: Annotated[bool, typer.Option("--exact", help="Correct the request until the mesh measures what --set asks "
+                                        "(a few meshes scored by the bundle's scorer).")] = False,
 ) -> None:
     """Write the mesh the sliders show for some descriptor values, with its parameters JSON;
     or, with --shape-keys, a GLB whose morph targets are the sliders."""
@@ -124,7 +127,8 @@ def export_command(
     values = parse_assignments(set_ or [], "--set")
     raw_values = parse_assignments(raw or [], "--raw")
     b = _load(bundle, model_path)
-    result = export_mesh(b, out, values=values, raw=raw_values, pose=pose, overwrite=force, extrapolate=extrapolate)
+    result = export_mesh(b, out, values=values, raw=raw_values, pose=pose, overwrite=force, extrapolate=extrapolate,
+                         exact=exact)
     typer.echo(f"wrote {result.mesh_path} ({len(result.vertices)} vertices) and {result.parameters_path}")
 
 

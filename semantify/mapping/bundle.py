@@ -43,6 +43,10 @@ FORMAT_VERSION = 3
 REACH_TOLERANCE = 0.03
 #: ... or, where fewer points lie that close, of this many nearest points
 REACH_MIN_POINTS = 5
+#: :meth:`Bundle.solve` stops when every measured value is this close to the one asked (share of its range)
+SOLVE_TOLERANCE = 0.002
+#: ... or after this many corrections
+SOLVE_ITERATIONS = 6
 WEIGHTS_FILE = "mapper.safetensors"
 META_FILE = "mapper.json"
 SELECTION_FILE = "selection.json"
@@ -429,6 +433,41 @@ class Bundle:
             lines.append(f"{name} {self.format_value(name, value)} is not possible"
                          f"{' at ' + others if others else ''}: nearest {self.format_value(name, nearest)}")
         return lines
+
+    @cached_property
+    def rescore(self) -> Any:
+        """``(B, D)`` coefficients -> ``(B, K)`` scores measured on their meshes by the bundle's
+        own scorer (rendered as its dataset was, for an image scorer)."""
+        from semantify.data.rescore import MeshScorer
+
+        scorer = self.scorer()
+        facts = self.dataset_facts() if getattr(scorer, "needs_images", True) else {}
+        return MeshScorer.from_facts(self.model, self.space, scorer, facts).rescore(self.descriptors, self.templates)
+
+    def solve(self, values: Mapping[str, float] | None = None, iterations: int = SOLVE_ITERATIONS,
+              tolerance: float = SOLVE_TOLERANCE) -> tuple[np.ndarray, dict[str, float]]:
+        """``(D,)`` coefficients whose mesh *measures* what ``values`` ask (others at their
+        defaults), and what it measures: the mapper's answer, then the request corrected by
+        what the mesh missed (``asked + (asked - measured)``, at most ``iterations`` times, the
+        best kept), until every descriptor is within ``tolerance`` of its range. The mapper is
+        close to honest, so this converges where the values are reachable; it scores one mesh
+        a step with the bundle's scorer (a few tens of ms for Anny's ``measure``)."""
+        target = self.values_vector(values).astype(np.float64)
+        span = np.array([max(self.ranges[d][1] - self.ranges[d][0], 1e-12) for d in self.descriptors])
+        request = target.copy()
+        best: tuple[float, np.ndarray, np.ndarray] | None = None
+        for _ in range(int(iterations) + 1):
+            coefficients = self.predict_batch(request[None])[0]
+            measured = np.asarray(self.rescore(coefficients[None]), np.float64)[0]
+            miss = (measured - target) / span
+            error = float(np.abs(miss).max())
+            if best is None or error < best[0]:
+                best = (error, coefficients, measured)
+            if error <= tolerance:
+                break
+            request = request - miss * span
+        _, coefficients, measured = best
+        return coefficients, {d: float(measured[i]) for i, d in enumerate(self.descriptors)}
 
     def format_value(self, name: str, value: float) -> str:
         """``1.2 m``, ``0.45 ratio``: a value with its unit, three decimals."""
