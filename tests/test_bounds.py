@@ -56,7 +56,7 @@ def bounded_toy_bundle(tmp_path_factory, toy_model):
 
 def test_bundle_stores_bounds_units_and_the_random_pool(bounded_toy_bundle):
     meta = json.loads((bounded_toy_bundle / "mapper.json").read_text())
-    assert meta["format_version"] == 2 and meta["bounds"]["low"] == [-2.0] * 4
+    assert meta["format_version"] == 3 and meta["bounds"]["low"] == [-2.0] * 4
     assert meta["units"] == {"tall": "m"} and len(meta["random_pool"]) == 20
     bundle = load_bundle(bounded_toy_bundle)
     far = np.array([[500.0, -500.0, 500.0, -500.0]], np.float32)  # scores no slider reaches

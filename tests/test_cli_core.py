@@ -90,17 +90,19 @@ def test_descriptors_shows_a_preset_and_marks_the_papers_choice():
 
 
 def test_descriptors_of_the_measure_scorer_lists_its_measurements_with_units():
-    from semantify.scoring.measure import MEASURES
+    from semantify.scoring.measure import MEASURES, UNITS, VOCABULARY
 
     result = run_cli("descriptors", "measure")
     assert result.returncode == 0, result.stderr
     lines = result.stdout.splitlines()
-    assert lines[0].startswith(f"measure: {len(MEASURES)} descriptors")
-    for name, (unit, _) in MEASURES.items():
+    assert lines[0].startswith(f"measure: {len(VOCABULARY)} descriptors")
+    for name, unit in UNITS.items():  # the measurements and the scale-free ratios
         assert any(line.split("[")[0].strip() == name and f"[{unit}]" in line for line in lines[1:]), name
-    listed = json.loads(run_cli("descriptors", "measure", "--json", check=True).stdout)
-    assert [d["name"] for d in listed["descriptors"]] == list(MEASURES)
-    assert listed["descriptors"][0]["unit"] == MEASURES[listed["descriptors"][0]["name"]][0]
+    as_json = run_cli("descriptors", "measure", "--json")
+    assert as_json.returncode == 0, as_json.stderr
+    listed = json.loads(as_json.stdout)
+    assert [d["name"] for d in listed["descriptors"]] == list(VOCABULARY) and set(MEASURES) < set(VOCABULARY)
+    assert all(d["unit"] == UNITS[d["name"]] for d in listed["descriptors"])
 
 
 def test_plugins_json_lists_the_installed_tutorial_plugin():

@@ -374,5 +374,5 @@ def test_clip_check_errors_name_its_weights_argument_not_generates_flag(tmp_path
                             text=True, timeout=120)
     assert result.returncode == 2
     line = result.stderr.strip()
-    assert line.startswith(f"error: CLIP weights file {missing} does not exist") and "\n" not in line
+    assert line.startswith("error: ") and f"{missing} does not exist" in line and "\n" not in line
     assert "as WEIGHTS" in line and "--clip-weights" not in line  # clip check takes the path as its argument

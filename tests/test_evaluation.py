@@ -124,4 +124,4 @@ def test_bundle_from_a_newer_format_is_one_clear_error(toy_app_bundle, tmp_path)
     meta = json.loads((newer / "mapper.json").read_text())
     meta["format_version"] = 99
     (newer / "mapper.json").write_text(json.dumps(meta))
-    one_line_error(run_cli("evaluate", newer), "format version 99", "upgrade")
+    one_line_error(run_cli("evaluate", newer), "newer semantify (format 99", "upgrade")

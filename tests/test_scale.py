@@ -30,7 +30,10 @@ def test_a_column_is_the_shards_arrays_read_one_shard_at_a_time(small, tmp_path)
                 loaded[k].append(data[k])
     col = ds.column("embeddings")
     assert len(ds.shard_files) == 3
-    assert len(col) == 13 and col.shape == (13, 1, len(ds.vocabulary)) and col.dtype == np.float32
+    from semantify.scoring.measure import MEASURES
+
+    # one column per stored measurement (the scale-free ratios in the vocabulary are derived from them)
+    assert len(col) == 13 and col.shape == (13, 1, len(MEASURES)) and col.dtype == np.float32
     chunks = list(col.chunks())
     assert all(isinstance(c, np.memmap) for c in chunks), "stored shards are memory-mapped, not read"
     np.testing.assert_array_equal(np.asarray(col), np.concatenate(loaded["embeddings"]))

@@ -184,7 +184,7 @@ def standing(path: Path):
 def test_exported_glbs_stand_on_the_ground_y_up_with_the_shape_keys_material(anny, anny_keys, tmp_path):
     from semantify.apps.export import export_mesh
 
-    tallest = anny.ranges["height"][1]
+    tallest = anny.reachable()["height"][1]  # the tallest body the model makes at the other defaults
     tall = export_mesh(anny, tmp_path / "tall.glb", values={"height": tallest})
     up, front = np.array(anny.model.up), np.array(anny.model.front)
     for path, model_vertices in ((tall.mesh_path, tall.vertices), (anny_keys.mesh_path, anny.vertices())):
@@ -384,7 +384,7 @@ def test_threejs_shows_exported_anny_standing_on_the_ground_in_the_shape_keys_co
     site.mkdir()
     (site / "three").symlink_to(THREE, target_is_directory=True)
     (site / "index.html").write_text(PAGE)
-    tallest = anny.ranges["height"][1]
+    tallest = anny.reachable()["height"][1]
     tall = export_mesh(anny, site / "tall.glb", values={"height": tallest})
     height = float(np.ptp(tall.vertices @ np.array(anny.model.up)))
     shutil.copyfile(anny_keys.mesh_path, site / "keys.glb")

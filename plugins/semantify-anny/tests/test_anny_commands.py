@@ -75,7 +75,7 @@ def test_train_writes_a_bounded_bundle_with_units_and_real_random_bodies(anny_bu
     bundle = load_bundle(anny_bundle)
     low, high = bundle.bounds
     assert low.tolist() == [0.0] * 6 and high.tolist() == [1.0] * 6
-    assert bundle.meta["format_version"] == 2 and bundle.meta["honest"]["consistency"]
+    assert bundle.meta["format_version"] == 3 and bundle.meta["honest"]["consistency"]
     assert all(bundle.units[d] in ("m", "m^2", "m^3") for d in bundle.descriptors)
     extreme = np.array([[bundle.ranges[d][i] * f for d in bundle.descriptors] for i in (0, 1) for f in (0.2, 5.0)])
     c = bundle.predict_batch(extreme.astype(np.float32))  # far outside the slider box
@@ -113,7 +113,7 @@ def test_export_an_anny_body_and_refuse_a_coefficient_outside_its_bounds(anny_bu
 
     bundle = load_bundle(anny_bundle)
     name = bundle.descriptors[0]
-    lo, hi = bundle.ranges[name]
+    lo, hi = bundle.reachable()[name]  # the top of what the model makes at the other defaults
     ok(run_cli("export", anny_bundle, "--set", f"{name}={hi}", "--out", tmp_path / "body.obj"))
     params = json.loads((tmp_path / "body.json").read_text())
     assert all(0.0 <= c <= 1.0 for c in params["coefficients"]["phenotype"])
