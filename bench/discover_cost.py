@@ -57,14 +57,13 @@ def synthetic_dataset(folder: Path, scorer, samples: int, views: int):
         write_npz_atomic,
     )
     from semantify.data.generate import build_manifest
+    from semantify.data.settings import GenerationSettings
     from semantify.default_plugins.toy import ToyModel
-    from semantify.render.camera import View
 
     model = ToyModel()
     dim = scorer.embedding_dim
-    names = ["front", "side"][:views]
-    manifest = build_manifest(model, "shape", [View(n, 90.0 * i, 0.0) for i, n in enumerate(names)], None, scorer,
-                              samples=samples, size=224, seed=0, shard_size=250, shard=None, embedding_dim=dim)
+    settings = GenerationSettings(model="toy", space="shape", views=",".join(["front", "side"][:views]), samples=samples)
+    manifest = build_manifest(settings, model, None, scorer, embedding_dim=dim)
     assert manifest["format"] == FORMAT
     folder.mkdir(parents=True)
     write_json_atomic(folder / MANIFEST, manifest)

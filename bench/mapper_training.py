@@ -19,7 +19,7 @@ DESCRIPTORS = {"one per toy basis": ["height", "chest girth", "calf girth", "hip
 
 def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
-        ds = generate(f"{tmp}/toy", plugin="toy", scorer="measure", samples=2000, seed=0)
+        ds = generate(f"{tmp}/toy", model="toy", scorer="measure", samples=2000, seed=0)
         model = ds.model()
         for label, words in DESCRIPTORS.items():
             words = words or list(ds.vocabulary)

@@ -6,17 +6,19 @@ from __future__ import annotations
 
 import tempfile
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from semantify.errors import BundleError, DescriptorSetError, InputError
+from semantify.progress import Progress, Status
 from semantify.selection.clusters import DEFAULT_K_RANGE
 from semantify.selection.select import DEFAULT_THRESHOLD
 
 if TYPE_CHECKING:  # pragma: no cover
     from semantify.data.dataset import Dataset
+    from semantify.data.settings import GenerationSettings
     from semantify.interfaces import DescriptorSet
     from semantify.selection.select import SelectionResult
 
@@ -163,7 +165,7 @@ def run_selection(
     seed: int = 0,
     use_wordnet: bool = SELECTION_DEFAULTS["use_wordnet"],
     method: str = "controllable",
-    progress: Callable[[str], None] | None = None,
+    progress: Status | None = None,
 ) -> SelectionResult:
     """Descriptor selection on a dataset (scores averaged over views, embeddings of every view).
 
@@ -288,8 +290,8 @@ def run_training(
     overwrite: bool = False,
     model_path: str | None = None,
     consistency: bool = True,
-    progress: Callable[[int, int, dict[str, float]], None] | None = None,
-    status: Callable[[str], None] | None = None,
+    progress: Progress | None = None,
+    status: Status | None = None,
 ) -> tuple[Path, dict[str, Any]]:
     """Train the mapper on a dataset's scores of ``descriptors`` and write a bundle to ``out``.
 
@@ -355,7 +357,7 @@ def run_training(
             selection=report, plots=plots, overwrite=overwrite, ranges=ranges,
             random_pool=random_pool(scores, ranges or score_ranges(scores, words)[0], words, seed),
             units=dataset_units(dataset, words),
-            extra={"evaluation": metrics, "dataset": dataset_facts(dataset), "capabilities": dataset.capabilities,
+            extra={"evaluation": metrics, "dataset": dataset.facts(), "capabilities": dataset.capabilities,
                    "training_seconds": round(seconds, 2), "honest": honest},
         )
     return path, metrics
@@ -365,10 +367,12 @@ def run_training(
 # Library: the whole fit-model (generate -> select -> train)
 # --------------------------------------------------------------------------------------------
 class FitProgress:
-    """What :func:`fit_model` reports while it works; every method is optional (no-ops here).
-    The CLI subclasses it to show a progress bar per stage."""
+    """What :func:`fit_model` reports while it works, stage by stage: ``generating`` and
+    ``training`` are a :data:`~semantify.progress.Progress`, ``selecting`` and ``preparing`` a
+    :data:`~semantify.progress.Status`; every method is optional (no-ops here). The CLI
+    subclasses it to show a progress bar per stage."""
 
-    def generating(self, done: int, total: int) -> None:
+    def generating(self, done: int, total: int, **info: Any) -> None:
         """Samples of the dataset done so far (also when they were already on disk)."""
 
     def selecting(self, message: str) -> None:
@@ -377,8 +381,8 @@ class FitProgress:
     def selected(self, result: SelectionResult) -> None:
         """The selection is done (before training starts)."""
 
-    def training(self, epoch: int, epochs: int, record: dict[str, float]) -> None:
-        """An epoch of training is done."""
+    def training(self, epoch: int, epochs: int, **losses: float) -> None:
+        """An epoch of training is done (``train_loss``, ``val_loss``)."""
 
     def preparing(self, message: str) -> None:
         """A step before training's epochs has started (the score model, the slider ranges)."""
@@ -399,7 +403,7 @@ class FitModelResult:
 
 def fit_model(
     out: str | Path,
-    generate_options: Mapping[str, Any],
+    settings: GenerationSettings,
     *,
     descriptors: str | None = None,
     num_descriptors: int | None = None,
@@ -419,9 +423,8 @@ def fit_model(
 ) -> FitModelResult:
     """Generate ``out/dataset`` (or reuse it), select descriptors, train ``out/bundle``.
 
-    :param generate_options: keyword arguments of :func:`semantify.data.generate.generate` (``plugin``,
-        ``model_options``, ``model_path``, ``samples``, ``scorer``...); the seed is also selection's
-        and training's
+    :param settings: the dataset's (:class:`~semantify.data.settings.GenerationSettings`: the
+        model, samples, scorer...); its seed is also selection's and training's
     :param descriptors: the candidates (see :func:`resolve_descriptors`); default: the dataset's
     :param paper_defaults: train with the paper's 50 epochs, batch 1500, lr 1e-4 instead
     :param method: ``"controllable"`` selection (the default) or the ``"paper"``'s
@@ -437,9 +440,9 @@ def fit_model(
     if paper_defaults:
         epochs, batch_size, lr = PAPER_EPOCHS, PAPER_BATCH_SIZE, PAPER_LR
     check_training_settings(epochs, batch_size, lr)
-    seed = int(generate_options.get("seed", 0))
+    seed = settings.seed
     t0 = time.perf_counter()
-    dataset = generate(out / "dataset", **{**generate_options, "progress": progress.generating})
+    dataset = generate(out / "dataset", settings, progress=progress.generating)
     dataset_seconds = time.perf_counter() - t0
     descriptor_set = resolve_descriptors(dataset, descriptors)
     selection = run_selection(
@@ -450,26 +453,11 @@ def fit_model(
     path, metrics = run_training(
         dataset, selection.selected, bundle_dir, templates=descriptor_set.templates, epochs=epochs,
         batch_size=batch_size, lr=lr, hidden=hidden, seed=seed, selection=selection, overwrite=overwrite,
-        model_path=generate_options.get("model_path"), consistency=consistency, progress=progress.training,
+        model_path=settings.model_path, consistency=consistency, progress=progress.training,
         status=progress.preparing,
     )
     return FitModelResult(dataset, descriptor_set, selection, path, metrics, dataset_seconds,
                           time.perf_counter() - t0)
-
-
-def dataset_facts(dataset: Dataset) -> dict[str, Any]:
-    """What a bundle keeps of its dataset, so apps can render and score as it did without it."""
-    m = dataset.manifest
-    return {
-        "path": str(dataset.path),
-        "samples": dataset.num_samples,
-        "seed": m.get("seed"),
-        "views": m.get("views"),
-        "size": m.get("size"),
-        "renderer": m.get("renderer"),
-        "camera": m.get("camera"),
-        "sampler": m.get("sampler"),
-    }
 
 
 def plot_training(history: Sequence[dict[str, float]], path: Path) -> Path:

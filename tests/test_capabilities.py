@@ -124,11 +124,11 @@ def test_a_dataset_written_before_capabilities_resumes_and_reports_them(tmp_path
     from semantify.data.dataset import open_dataset
     from semantify.data.generate import generate
 
-    first = generate(tmp_path / "ds", plugin="toy", scorer="measure", samples=40, views="front")
+    first = generate(tmp_path / "ds", model="toy", scorer="measure", samples=40, views="front")
     manifest = dict(first.manifest)
     assert manifest["capabilities"] == {"scorer": {"needs_images": False}, "renderer": None}
     del manifest["capabilities"]
     (tmp_path / "ds" / "manifest.json").write_text(json.dumps(manifest))
     assert open_dataset(tmp_path / "ds").capabilities["scorer"] == {"needs_images": False}
-    again = generate(tmp_path / "ds", plugin="toy", scorer="measure", samples=40, views="front")  # resumes
+    again = generate(tmp_path / "ds", model="toy", scorer="measure", samples=40, views="front")  # resumes
     assert again.num_samples == 40

@@ -133,7 +133,7 @@ def test_the_manifest_records_the_activation_and_its_reason(tiny_clip, tmp_path,
     from semantify.data.generate import generate
 
     path = save_state_dict(tiny_state(tiny_clip), tmp_path / "hub" / OPENAI_CACHE / "snapshots" / "1" / "open_clip_model.safetensors")
-    ds = generate(tmp_path / "ds", plugin=plugin, samples=2, views="front", size=tiny_clip.image_size,
+    ds = generate(tmp_path / "ds", model=plugin, samples=2, views="front", size=tiny_clip.image_size,
                   scorer="clip", clip_model=tiny_clip.model, clip_weights=str(path), batch_size=2)
     activation = open_dataset(ds.path).manifest["scorer"]["activation"]
     assert activation["quick_gelu"] is True and OPENAI_CACHE in activation["reason"]

@@ -67,7 +67,7 @@ def toy_run(tmp_path_factory):
     from semantify.pipeline import default_descriptor_set, run_selection, run_training
 
     root = tmp_path_factory.mktemp("toy-fidelity")
-    ds = generate(root / "dataset", plugin="toy", scorer="measure", samples=1200, seed=0)
+    ds = generate(root / "dataset", model="toy", scorer="measure", samples=1200, seed=0)
     selection = run_selection(ds, default_descriptor_set(ds), use_wordnet=False, k_range="2..4")
     path, _ = run_training(ds, selection.selected, root / "bundle", selection=selection, epochs=40,
                            batch_size=128, lr=2e-3, hidden=(128, 128))
@@ -205,6 +205,6 @@ def test_consistency_training_reports_one_progress_total_over_its_rounds():
     train_consistent(scores, coefficients, ["a", "b"], scores.min(0), scores.max(0),
                      (np.full(2, -1.0), np.full(2, 1.0)), rescore=lambda c: np.stack([c[:, 0] + 0.5 * c[:, 1], c[:, 1]], 1),
                      rounds=2, round_settings=16, epochs=6, hidden=(16,), batch_size=64,
-                     progress=lambda epoch, total, record: seen.append((epoch, total)))
+                     progress=lambda epoch, total, **losses: seen.append((epoch, total)))
     assert {total for _, total in seen} == {6}
     assert [epoch for epoch, _ in seen] == sorted(epoch for epoch, _ in seen) and seen[-1][0] == 6

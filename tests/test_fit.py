@@ -33,7 +33,7 @@ def run_cli(*args, timeout=240):
 @pytest.fixture(scope="module")
 def toy_measure(tmp_path_factory):
     """2,000 toy-model samples scored with mesh measurements (no rendering needed)."""
-    return generate(tmp_path_factory.mktemp("data") / "toy", plugin="toy", scorer="measure", samples=2000, seed=0)
+    return generate(tmp_path_factory.mktemp("data") / "toy", model="toy", scorer="measure", samples=2000, seed=0)
 
 
 def fake_dataset(model, options=None, space="shape", vocabulary=None):
@@ -107,7 +107,7 @@ def test_nan_scores_in_a_dataset_are_a_clear_error(toy_measure, tmp_path):
 
 
 def test_fewer_samples_than_clusters_is_a_clear_error(tmp_path):
-    ds = generate(tmp_path / "tiny", plugin="toy", scorer="measure", samples=2, seed=0)
+    ds = generate(tmp_path / "tiny", model="toy", scorer="measure", samples=2, seed=0)
     with pytest.raises(SelectionError, match="2 samples are too few for 2 clusters"):
         run_selection(ds, default_descriptor_set(ds), use_wordnet=False)
 

@@ -17,13 +17,16 @@ import datetime
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from semantify.errors import InputError
 from semantify.io.atomic import write_bytes
 from semantify.io.atomic import write_json as _write_json
+
+if TYPE_CHECKING:  # pragma: no cover
+    from semantify.mapping.bundle import Bundle
 
 MESH_FORMATS = ("obj", "ply", "glb")
 
@@ -51,13 +54,13 @@ def parse_assignments(items: Sequence[str], option: str = "--set") -> dict[str, 
     return out
 
 
-def coefficient_names(bundle: Any) -> list[str]:
+def coefficient_names(bundle: Bundle) -> list[str]:
     """Names of the bundle's coefficients, e.g. ``["shape0", ...]`` or a space's labels."""
     space = bundle.model.spaces[bundle.space]
     return space.coefficient_names()
 
 
-def coefficient_index(bundle: Any, name: str | int) -> int:
+def coefficient_index(bundle: Bundle, name: str | int) -> int:
     """Index of one coefficient, given as a label, as ``<space><i>`` (``shape3``, ``betas3``) or as ``i``."""
     names = coefficient_names(bundle)
     dim = len(names)
@@ -85,7 +88,7 @@ def coefficient_index(bundle: Any, name: str | int) -> int:
 # --------------------------------------------------------------------------------------------
 # Computing the mesh
 # --------------------------------------------------------------------------------------------
-def check_descriptors(bundle: Any, values: Mapping[str, float] | None) -> dict[str, float]:
+def check_descriptors(bundle: Bundle, values: Mapping[str, float] | None) -> dict[str, float]:
     """Every name in ``values`` must be one of the bundle's descriptors (message lists them)."""
     values = dict(values or {})
     unknown = [name for name in values if name not in bundle.descriptors]
@@ -97,7 +100,7 @@ def check_descriptors(bundle: Any, values: Mapping[str, float] | None) -> dict[s
     return values
 
 
-def check_in_range(bundle: Any, values: Mapping[str, float] | None, option: str = "--set") -> None:
+def check_in_range(bundle: Bundle, values: Mapping[str, float] | None, option: str = "--set") -> None:
     """An :class:`InputError` for a descriptor value outside the bundle's slider range."""
     for name, value in check_descriptors(bundle, values).items():
         lo, hi = bundle.ranges[name]
@@ -109,7 +112,7 @@ def check_in_range(bundle: Any, values: Mapping[str, float] | None, option: str 
 
 
 def resolve_coefficients(
-    bundle: Any,
+    bundle: Bundle,
     values: Mapping[str, float] | None = None,
     raw: Mapping[str | int, float] | None = None,
 ) -> tuple[dict[str, float], np.ndarray]:
@@ -188,7 +191,7 @@ def read_mesh_vertices(path: str | Path) -> np.ndarray:
 
 
 def parameters_document(
-    bundle: Any,
+    bundle: Bundle,
     values: Mapping[str, float],
     coefficients: np.ndarray,
     raw: Mapping[str | int, float] | None = None,
@@ -233,7 +236,7 @@ class ExportResult:
 
 
 def export_mesh(
-    bundle: Any,
+    bundle: Bundle,
     out: str | Path,
     values: Mapping[str, float] | None = None,
     raw: Mapping[str | int, float] | None = None,

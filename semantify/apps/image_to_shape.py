@@ -8,17 +8,21 @@ re-exported from :mod:`semantify.mapping.zero_shot` so older imports keep workin
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from semantify.data.rescore import get_renderer, render_meshes
 from semantify.errors import InputError
 from semantify.mapping.zero_shot import ShapeFit, fit_images, image_scorer, require_image_bundle
+from semantify.progress import Progress
 from semantify.render import DEFAULT_RENDERER
+
+if TYPE_CHECKING:  # pragma: no cover
+    from semantify.mapping.bundle import Bundle
 
 #: a photo is at most this many pixels (a 12,000 x 8,000 scan), checked before it is decoded
 MAX_IMAGE_PIXELS = 100_000_000
@@ -104,7 +108,7 @@ class ImageResult:
 
 
 def image_to_shape_files(
-    bundle: Any,
+    bundle: Bundle,
     images: Sequence[str | Path],
     out: str | Path,
     *,
@@ -113,7 +117,7 @@ def image_to_shape_files(
     clamp: bool = True,
     mesh_format: str = "obj",
     overwrite: bool = False,
-    progress: Callable[[int, int], None] | None = None,
+    progress: Progress | None = None,
 ) -> list[ImageResult]:
     """For each photo write ``<stem>.json`` (scores, values, coefficients), ``<stem>.<mesh_format>``
     (the mesh) and ``<stem>.png`` (photo and render side by side) into ``out``."""

@@ -28,14 +28,18 @@ import datetime
 import json
 import math
 import struct
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from semantify.errors import InputError
+from semantify.progress import Progress
+
+if TYPE_CHECKING:  # pragma: no cover
+    from semantify.mapping.bundle import Bundle
 
 #: slider settings drawn in the box to fit the targets, and drawn again (another seed) to measure them
 DEFAULT_SAMPLES = 512
@@ -46,7 +50,6 @@ LOW_SUFFIX = " (low)"
 #: skin-like base colour (linear RGB) for models without vertex colours
 SKIN = (0.62, 0.42, 0.33, 1.0)
 
-Progress = Callable[[int, int], None]
 
 
 # --------------------------------------------------------------------------------------------
@@ -118,7 +121,7 @@ def _weight(key: ShapeKey, value: float) -> float:
     return w if key.weight_range[0] < 0 else max(0.0, w)
 
 
-def plan_keys(bundle: Any, both_directions: bool = False) -> list[ShapeKey]:
+def plan_keys(bundle: Bundle, both_directions: bool = False) -> list[ShapeKey]:
     """The targets a bundle gets (offsets still empty); a slider with no range above (or, with
     ``both_directions``, below) its default is an :class:`InputError`."""
     keys = []
@@ -144,7 +147,7 @@ def plan_keys(bundle: Any, both_directions: bool = False) -> list[ShapeKey]:
     return keys
 
 
-def box_samples(bundle: Any, count: int, seed: int) -> np.ndarray:
+def box_samples(bundle: Bundle, count: int, seed: int) -> np.ndarray:
     """``(count, K)`` slider values drawn uniformly in the box of the bundle's ranges."""
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 13]))
     lo = np.array([bundle.ranges[d][0] for d in bundle.descriptors])
@@ -164,7 +167,7 @@ def weight_matrix(keys: Sequence[ShapeKey], descriptors: Sequence[str], values: 
     return w
 
 
-def bundle_meshes(bundle: Any, values: np.ndarray, batch_size: int = 64, progress: Progress | None = None,
+def bundle_meshes(bundle: Bundle, values: np.ndarray, batch_size: int = 64, progress: Progress | None = None,
                   done: int = 0, total: int | None = None) -> np.ndarray:
     """``(N, V, 3)`` float32 meshes of the bundle for ``(N, K)`` slider values, in batches."""
     values = np.asarray(values, np.float32)
@@ -183,7 +186,7 @@ def _distances_mm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def fit_shape_keys(
-    bundle: Any,
+    bundle: Bundle,
     *,
     both_directions: bool = False,
     samples: int = DEFAULT_SAMPLES,
@@ -410,7 +413,7 @@ def glb_bytes(
 # --------------------------------------------------------------------------------------------
 # Files
 # --------------------------------------------------------------------------------------------
-def report_document(bundle: Any, keys: ShapeKeys, mesh_path: Path) -> dict[str, Any]:
+def report_document(bundle: Bundle, keys: ShapeKeys, mesh_path: Path) -> dict[str, Any]:
     """The JSON written beside the GLB: what each target means and how faithful it is."""
     from semantify.version import __version__
 
@@ -444,7 +447,7 @@ class ShapeKeyExport:
 
 
 def write_shape_keys(
-    bundle: Any,
+    bundle: Bundle,
     out: str | Path,
     *,
     both_directions: bool = False,

@@ -12,11 +12,14 @@ import datetime
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from semantify.errors import InputError
+
+if TYPE_CHECKING:  # pragma: no cover
+    from semantify.mapping.bundle import Bundle
 
 
 def finite(value: Any, name: str) -> float:
@@ -28,7 +31,7 @@ def finite(value: Any, name: str) -> float:
     if not math.isfinite(number):
         raise InputError(f"{name}: {value!r} is not a finite number; slider values must be finite")
     return number
-def bundle_title(bundle: Any) -> str:
+def bundle_title(bundle: Bundle) -> str:
     """What a bundle's panel is called: its model and scorer (``anny + measure``)."""
     model = (getattr(bundle, "model_reference", None) or {}).get("name") or "model"
     scorer = (getattr(bundle, "scorer_reference", None) or {}).get("name")
@@ -43,7 +46,7 @@ class SliderSession:
     :param seed: seeds the random button
     """
 
-    def __init__(self, bundle: Any, pose: Any = None, seed: int = 0, name: str | None = None):
+    def __init__(self, bundle: Bundle, pose: Any = None, seed: int = 0, name: str | None = None):
         import torch
 
         self.bundle = bundle

@@ -1,69 +1,87 @@
-"""Option definitions shared by ``semantify generate`` and commands that generate first
-(``fit-model``): reuse these ``Annotated`` aliases so the flags, defaults and help stay the same,
-then call :func:`semantify.data.generate.generate` with the values (see :func:`generate_kwargs`).
+"""Options shared by ``semantify generate`` and the commands that generate first (``fit-model``).
+
+The generation options are declared once, as the fields of
+:class:`semantify.data.settings.GenerationSettings` (each field's ``Flag``: names, help, panel,
+limits); :func:`generation_options` turns them into a command's typer options and gives the
+command one ``settings`` object built from the values.
 
 Not a command module (its name starts with ``_``), so the CLI does not register it.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+import inspect
 import time
+import typing
+from collections.abc import Callable
 from contextlib import contextmanager
 from typing import Annotated, Any
 
 import typer
 
-from semantify.scoring import DEFAULT_SCORER
+from semantify.data.settings import PANEL_MODEL, GenerationSettings
 
-PANEL_MODEL = "Model"
-PANEL_DATA = "Dataset"
-PANEL_SCORER = "Scorer"
-PANEL_ENGINE = "Engine"
 
-PluginOpt = Annotated[str, typer.Option("--plugin", "-p", help="Model name (see `semantify plugins`), e.g. toy, anny, smplx.", rich_help_panel=PANEL_MODEL)]
-SpaceOpt = Annotated[str | None, typer.Option("--space", help="Coefficient space to sample (default: the model's default, usually shape).", rich_help_panel=PANEL_MODEL)]
+def _annotated(name: str) -> Any:
+    """``Annotated[type, typer.Option(...)]`` of one generation setting, from its field's flag."""
+    f = GenerationSettings.field_named(name)
+    flag = f.metadata["flag"]
+    limits = {k: v for k, v in (("min", flag.min), ("max", flag.max)) if v is not None}
+    option = typer.Option(*flag.names, help=flag.help, rich_help_panel=flag.panel, **limits)
+    return Annotated[flag.type if flag.type is not None else typing.get_type_hints(GenerationSettings)[name], option]
+
+
 GenderOpt = Annotated[str | None, typer.Option("--gender", help="Model variant, for models that have one (female, male, neutral).", rich_help_panel=PANEL_MODEL)]
-ModelPathOpt = Annotated[str | None, typer.Option("--model-path", help="Folder or file with the model's official files.", rich_help_panel=PANEL_MODEL)]
 ModelOptionOpt = Annotated[list[str] | None, typer.Option("--model-option", help="A constructor option of the model, KEY=VALUE (repeatable), e.g. family=dog or num_betas=20.", rich_help_panel=PANEL_MODEL)]
+#: ``--model-path``, also for the commands that rebuild a dataset's or a bundle's model
+ModelPathOpt = _annotated("model_path")
+#: the CLIP options, also for ``semantify clip check``
+ClipModelOpt, QuickGeluOpt, DeviceOpt = _annotated("clip_model"), _annotated("quick_gelu"), _annotated("device")
+#: the command line's two ways to give the model's options, beside the settings' own options
+_MODEL_OPTIONS = [inspect.Parameter("gender", inspect.Parameter.KEYWORD_ONLY, annotation=GenderOpt, default=None),
+                  inspect.Parameter("model_option", inspect.Parameter.KEYWORD_ONLY, annotation=ModelOptionOpt, default=None)]
 
-SamplesOpt = Annotated[int, typer.Option("--samples", "-n", min=1, max=10**9, help="How many coefficient samples to draw.", rich_help_panel=PANEL_DATA)]
-ViewsOpt = Annotated[str, typer.Option("--views", help="Comma-separated views: front, side, back, three-quarter, left, top, or AZ:EL degrees.", rich_help_panel=PANEL_DATA)]
-RendererOpt = Annotated[str | None, typer.Option("--renderer", help="soft (pure torch, default) or pyrender (offscreen OpenGL).", rich_help_panel=PANEL_DATA)]
-SizeOpt = Annotated[int, typer.Option("--size", min=16, max=2048, help="Render size in pixels (square).", rich_help_panel=PANEL_DATA)]
-SeedOpt = Annotated[int, typer.Option("--seed", min=0, help="Sample i depends only on (seed, i).", rich_help_panel=PANEL_DATA)]
-ShardOpt = Annotated[str | None, typer.Option("--shard", help="Make part I of N (0-based, e.g. 0/4); join the parts with `semantify merge`.", rich_help_panel=PANEL_DATA)]
-BatchSizeOpt = Annotated[int, typer.Option("--batch-size", min=1, help="Samples rendered and encoded together.", rich_help_panel=PANEL_DATA)]
-SaveImagesOpt = Annotated[bool, typer.Option("--save-images", help="Keep every render as a PNG under OUT/images.", rich_help_panel=PANEL_DATA)]
 
-ScorerOpt = Annotated[str, typer.Option("--scorer", help="clip (CLIP similarity) or measure (mesh measurements in metres, offline).", rich_help_panel=PANEL_SCORER)]
-ClipModelOpt = Annotated[str | None, typer.Option("--clip-model", help="open_clip model name (default ViT-B-32) or a model config JSON.", rich_help_panel=PANEL_SCORER)]
-ClipWeightsOpt = Annotated[str | None, typer.Option("--clip-weights", help="Pretrained tag (default openai; downloaded once by open_clip), a local weights file or a Hugging Face snapshot folder (check it with `semantify clip check`).", rich_help_panel=PANEL_SCORER)]
-QuickGeluOpt = Annotated[bool | None, typer.Option("--quick-gelu/--no-quick-gelu", help="Activation the CLIP weights were trained with (QuickGELU for OpenAI's). Default: read from the weights (tag, open_clip_config.json, cache folder, file name); refused when nothing says.", rich_help_panel=PANEL_SCORER)]
-DeviceOpt = Annotated[str | None, typer.Option("--device", help="Torch device for CLIP (default: cuda if available, else cpu).", rich_help_panel=PANEL_SCORER)]
+def settings_from_options(values: dict[str, Any]) -> GenerationSettings:
+    """The settings from the generation options' values (taken out of ``values``)."""
+    given = {}
+    for f, flag in GenerationSettings.flags():
+        if f.name in values:
+            value = values.pop(f.name)
+            given[f.name] = flag.parse(value) if flag.parse is not None and value is not None else value
+    options = model_options(given["model"], values.pop("model_option", None), values.pop("gender", None))
+    return GenerationSettings(**given, model_options=options)
 
-EngineOpt = Annotated[str, typer.Option("--engine", help="local (this process) or ray (a Ray cluster; needs pip install 'semantify\\[ray]'). Same files either way.", rich_help_panel=PANEL_ENGINE)]
-AddressOpt = Annotated[str | None, typer.Option("--address", help="Ray cluster to run on (e.g. auto, HOST:6379, ray://HOST:10001); default: a local Ray instance for this run.", rich_help_panel=PANEL_ENGINE)]
-GpusPerScorerOpt = Annotated[float, typer.Option("--gpus-per-scorer", min=0.0, help="GPUs each Ray scorer actor asks for (e.g. 1, or 0.5 to share one); 0 scores on the CPU workers.", rich_help_panel=PANEL_ENGINE)]
 
-#: defaults of the options above, for commands that declare them
-DEFAULTS: dict[str, Any] = {
-    "samples": 3000,
-    "views": "front,side",
-    "renderer": None,
-    "size": 224,
-    "seed": 0,
-    "shard": None,
-    "batch_size": 32,
-    "save_images": False,
-    "scorer": DEFAULT_SCORER,
-    "clip_model": None,
-    "clip_weights": None,
-    "quick_gelu": None,
-    "device": None,
-    "engine": "local",
-    "address": None,
-    "gpus_per_scorer": 0.0,
-}
+def generation_options(*, leave_out: tuple[str, ...] = ()) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """A decorator: the command takes every generation setting (but ``leave_out``) as an option,
+    named, explained and limited as the settings' fields say (``--plugin`` first, then the
+    command's own parameters), and is called with them built once, as ``settings``."""
+
+    def wrap(command: Callable[..., Any]) -> Callable[..., Any]:
+        own = [p.replace(kind=inspect.Parameter.KEYWORD_ONLY)
+               for p in inspect.signature(command, eval_str=True).parameters.values() if p.name != "settings"]
+        options = []
+        for f, _ in GenerationSettings.flags():
+            if f.name not in leave_out:
+                default = inspect.Parameter.empty if f.default is dataclasses.MISSING else f.default
+                options.append(inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, annotation=_annotated(f.name),
+                                                 default=default))
+                options += _MODEL_OPTIONS if f.name == "space" else []
+        params = options[:1] + own[:1] + options[1:] + own[1:]
+
+        @functools.wraps(command)
+        def run(**values: Any) -> Any:
+            return command(settings=settings_from_options(values), **values)
+
+        run.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
+        run.__annotations__ = {p.name: p.annotation for p in params}
+        del run.__wrapped__  # typer reads the signature above, not the command's
+        return run
+
+    return wrap
 
 
 def model_options(plugin: str, items: list[str] | None = None, gender: str | None = None) -> dict[str, Any]:
@@ -86,16 +104,6 @@ def model_options(plugin: str, items: list[str] | None = None, gender: str | Non
     return coerce_options("model", plugin, raw) if raw else {}
 
 
-def generate_kwargs(
-    *, plugin: str, space: str | None = None, gender: str | None = None, model_path: str | None = None,
-    model_option: list[str] | None = None, **rest: Any
-) -> dict[str, Any]:
-    """Keyword arguments for :func:`semantify.data.generate.generate` from the CLI's values
-    (model options such as ``gender`` are passed to the model only when given)."""
-    options = model_options(plugin, model_option, gender)
-    return {"plugin": plugin, "space": space, "model_path": model_path, "model_options": options, **rest}
-
-
 def table_console():
     """A rich console for tables: the terminal's width, or unlimited when the output is piped or
     redirected (rich would cut cells to 80 columns, and a script reading it would get "semantify-a…")."""
@@ -107,8 +115,14 @@ def table_console():
 
 
 @contextmanager
-def sample_progress(description: str = "generating"):
-    """A rich progress bar with samples per second; yields a ``progress(done, total)`` callback."""
+def progress_bars(description: str, *, unit: str | None = None, transient: bool = False, disable: bool = False,
+                  stderr: bool = False):
+    """The one way the CLI draws a :data:`semantify.progress.Progress`: yields a callable
+    ``progress(done, total, **info)`` that draws a bar per ``info["stage"]`` (else one called
+    ``description``), with ``unit``s per second made by this run and an epoch's ``val_loss``;
+    its ``status(message)`` names the step under way. Nothing is drawn until work begins (errors
+    come first, alone), nor when everything was done already (a reused dataset)."""
+    from rich.console import Console
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
@@ -121,32 +135,45 @@ def sample_progress(description: str = "generating"):
     from rich.text import Text
 
     class RateColumn(ProgressColumn):
-        """Samples per second made by this run (samples already on disk do not count)."""
+        """Units per second made by this run (those already on disk do not count)."""
 
         def render(self, task):
             elapsed = (task.stop_time or time.monotonic()) - task.fields["t0"]
             made = task.completed - task.fields["first"]
             if made <= 0 or elapsed <= 0:
-                return Text("-- samples/s", style="cyan")
-            return Text(f"{made / elapsed:.1f} samples/s", style="cyan")
+                return Text(f"-- {unit}/s", style="cyan")
+            return Text(f"{made / elapsed:.1f} {unit}/s", style="cyan")
 
-    bar = Progress(
-        TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), RateColumn(),
-        TimeElapsedColumn(), TimeRemainingColumn(), transient=False,
-    )
-    state: dict[str, Any] = {}
+    columns = [TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+               *([RateColumn()] if unit else []), TextColumn("{task.fields[note]}"), TimeElapsedColumn(),
+               TimeRemainingColumn()]
+    bar = Progress(*columns, transient=transient, disable=disable,
+                   **({"console": Console(stderr=True)} if stderr else {}))
+    tasks: dict[str, Any] = {}
+    shown: list[str] = []
 
-    def progress(done: int, total: int) -> None:
-        if "task" not in state:  # start drawing only once work begins (errors come first, alone)
-            if done >= total:  # everything is on disk already (a reused dataset): nothing to show
-                return
-            bar.start()
-            state["task"] = bar.add_task(description, total=total, completed=done, first=done, t0=time.monotonic())
-        else:
-            bar.update(state["task"], completed=done, total=total)
+    def task(stage: str, total: int | None, done: int = 0) -> Any:
+        if stage not in tasks:
+            if not shown:
+                bar.start()
+                shown.append(stage)
+            tasks[stage] = bar.add_task(stage, total=total, completed=done, first=done, t0=time.monotonic(), note="")
+        return tasks[stage]
 
+    def progress(done: int, total: int, **info: Any) -> None:
+        stage = str(info.get("stage", description))
+        if stage not in tasks and not shown and total and done >= total:
+            return  # everything is on disk already: nothing to show
+        note = f"val loss {info['val_loss']:.4f}" if "val_loss" in info else ""
+        bar.update(task(stage, total, done), completed=done, total=total, note=note,
+                   **({"description": stage} if "stage" not in info else {}))
+
+    def status(message: str) -> None:
+        bar.update(task(description, None), description=message)
+
+    progress.status = status  # type: ignore[attr-defined]
     try:
         yield progress
     finally:
-        if "task" in state:
+        if shown:
             bar.stop()

@@ -4,17 +4,19 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
+from semantify.commands._options import ModelPathOpt, progress_bars
+
+if TYPE_CHECKING:  # pragma: no cover
+    from semantify.mapping.bundle import Bundle
+
 BundleArg = Annotated[Path, typer.Argument(help="A bundle folder written by `semantify train`.", show_default=False)]
-ModelPathOpt = Annotated[
-    Path | None, typer.Option("--model-path", help="Folder with the model's official files (licensed models).")
-]
 
 
-def _load(bundle: Path, model_path: Path | None):
+def _load(bundle: Path, model_path: str | None) -> Bundle:
     from semantify.mapping.bundle import load_bundle
 
     return load_bundle(bundle, model_path=model_path)
@@ -64,17 +66,12 @@ def image_to_shape_command(
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON for scripts.")] = False,
 ) -> None:
     """Zero-shot shape from photos: descriptor scores, coefficients, mesh, and photo | render PNG."""
-    from rich.progress import Progress
-
     from semantify.apps.image_to_shape import image_to_shape_files
 
     b = _load(bundle, model_path)
-    with Progress(transient=True, disable=as_json) as bar:
-        task = bar.add_task("fitting photos", total=len(images))
-        results = image_to_shape_files(
-            b, images, out, clamp=not no_clamp, mesh_format=mesh_format, overwrite=force,
-            progress=lambda done, total: bar.update(task, completed=done),
-        )
+    with progress_bars("fitting photos", transient=True, disable=as_json) as progress:
+        results = image_to_shape_files(b, images, out, clamp=not no_clamp, mesh_format=mesh_format, overwrite=force,
+                                       progress=progress)
     if as_json:
         typer.echo(json.dumps([{"image": str(r.image), **r.fit.to_json(),
                                 "files": {k: str(v) for k, v in r.files.items()}} for r in results], indent=2))
@@ -128,17 +125,15 @@ def export_command(
     typer.echo(f"wrote {result.mesh_path} ({len(result.vertices)} vertices) and {result.parameters_path}")
 
 
-def _export_shape_keys(b, out: Path, both_directions: bool, samples: int, seed: int, force: bool) -> None:
+def _export_shape_keys(b: Bundle, out: Path, both_directions: bool, samples: int, seed: int, force: bool) -> None:
     from rich.console import Console
-    from rich.progress import Progress
     from rich.table import Table
 
     from semantify.apps.shapekeys import write_shape_keys
 
-    with Progress(transient=True) as bar:
-        task = bar.add_task("fitting shape keys", total=None)
+    with progress_bars("fitting shape keys", transient=True) as progress:
         result = write_shape_keys(b, out, both_directions=both_directions, samples=samples, seed=seed, overwrite=force,
-                                  progress=lambda done, total: bar.update(task, completed=done, total=total))
+                                  progress=progress)
     keys = result.keys
     table = Table("shape key", "weight 0 -> 1", "error mm (mean)", "error mm (max)", "moves mm (max)",
                   title=f"shape keys: least-squares fit on {samples} slider settings")
@@ -171,8 +166,6 @@ def evaluate_command(
 ) -> None:
     """Coverage and overlap per descriptor, expressiveness against raw coefficients, slider fidelity,
     render-and-recover."""
-    from rich.progress import Progress
-
     from semantify.commands._options import table_console
     from semantify.evaluation.evaluate import evaluate_bundle
     from semantify.evaluation.report import summary_rows, write_report
@@ -181,14 +174,7 @@ def evaluate_command(
     out = out if out is not None else Path(bundle) / "evaluation"
     check_replaceable(out, "evaluation", "evaluate --out")  # before the evaluation runs, not after
     b = _load(bundle, model_path)
-    with Progress(transient=True, disable=as_json) as bar:
-        tasks: dict[str, int] = {}
-
-        def progress(stage, done, total):
-            if stage not in tasks:
-                tasks[stage] = bar.add_task(stage, total=total)
-            bar.update(tasks[stage], completed=done)
-
+    with progress_bars("evaluating", transient=True, disable=as_json) as progress:
         report = evaluate_bundle(b, theta=theta, targets=targets, steps=steps, seed=seed, recover=recover,
                                  fidelity=fidelity, fidelity_steps=fidelity_steps, fidelity_shapes=fidelity_shapes,
                                  progress=progress)

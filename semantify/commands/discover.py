@@ -33,9 +33,9 @@ def discover_command(
 ) -> None:
     """Score thousands of candidate words on the stored sample embeddings and select descriptors among them."""
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
     from rich.table import Table
 
+    from semantify.commands._options import progress_bars
     from semantify.data.dataset import open_dataset
     from semantify.errors import InputError
     from semantify.selection.discover import check_open_vocabulary, discover, load_vocabulary, write_discovery
@@ -46,14 +46,10 @@ def discover_command(
     if target.exists() and not force:
         raise InputError(f"{str(target)!r} already exists; choose another --out or pass --force to replace it")
     words, described = load_vocabulary(vocabulary)
-    console = Console(stderr=True)
-    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                  transient=True, console=console) as bar:
-        task = bar.add_task("scoring words", total=len(words))
+    with progress_bars("scoring words", transient=True, stderr=True) as progress:
         result = discover(ds, words, vocabulary_name=described, candidates=candidates, min_spread=min_spread,
                           num_descriptors=num_descriptors, k_range=k_range, seed=seed, use_wordnet=wordnet,
-                          progress=lambda done, total: bar.update(task, completed=done),
-                          step=lambda message: bar.update(task, description=message))
+                          progress=progress, step=progress.status)
     files = write_discovery(result, target, overwrite=force)
     report = result.report
     table = Table("rank", "word", "spread", "status", "why", title=f"top of {report['words']} words from {described}")

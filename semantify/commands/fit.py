@@ -6,37 +6,14 @@ show progress and print what happened.
 
 from __future__ import annotations
 
-from contextlib import ExitStack, contextmanager
+from contextlib import ExitStack
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from semantify.commands._options import (
-    DEFAULTS,
-    AddressOpt,
-    BatchSizeOpt,
-    ClipModelOpt,
-    ClipWeightsOpt,
-    DeviceOpt,
-    EngineOpt,
-    GenderOpt,
-    GpusPerScorerOpt,
-    ModelOptionOpt,
-    ModelPathOpt,
-    PluginOpt,
-    QuickGeluOpt,
-    RendererOpt,
-    SamplesOpt,
-    SaveImagesOpt,
-    ScorerOpt,
-    SeedOpt,
-    SizeOpt,
-    SpaceOpt,
-    ViewsOpt,
-    generate_kwargs,
-    sample_progress,
-)
+from semantify.commands._options import ModelPathOpt, generation_options, progress_bars
+from semantify.data.settings import GenerationSettings
 from semantify.errors import InputError
 from semantify.mapping.mapper import check_training_settings
 from semantify.pipeline import (
@@ -154,29 +131,6 @@ def _print_selection(result: SelectionResult, where: Path | None = None) -> None
         typer.echo(f"report: {where}")
 
 
-def _train_progress(epochs: int):
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
-
-    bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                   TextColumn("{task.fields[loss]}"), TimeElapsedColumn(), TimeRemainingColumn())
-    task = bar.add_task("training", total=epochs, loss="")
-
-    def progress(epoch: int, total: int, record: dict[str, float]) -> None:
-        bar.update(task, completed=epoch, description="training", loss=f"val loss {record['val_loss']:.4f}")
-
-    def status(message: str) -> None:
-        bar.update(task, description=message)
-
-    return bar, progress, status
-
-
 def _print_metrics(path: Path, metrics: dict[str, Any]) -> None:
     from semantify.mapping.bundle import load_bundle
 
@@ -251,12 +205,11 @@ def train_command(
     check_vocabulary(ds, dset.descriptors)  # a word the scorer cannot score fails before the bar starts
     check_training_settings(epochs, batch_size, lr)
     check_bundle_out(out, overwrite)  # a refused --out fails before the bar starts
-    bar, progress, status = _train_progress(epochs)
-    with bar:
+    with progress_bars("training") as progress:
         path, metrics = run_training(ds, dset.descriptors, out, templates=templates, epochs=epochs,
                                      batch_size=batch_size, lr=lr, hidden=parse_hidden(hidden), seed=seed,
                                      selection=selection, overwrite=overwrite, model_path=model_path,
-                                     consistency=consistency, progress=progress, status=status)
+                                     consistency=consistency, progress=progress, status=progress.status)
     _print_metrics(path, metrics)
 
 
@@ -275,8 +228,8 @@ class _FitBars(FitProgress):
             self._stage = stage
         return self._update
 
-    def generating(self, done: int, total: int) -> None:
-        self._enter("generating", sample_progress("generating"))(done, total)
+    def generating(self, done: int, total: int, **info: Any) -> None:
+        self._enter("generating", progress_bars("generating", unit="samples"))(done, total, **info)
 
     def selecting(self, message: str) -> None:
         self._enter("selecting", _selection_spinner()).update(message)
@@ -290,19 +243,12 @@ class _FitBars(FitProgress):
             return
         self._enter("preparing", _spinner(message)).update(message)
 
-    def training(self, epoch: int, epochs: int, record: dict[str, float]) -> None:
-        self._enter("training", _train_bar(epochs))(epoch, epochs, record)
+    def training(self, epoch: int, epochs: int, **losses: float) -> None:
+        self._enter("training", progress_bars("training"))(epoch, epochs, **losses)
 
     def close(self) -> None:
         self._stack.close()
         self._stack, self._stage = ExitStack(), None
-
-
-@contextmanager
-def _train_bar(epochs: int):
-    bar, progress, _ = _train_progress(epochs)
-    with bar:
-        yield progress
 
 
 def _spinner(message: str):
@@ -311,28 +257,10 @@ def _spinner(message: str):
     return Console(stderr=True).status(message)
 
 
+@generation_options(leave_out=("shard",))
 def fit_model_command(
-    plugin: PluginOpt,
     out: Annotated[Path, typer.Option("--out", "-o", help="Run folder: DIR/dataset (reused when it exists) and DIR/bundle.")],
-    space: SpaceOpt = None,
-    gender: GenderOpt = None,
-    model_option: ModelOptionOpt = None,
-    model_path: ModelPathOpt = None,
-    samples: SamplesOpt = DEFAULTS["samples"],
-    views: ViewsOpt = DEFAULTS["views"],
-    renderer: RendererOpt = DEFAULTS["renderer"],
-    scorer: ScorerOpt = DEFAULTS["scorer"],
-    clip_model: ClipModelOpt = DEFAULTS["clip_model"],
-    clip_weights: ClipWeightsOpt = DEFAULTS["clip_weights"],
-    quick_gelu: QuickGeluOpt = DEFAULTS["quick_gelu"],
-    device: DeviceOpt = DEFAULTS["device"],
-    size: SizeOpt = DEFAULTS["size"],
-    seed: SeedOpt = DEFAULTS["seed"],
-    batch_size: BatchSizeOpt = DEFAULTS["batch_size"],
-    save_images: SaveImagesOpt = DEFAULTS["save_images"],
-    engine: EngineOpt = DEFAULTS["engine"],
-    address: AddressOpt = DEFAULTS["address"],
-    gpus_per_scorer: GpusPerScorerOpt = DEFAULTS["gpus_per_scorer"],
+    settings: GenerationSettings,
     descriptors: DescriptorsOpt = None,
     num_descriptors: NumOpt = None,
     include: IncludeOpt = None,
@@ -355,17 +283,10 @@ def fit_model_command(
     lr 1e-3); --paper-defaults uses the paper's 50 epochs, batch 1500, lr 1e-4.
     """
     check_method(method)
-    generate_options = generate_kwargs(
-        plugin=plugin, space=space, gender=gender, model_option=model_option, model_path=model_path,
-        samples=samples, views=views, renderer=renderer, scorer=scorer, clip_model=clip_model,
-        clip_weights=clip_weights, quick_gelu=quick_gelu, device=device, size=size, seed=seed, shard=None,
-        batch_size=batch_size, save_images=save_images, engine=engine, address=address,
-        gpus_per_scorer=gpus_per_scorer,
-    )
     bars = _FitBars()
     try:
         result = fit_model(
-            out, generate_options, descriptors=descriptors, num_descriptors=num_descriptors, include=include or (),
+            out, settings, descriptors=descriptors, num_descriptors=num_descriptors, include=include or (),
             threshold=parse_threshold(threshold), k_range=k_range, use_wordnet=wordnet, epochs=epochs,
             batch_size=train_batch_size, lr=lr, hidden=parse_hidden(hidden), paper_defaults=paper_defaults,
             method=method, consistency=consistency, overwrite=overwrite, progress=bars,

@@ -17,8 +17,9 @@ same arguments skips them. A folder made with other settings is refused.
 Scoring a vocabulary afterwards needs no rendering and no image encoding:
 ``open_dataset(path).scores(["tall", "fat"])`` is one text pass and a matrix product.
 
-This module reads and merges dataset folders; :mod:`semantify.data.generate` makes them (its
-names, such as ``generate_dataset`` and ``generate``, are re-exported here).
+This module reads and merges dataset folders; :mod:`semantify.data.generate` makes them, from
+:class:`~semantify.data.settings.GenerationSettings` (the manifest records
+them as they were resolved; :attr:`Dataset.settings` reads them back).
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ from semantify.io.folders import folder_lock
 from semantify.render.camera import DEFAULT_MARGIN, View
 
 if TYPE_CHECKING:  # pragma: no cover
+    from semantify.data.settings import GenerationSettings
     from semantify.data.shards import ShardColumn
 
 FORMAT = "semantify-dataset"
@@ -49,8 +51,6 @@ FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
 CONTACT_SHEET = "contact_sheet.png"
 IMAGES = "images"
-DEFAULT_SHARD_SIZE = 250
-DEFAULT_BATCH_SIZE = 32
 SHARD_RE = re.compile(r"^shard-(\d{5})\.npz$")
 #: manifest keys that may differ between runs that can be mixed (they are filled in later)
 _UNCHECKED = ("embedding_dim", "units")
@@ -59,7 +59,12 @@ _DERIVED = ("coefficient_names", "embedding_views", "vocabulary", "camera", "cap
 #: manifest keys newer than format 1: a manifest written before them resumes and merges as before
 _ADDED_LATER = ("capabilities",)
 
-Progress = Callable[[int, int], None]
+#: the manifest keys that say how the samples were rendered (what re-scoring needs: views, image
+#: size, renderer, camera framing; see :mod:`semantify.data.rescore`)
+RENDER_FACTS = ("views", "size", "renderer", "camera")
+#: the manifest keys a bundle keeps of its dataset (with its path and samples), so the apps can
+#: render and score as the dataset did without it (:meth:`Dataset.facts`)
+BUNDLE_FACTS = ("seed", *RENDER_FACTS, "sampler")
 
 
 # --------------------------------------------------------------------------------------------
@@ -131,25 +136,6 @@ class ShardPlan:
 def shard_plan(samples: int, shard_size: int, shard: tuple[int, int] | None = None) -> ShardPlan:
     """The sample ranges of the shard files a run is responsible for (see :class:`ShardPlan`)."""
     return ShardPlan(samples, shard_size, shard)
-
-
-def parse_shard(text: str | None) -> tuple[int, int] | None:
-    """``"2/8"`` -> ``(2, 8)`` (0-based part ``i`` of ``n``); ``None`` stays ``None``."""
-    if text is None or str(text).strip() == "":
-        return None
-    m = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", str(text))
-    if not m:
-        raise InputError(f"--shard {text!r}: write I/N, e.g. 0/4 for the first of four parts")
-    return check_shard((int(m.group(1)), int(m.group(2))))
-
-
-def check_shard(shard) -> tuple[int, int] | None:
-    if shard is None:
-        return None
-    i, n = (int(x) for x in shard)
-    if n < 1 or not 0 <= i < n:
-        raise InputError(f"shard {i}/{n}: need 0 <= I < N (parts are numbered from 0)")
-    return i, n
 
 
 # --------------------------------------------------------------------------------------------
@@ -253,6 +239,24 @@ class Dataset:
         from semantify.capabilities import of_manifest
 
         return of_manifest(self.manifest)
+
+    @property
+    def settings(self) -> GenerationSettings:
+        """The settings that made it, read back from its manifest (with this dataset's
+        ``model_path``): ``generate(other_folder, dataset.settings)`` makes the same files."""
+        from semantify.data.settings import GenerationSettings
+
+        model_path = None if self.model_path is None else str(self.model_path)
+        try:
+            return GenerationSettings.from_manifest(self.manifest, model_path=model_path,
+                                                    save_images=(self.path / IMAGES).is_dir())
+        except InputError as exc:
+            raise DatasetError(f"{self.path / MANIFEST} holds settings that cannot be used ({exc}); {_FIX}") from None
+
+    def facts(self) -> dict[str, Any]:
+        """What a bundle keeps of this dataset: its path, the samples present and
+        :data:`BUNDLE_FACTS` of the manifest."""
+        return {"path": str(self.path), "samples": self.num_samples, **{k: self.manifest.get(k) for k in BUNDLE_FACTS}}
 
     @property
     def complete(self) -> bool:

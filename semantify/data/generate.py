@@ -16,29 +16,25 @@ import numpy as np
 
 from semantify.data.dataset import (
     CONTACT_SHEET,
-    DEFAULT_BATCH_SIZE,
-    DEFAULT_SHARD_SIZE,
     FORMAT,
     FORMAT_VERSION,
     IMAGES,
     MANIFEST,
     Dataset,
-    Progress,
-    check_shard,
     open_dataset,
-    parse_shard,
     prepare_folder,
     shard_name,
     shard_plan,
     write_json_atomic,
     write_npz_atomic,
 )
+from semantify.data.settings import GenerationSettings, check_shard
 from semantify.errors import InputError
 from semantify.interfaces import MorphableModel, Renderer, Scorer
 from semantify.io.folders import folder_lock
+from semantify.progress import Progress, Tally
 from semantify.render import DEFAULT_RENDERER
 from semantify.render.camera import DEFAULT_MARGIN, View
-from semantify.scoring import DEFAULT_SCORER
 
 if TYPE_CHECKING:  # pragma: no cover
     from semantify.data.engines.base import Engine
@@ -53,25 +49,23 @@ FRAMING_PROBE = 64
 # Generation
 # --------------------------------------------------------------------------------------------
 def build_manifest(
+    settings: GenerationSettings,
     model: MorphableModel,
-    space: str,
-    views: Sequence[View],
     renderer: Renderer | None,
     scorer: Scorer,
     *,
-    samples: int,
-    size: int,
-    seed: int,
-    shard_size: int,
-    shard: tuple[int, int] | None,
     embedding_dim: int | None = None,
     margin: float = DEFAULT_MARGIN,
 ) -> dict[str, Any]:
-    """The manifest of a run: every setting that changes what the shards hold."""
+    """The manifest of a run: the settings as they were resolved (the model's reference with its
+    options, the space, sampler, views, camera, scorer with its options...), every one that
+    changes what the shards hold; :meth:`GenerationSettings.from_manifest` reads them back."""
     import semantify.capabilities as capabilities
     from semantify.version import __version__
 
+    space = settings.space or model.default_space
     sampler = model.spaces[space].sampler
+    views = settings.view_list()
     return {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -89,14 +83,14 @@ def build_manifest(
         "camera": {"framing": "centred on the neutral mesh; distance = its bounding sphere x margin, "
                    "fitted so the neutral and the first samples fill 90% of every view",
                    "margin": float(margin), "yfov_degrees": 30.0},
-        "size": int(size),
+        "size": settings.size,
         "scorer": scorer.reference(),
         "vocabulary": list(scorer.vocabulary) if scorer.vocabulary is not None else None,
         "units": dict(scorer.units) or None,
-        "seed": int(seed),
-        "samples": int(samples),
-        "shard_size": int(shard_size),
-        "shard": list(shard) if shard is not None else None,
+        "seed": settings.seed,
+        "samples": settings.samples,
+        "shard_size": settings.shard_size,
+        "shard": list(settings.shard) if settings.shard is not None else None,
         "embedding_dim": embedding_dim,
         "semantify_version": __version__,
     }
@@ -105,82 +99,63 @@ def build_manifest(
 def generate_dataset(
     out: str | Path,
     model: MorphableModel,
+    settings: GenerationSettings | None = None,
     *,
-    space: str | None = None,
-    samples: int = 3000,
-    views: Sequence[str | View] | str = ("front", "side"),
-    renderer: str | Renderer | None = DEFAULT_RENDERER,
-    scorer: Scorer | str,
-    size: int = 224,
-    seed: int = 0,
-    shard: tuple[int, int] | None = None,
-    batch_size: int = DEFAULT_BATCH_SIZE,
-    save_images: bool = False,
-    progress: Progress | None = None,
-    shard_size: int = DEFAULT_SHARD_SIZE,
+    scorer: Scorer | str | None = None,
+    renderer: Renderer | str | None = None,
     engine: Engine | str | None = None,
-    model_path: str | None = None,
+    progress: Progress | None = None,
+    **changes: Any,
 ) -> Dataset:
-    """Sample ``samples`` coefficient vectors of ``space``, render them, embed them; write ``out``.
+    """Sample ``settings.samples`` coefficient vectors of ``model``, render them, embed them;
+    write ``out``.
 
-    :param renderer: a registered name (``"soft"``, ``"pyrender"``), a Renderer, or ``None`` when
-        the scorer needs no images (the contact sheet is then drawn with ``soft``)
-    :param scorer: a Scorer (or a registered name); ``scorer.bind(model)`` is called first
-    :param shard: ``(i, n)``: make only shard files ``k`` with ``k % n == i`` (merge them later)
-    :param progress: ``progress(done, total)`` in samples, after each batch
-    :param engine: what computes the shards: ``"local"`` (default, this process) or an engine
-        from :func:`semantify.data.engines.get_engine` (``"ray"``: a Ray cluster); this process writes
+    :param settings: how (:class:`~semantify.data.settings.GenerationSettings`); default: the
+        defaults for ``model``; ``changes`` are settings fields to change (``samples=200``)
+    :param scorer: a Scorer to use as it is (``scorer.bind(model)`` is called first), or a
+        registered name; default: the settings' (built with their scorer options)
+    :param renderer: a Renderer or a registered name; default: the settings'. Without one a
+        scorer that reads meshes draws its contact sheet with ``soft``
+    :param engine: what computes the shards (:func:`semantify.data.engines.get_engine`); default:
+        the settings' (``"local"``: this process; ``"ray"``: a Ray cluster); this process writes
         every file either way, and the files are the same
-    :param model_path: where the workers of a distributed engine find the model's files
-        (default: their own ``SEMANTIFY_MODEL_DIR`` or user data folder)
+    :param progress: ``progress(done, total)`` in samples, after each batch
     :returns: the dataset (the samples of this run's shards)
     """
-    from semantify.io.schema import MAX_IMAGE_SIZE, MAX_SAMPLES
+    from semantify.data.engines import get_engine
     from semantify.plugins import build
-    from semantify.render import parse_views
 
-    samples, size, batch_size, shard_size = int(samples), int(size), int(batch_size), int(shard_size)
-    if not 1 <= samples <= MAX_SAMPLES:
-        raise InputError(f"--samples must be from 1 to {MAX_SAMPLES:,}, not {samples:,}")
-    if not 16 <= size <= MAX_IMAGE_SIZE:
-        raise InputError(f"--size must be from 16 to {MAX_IMAGE_SIZE} pixels, not {size:,}")
-    if batch_size < 1 or shard_size < 1:
-        raise InputError("--batch-size must be at least 1")
-    if int(seed) < 0:
-        raise InputError(f"--seed must be a whole number of at least 0, not {seed}")
-    shard = check_shard(shard)
-    space = space or model.default_space
+    names = {k: v for k, v in (("scorer", scorer), ("renderer", renderer), ("engine", engine)) if isinstance(v, str)}
+    settings = GenerationSettings.of_parts(model, scorer, renderer, **names, **changes) if settings is None \
+        else settings.replace(**names, **changes)
+    space = settings.space or model.default_space
     if space not in model.spaces:
         raise InputError(f"model {model.name!r} has no space {space!r}; its spaces: {', '.join(model.spaces)}")
-    if isinstance(scorer, str):
-        scorer = build("scorer", scorer)
-    view_list = parse_views(views)
+    view_list = settings.view_list()
+    engine = engine if engine is not None and not isinstance(engine, str) else get_engine(settings)
+    scorer = scorer if scorer is not None and not isinstance(scorer, str) else build_scorer(settings)
     scorer.bind(model)
 
-    own_renderer = isinstance(renderer, str)
-    if isinstance(renderer, str):
-        renderer = build("renderer", renderer)
-    if renderer is None and scorer.needs_images:
-        raise InputError(f"scorer {scorer.name!r} scores images: give a renderer (e.g. 'soft' or 'pyrender')")
+    if renderer is None or isinstance(renderer, str):
+        name = settings.picture_renderer(scorer.needs_images)
+        renderer, own_renderer = (build("renderer", name), True) if name is not None else (None, False)
+    else:
+        own_renderer = False
     picture_renderer = renderer
     own_picture = False
     if picture_renderer is None:  # image-free scorer: still draw what was scored
         picture_renderer, own_picture = build("renderer", DEFAULT_RENDERER), True
 
     out = Path(out).expanduser()
-    margin = camera_margin(model, space, samples, seed, view_list)
-    manifest = build_manifest(
-        model, space, view_list, renderer if scorer.needs_images else None, scorer,
-        samples=samples, size=size, seed=seed, shard_size=shard_size, shard=shard, margin=margin,
-    )
+    margin = camera_margin(model, space, settings.samples, settings.seed, view_list)
+    manifest = build_manifest(settings, model, renderer if scorer.needs_images else None, scorer, margin=margin)
     try:
         with folder_lock(out):  # one run per folder: a second one is told which process writes it
             created = not out.exists()
             try:
                 manifest = prepare_folder(out, manifest)
-                _run(out, model, space, view_list, renderer, picture_renderer, scorer, manifest,
-                     batch_size=batch_size, save_images=save_images, progress=progress, engine=engine,
-                     model_path=model_path)
+                _run(out, model, settings, view_list, picture_renderer, scorer, manifest, progress=progress,
+                     engine=engine)
             except BaseException:
                 if created:
                     _remove_if_unstarted(out)
@@ -190,7 +165,7 @@ def generate_dataset(
             renderer.close()
         if own_picture:
             picture_renderer.close()
-    return open_dataset(out)
+    return open_dataset(out, settings.model_path)
 
 
 def _remove_if_unstarted(out: Path) -> None:
@@ -233,49 +208,33 @@ class _ContactSheet:
         self.needed = False
 
 
-def _run(out, model, space, views, renderer, picture_renderer, scorer, manifest, *, batch_size,
-         save_images, progress, engine=None, model_path=None) -> None:
+def _run(out, model, settings, views, picture_renderer, scorer, manifest, *, progress, engine) -> None:
     """Make the shard files of this run that are not there yet (a resumed run skips the others).
 
     ``engine`` computes the shards' batches (:mod:`semantify.data.engines`); this process writes
     every file, so a run on a cluster leaves the same folder as a local one."""
-    from semantify.data.engines import get_engine
     from semantify.data.engines.base import Job
     from semantify.render import model_cameras, save_png
 
-    engine = get_engine(engine)
-    plan = shard_plan(manifest["samples"], manifest["shard_size"], check_shard(manifest["shard"]))
-    total = plan.samples
-    shard_size = manifest["shard_size"]
+    space, seed, shard_size = manifest["space"], manifest["seed"], manifest["shard_size"]
+    plan = shard_plan(manifest["samples"], shard_size, check_shard(manifest["shard"]))
     present = plan.present(out)
     todo = (r for r in plan if r.start // shard_size not in present)  # lazy: --samples may be huge
-    done = sum(len(plan.range_of(k)) for k in present)
-    if progress is not None:
-        progress(done, total)
-    seed = manifest["seed"]
+    tally = Tally(progress, plan.samples, sum(len(plan.range_of(k)) for k in present))
+    tally.set(tally.done)
 
     sheet = _ContactSheet(out / CONTACT_SHEET, plan[0] if plan else range(0))
     if sheet.needed and sheet.shard.start // shard_size in present:  # resumed after its shard was done: draw again
         cameras = model_cameras(model, views, margin=manifest["camera"]["margin"])
         verts = model.vertices_array(**{space: model.spaces[space].sampler.sample(np.asarray(sheet.indices), seed)})
         sheet.write(picture_renderer.render(verts, model.faces, cameras, manifest["size"], model.vertex_colors))
-    images_dir = out / IMAGES if save_images else None
+    images_dir = out / IMAGES if settings.save_images else None
     if images_dir is not None:
         images_dir.mkdir(exist_ok=True)
-    job = Job(
-        model=model.reference(), space=space, seed=seed, views=manifest["views"],
-        margin=manifest["camera"]["margin"], size=manifest["size"], renderer=picture_renderer.reference(),
-        scorer=scorer.reference(), batch_size=batch_size, needs_images=scorer.needs_images, model_path=model_path,
-        image_rows=None if save_images else frozenset(sheet.indices if sheet.needed else ()),
-    )
+    job = Job(manifest=dict(manifest), settings=settings, renderer=picture_renderer.reference(),
+              image_rows=None if settings.save_images else frozenset(sheet.indices if sheet.needed else ()))
 
-    def on_samples(n: int) -> None:
-        nonlocal done
-        done += n
-        if progress is not None:
-            progress(done, total)
-
-    for result in engine.run(job, todo, on_samples, parts=(model, picture_renderer, scorer)):
+    for result in engine.run(job, todo, tally, parts=(model, picture_renderer, scorer)):
         r = result.shard
         if images_dir is not None:
             for index, images in result.images.items():
@@ -300,80 +259,37 @@ def _safe(name: str) -> str:
 # --------------------------------------------------------------------------------------------
 # By names (what the CLI and ``fit-model`` call)
 # --------------------------------------------------------------------------------------------
-def build_scorer(
-    name: str,
-    *,
-    clip_model: str | None = None,
-    clip_weights: str | None = None,
-    device: str | None = None,
-    quick_gelu: bool | None = None,
-) -> Scorer:
-    """A registered scorer by name; the ``clip_*`` options (given ones only) go to a scorer that
-    takes them (what its plugin registered, see :func:`semantify.plugins.accepted_options`)."""
+def build_scorer(settings: GenerationSettings) -> Scorer:
+    """The settings' scorer by name; the ``clip_*`` and ``device`` settings (given ones only) go
+    to a scorer that takes them (what its plugin registered, see
+    :func:`semantify.plugins.accepted_options`)."""
     from semantify.plugins import accepted_options, build
 
-    takes = accepted_options("scorer", name) or []
-    given = (("model", clip_model), ("weights", clip_weights), ("device", device), ("quick_gelu", quick_gelu))
-    options = {key: value for key, value in given if value is not None and key in takes}
-    return build("scorer", name, **options)
+    takes = accepted_options("scorer", settings.scorer) or []
+    return build("scorer", settings.scorer, **settings.scorer_options(takes))
 
 
-def build_model(plugin: str, *, model_path: str | None = None, **model_options: Any) -> MorphableModel:
-    """``build("model", plugin, ...)`` with only the options that were given (not None)."""
+def build_model(settings: GenerationSettings) -> MorphableModel:
+    """The settings' model, with the options that were given (not None) and its ``model_path``."""
     from semantify.plugins import build
 
-    options = {k: v for k, v in model_options.items() if v is not None}
-    if model_path is not None:
-        options["model_path"] = model_path
-    return build("model", plugin, **options)
+    options = {k: v for k, v in settings.model_options.items() if v is not None}
+    if settings.model_path is not None:
+        options["model_path"] = settings.model_path
+    return build("model", settings.model, **options)
 
 
-def generate(
-    out: str | Path,
-    *,
-    plugin: str,
-    space: str | None = None,
-    model_path: str | None = None,
-    model_options: dict[str, Any] | None = None,
-    samples: int = 3000,
-    views: str | Sequence[str] = "front,side",
-    renderer: str | None = None,
-    scorer: str = DEFAULT_SCORER,
-    clip_model: str | None = None,
-    clip_weights: str | None = None,
-    device: str | None = None,
-    quick_gelu: bool | None = None,
-    size: int = 224,
-    seed: int = 0,
-    shard: tuple[int, int] | str | None = None,
-    batch_size: int = DEFAULT_BATCH_SIZE,
-    save_images: bool = False,
-    progress: Progress | None = None,
-    engine: str | Engine | None = "local",
-    address: str | None = None,
-    gpus_per_scorer: float = 0.0,
-) -> Dataset:
-    """:func:`generate_dataset` from names, as ``semantify generate`` takes them.
-
-    ``engine="ray"`` computes the shards on a Ray cluster (``address``, or a local instance
-    started and stopped for the run), each scorer actor asking for ``gpus_per_scorer`` GPUs.
-
-    ``renderer=None`` means the default renderer for image scorers; for an image-free scorer
-    (``needs_images`` false) it means none (the contact sheet is drawn with the default), a
-    given name draws the pictures.
+def generate(out: str | Path, settings: GenerationSettings | None = None, *, progress: Progress | None = None,
+             **changes: Any) -> Dataset:
+    """:func:`generate_dataset` from the settings' names, as ``semantify generate`` takes them:
+    ``generate(out, settings)``, or ``generate(out, model="toy", scorer="measure", samples=200)``
+    (``changes``: settings fields). ``engine="ray"`` computes the shards on a Ray cluster
+    (``address``, or a local instance started and stopped for the run), each scorer actor asking
+    for ``gpus_per_scorer`` GPUs.
     """
     from semantify.data.engines import get_engine
 
-    engine_obj = get_engine(engine, address=address, gpus_per_scorer=gpus_per_scorer)
-    model = build_model(plugin, model_path=model_path, **(model_options or {}))
-    scorer_obj = build_scorer(scorer, clip_model=clip_model, clip_weights=clip_weights, device=device, quick_gelu=quick_gelu)
-    if renderer is None and scorer_obj.needs_images:
-        renderer = DEFAULT_RENDERER
-    shard_value = parse_shard(shard) if isinstance(shard, str) else shard
-    dataset = generate_dataset(
-        out, model, space=space, samples=samples, views=views, renderer=renderer, scorer=scorer_obj,
-        size=size, seed=seed, shard=shard_value, batch_size=batch_size, save_images=save_images,
-        progress=progress, engine=engine_obj, model_path=model_path,
-    )
-    dataset.model_path = model_path
-    return dataset
+    settings = GenerationSettings.of(settings, **changes)
+    engine = get_engine(settings)  # a wrong engine option fails before the model is built
+    model = build_model(settings)
+    return generate_dataset(out, model, settings, scorer=build_scorer(settings), engine=engine, progress=progress)

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from semantify.progress import Progress
 from semantify.render import DEFAULT_RENDERER
 from semantify.render.camera import DEFAULT_MARGIN
 
@@ -30,12 +31,12 @@ Rescore = Callable[[np.ndarray], np.ndarray]
 # --------------------------------------------------------------------------------------------
 # A dataset's facts (views, size, renderer, camera framing)
 # --------------------------------------------------------------------------------------------
-FACT_KEYS = ("views", "size", "renderer", "camera")
-
-
 def facts_of(source: Any) -> dict[str, Any]:
-    """The recorded facts of a manifest or a bundle's record of it (the keys that are set)."""
-    return {k: source[k] for k in FACT_KEYS if source.get(k)} if isinstance(source, Mapping) else {}
+    """The recorded facts (:data:`~semantify.data.dataset.RENDER_FACTS`) of a manifest or a
+    bundle's record of it (the keys that are set)."""
+    from semantify.data.dataset import RENDER_FACTS
+
+    return {k: source[k] for k in RENDER_FACTS if source.get(k)} if isinstance(source, Mapping) else {}
 
 
 def facts_views(facts: Mapping[str, Any]) -> list:
@@ -169,7 +170,7 @@ class MeshScorer:
         return lambda coefficients: self.scores(coefficients, words, prompts)
 
 
-def rescore_in_chunks(rescore: Rescore, coefficients: np.ndarray, progress: Callable[[int, int], None] | None = None,
+def rescore_in_chunks(rescore: Rescore, coefficients: np.ndarray, progress: Progress | None = None,
                       chunk: int = 64) -> np.ndarray:
     """``rescore`` over many coefficients, ``chunk`` at a time (bounded memory), with progress."""
     out = []

@@ -38,12 +38,16 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from semantify.errors import InputError
 from semantify.models.sampling import held_out_coefficients
+from semantify.progress import Progress, in_stage
+
+if TYPE_CHECKING:  # pragma: no cover
+    from semantify.mapping.bundle import Bundle
 
 
 # --------------------------------------------------------------------------------------------
@@ -125,7 +129,7 @@ def coverage_overlap(delta: np.ndarray, theta: float = 0.3, descriptors: Sequenc
     )
 
 
-def descriptor_displacements(bundle: Any, pose: Any = None) -> np.ndarray:
+def descriptor_displacements(bundle: Bundle, pose: Any = None) -> np.ndarray:
     """``(K, V)`` normalised displacement per descriptor: its score at the low and at the high
     end of its slider range, the others at their defaults."""
     low, high = [], []
@@ -175,7 +179,7 @@ def optimise_to_targets(
     tol: float = 1e-3,
     atol: float = 1e-5,
     patience: int = 50,
-    progress: Callable[[int, int], None] | None = None,
+    progress: Progress | None = None,
 ) -> FitResult:
     """Adam on parameters kept inside ``[low, high]`` (optimised in units of the half range), so
     that ``to_vertices(to_coefficients(p))`` matches ``targets`` ``(N, V, 3)``.
@@ -237,7 +241,7 @@ def _torch_vertices(model: Any, space: str, pose: Any = None) -> Callable[[Any],
 
 
 def fit_descriptors(
-    bundle: Any, targets: np.ndarray, pose: Any = None, start: np.ndarray | None = None, **options: Any
+    bundle: Bundle, targets: np.ndarray, pose: Any = None, start: np.ndarray | None = None, **options: Any
 ) -> FitResult:
     """Optimise descriptor values (within their slider ranges) to match ``(N, V, 3)`` targets,
     starting from ``start`` (``(K,)`` or ``(N, K)``; the defaults if not given)."""
@@ -303,7 +307,7 @@ class EvaluationReport:
 
 
 def evaluate_bundle(
-    bundle: Any,
+    bundle: Bundle,
     *,
     theta: float = 0.3,
     targets: int = 16,
@@ -317,7 +321,7 @@ def evaluate_bundle(
     fidelity: bool = True,
     fidelity_steps: int = 21,
     fidelity_shapes: int = 3,
-    progress: Callable[[str, int, int], None] | None = None,
+    progress: Progress | None = None,
 ) -> EvaluationReport:
     """Coverage/overlap, expressiveness (+ raw baseline), slider fidelity and, for CLIP bundles,
     render-and-recover.
@@ -325,11 +329,11 @@ def evaluate_bundle(
     :param fidelity: sweep the sliders and score their meshes again (:mod:`semantify.evaluation.fidelity`)
     :param recover: run render-and-recover; ``None`` = only for bundles whose scorer reads images
     :param renderer: a renderer name or instance for render-and-recover (``None``: the dataset's)
-    :param progress: ``progress(stage, done, total)``
+    :param progress: ``progress(done, total, stage=...)`` (see :mod:`semantify.progress`)
     """
 
     def tick(stage):
-        return (lambda done, total: progress(stage, done, total)) if progress else None
+        return in_stage(progress, stage)
 
     model = bundle.model
     delta = descriptor_displacements(bundle, pose)
@@ -369,7 +373,7 @@ def evaluate_bundle(
 
 
 def expressiveness(
-    bundle: Any, targets: int, *, steps: int = 1000, lr: float = 0.05, seed: int = 0, pose: Any = None,
+    bundle: Bundle, targets: int, *, steps: int = 1000, lr: float = 0.05, seed: int = 0, pose: Any = None,
     tick: Callable[[str], Any] | None = None,
 ) -> dict[str, Any]:
     """Fit descriptor values, and the raw coefficients as the baseline, to ``targets`` held-out
@@ -402,7 +406,7 @@ def expressiveness(
 
 
 def render_and_recover(
-    bundle: Any,
+    bundle: Bundle,
     coefficients: np.ndarray,
     renderer: Any = None,
     scorer: Any = None,

@@ -35,12 +35,16 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from semantify.data.rescore import Rescore, rescore_in_chunks
 from semantify.errors import InputError
+from semantify.progress import Progress
+
+if TYPE_CHECKING:  # pragma: no cover
+    from semantify.mapping.bundle import Bundle
 
 #: settings per sweep (the range cut into ``steps - 1`` equal steps)
 DEFAULT_STEPS = 21
@@ -135,7 +139,7 @@ def measure_fidelity(
     steps: int = DEFAULT_STEPS,
     box: int = DEFAULT_BOX,
     seed: int = 0,
-    progress: Callable[[int, int], None] | None = None,
+    progress: Progress | None = None,
 ) -> dict[str, Any]:
     """The fidelity report (JSON-able) of ``predict: (B, K) scores -> (B, D) coefficients``.
 
@@ -226,7 +230,7 @@ def summarise(report: dict[str, Any]) -> dict[str, Any]:
     return summary
 
 
-def rescorer(bundle: Any, scorer: Any = None, renderer: Any = None) -> Rescore:
+def rescorer(bundle: Bundle, scorer: Any = None, renderer: Any = None) -> Rescore:
     """``(B, D)`` coefficients of the bundle's space -> ``(B, K)`` scores of its descriptors,
     measured on the meshes as the bundle's dataset was scored (:mod:`semantify.data.rescore`)."""
     from semantify.data.rescore import MeshScorer
@@ -238,7 +242,7 @@ def rescorer(bundle: Any, scorer: Any = None, renderer: Any = None) -> Rescore:
 
 
 def bundle_fidelity(
-    bundle: Any,
+    bundle: Bundle,
     *,
     steps: int = DEFAULT_STEPS,
     shapes: int = DEFAULT_SHAPES,
@@ -246,7 +250,7 @@ def bundle_fidelity(
     seed: int = 0,
     scorer: Any = None,
     renderer: Any = None,
-    progress: Callable[[int, int], None] | None = None,
+    progress: Progress | None = None,
 ) -> dict[str, Any]:
     """:func:`measure_fidelity` of a bundle through its own scorer (see the module docstring)."""
     from semantify.models.sampling import held_out_coefficients
@@ -269,7 +273,7 @@ def bundle_fidelity(
     return report
 
 
-def coefficient_bounds(bundle: Any) -> tuple[np.ndarray, np.ndarray] | None:
+def coefficient_bounds(bundle: Bundle) -> tuple[np.ndarray, np.ndarray] | None:
     """The bounds of the bundle's coefficients: what it stores, else what its model declares."""
     stored = getattr(bundle, "bounds", None)
     if stored is not None:
@@ -279,7 +283,7 @@ def coefficient_bounds(bundle: Any) -> tuple[np.ndarray, np.ndarray] | None:
     return getter() if callable(getter) else None
 
 
-def random_pool(bundle: Any) -> np.ndarray | None:
+def random_pool(bundle: Bundle) -> np.ndarray | None:
     """``(R, K)`` settings the sliders' random button picks from, when the bundle stores them."""
     pool = getattr(bundle, "random_pool", None)
     return None if pool is None else np.asarray(pool, np.float64)

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from semantify.errors import InputError
+from semantify.progress import Progress, Status, Tally
 
 #: weight of the consistency term against the regression term
 WEIGHT = 20.0
@@ -102,7 +103,7 @@ def train_consistent(
     round_settings: int | None = None,
     seed: int = 0,
     epochs: int = 50,
-    progress: Callable[[int, int, dict[str, float]], None] | None = None,
+    progress: Progress | None = None,
     **train_options: Any,
 ):
     """Train the mapper with the consistency loss over the box ``[low, high]``.
@@ -139,17 +140,9 @@ def train_consistent(
 
     first = epochs if rounds == 0 else max(1, epochs // 2)
 
-    def report_from(offset: int):
-        """One bar over every phase: epochs counted from ``offset``, out of all the epochs."""
-
-        def report(epoch, _total, record):
-            if progress is not None:
-                progress(offset + epoch, epochs, record)
-
-        return report
-
+    tally = Tally(progress, epochs)  # one bar over every phase: each counts on from the last
     result = train_mapper(s, c, bounds=bounds, extra_loss=term(score_fn or surrogate.network, 0), seed=seed,
-                          epochs=first, progress=report_from(0), **train_options)
+                          epochs=first, progress=tally.part(0), **train_options)
     span = np.maximum(np.asarray(high, np.float64) - np.asarray(low, np.float64), 1e-12)
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 17]))
     rounds_report = []
@@ -176,7 +169,7 @@ def train_consistent(
         yv = torch.from_numpy((c[result.val_indices] - mean) / std)
         history = fit_network(net, xs, ys, xv, yv, epochs=count, batch_size=train_options.get("batch_size", 1500),
                        lr=train_options.get("lr", 1e-4), generator=torch.Generator().manual_seed(seed + round_),
-                       progress=report_from(done), extra_loss=term(surrogate.network, round_))
+                       progress=tally.part(done), extra_loss=term(surrogate.network, round_))
         result.history += [{**h, "epoch": h["epoch"] + done} for h in history]
         done += count
     if rounds:
@@ -197,7 +190,7 @@ def train_consistent(
 
 
 def score_model_for(selection: Any, words: Sequence[str], coefficients: np.ndarray, scores: np.ndarray, seed: int,
-                    status: Callable[[str], None] | None = None) -> Any:
+                    status: Status | None = None) -> Any:
     """The selection's score model restricted to ``words`` when it has them all (the
     controllable selection learnt one for every candidate), else a new one."""
     from semantify.selection.surrogate import fit_surrogate

@@ -22,13 +22,13 @@ import numpy as np
 
 from semantify.errors import InputError
 from semantify.nets import forward_rows, mlp
+from semantify.progress import Progress
 
 if TYPE_CHECKING:  # pragma: no cover
     import torch
 
     from semantify.interfaces import MorphableModel
 
-Progress = Callable[[int, int, dict[str, float]], None]
 
 
 # --------------------------------------------------------------------------------------------
@@ -232,8 +232,8 @@ def train_mapper(
 
     ``bounds``: the model's coefficient bounds, which the output never leaves (see
     :func:`build_network`). ``extra_loss(net)`` is added to every batch's loss (the consistency
-    loss of :mod:`semantify.mapping.consistency`). ``progress(epoch, epochs, {"train_loss":...,
-    "val_loss":...})`` is called after each epoch.
+    loss of :mod:`semantify.mapping.consistency`). ``progress(epoch, epochs, train_loss=...,
+    val_loss=...)`` is called after each epoch (:mod:`semantify.progress`).
     """
     import torch
 
@@ -301,7 +301,7 @@ def fit_network(net, xs, ys, xv, yv, *, epochs, batch_size, lr, generator, progr
             )
         history.append(record)
         if progress is not None:
-            progress(epoch, epochs, record)
+            progress(epoch, epochs, **record)
     return history
 
 

@@ -30,6 +30,8 @@ from typing import Any
 
 import numpy as np
 
+from semantify.progress import Status
+
 #: the worst independent reach (share of its data range) a selected descriptor may have
 MIN_REACH = 0.7
 #: the others may drift this much (share of their ranges) while one is swept
@@ -140,7 +142,7 @@ def select_controllable(
     max_noise: float = MAX_NOISE,
     max_count: int | None = None,
     seed: int = 0,
-    progress: Callable[[str], None] | None = None,
+    progress: Status | None = None,
 ) -> tuple[list[int], dict[int, str], dict[int, float]]:
     """Greedy controllable selection (see the module docstring).
 
@@ -243,7 +245,7 @@ def apply_to_selection(
     min_reach: float = MIN_REACH,
     max_noise: float = MAX_NOISE,
     seed: int = 0,
-    progress: Callable[[str], None] | None = None,
+    progress: Status | None = None,
 ) -> Any:
     """Turn the paper's :class:`~semantify.selection.select.SelectionResult` (same candidates and
     ``(N, M)`` scores) into the controllable selection: same filters for flat descriptors, no

@@ -21,7 +21,7 @@ fixed vocabulary, such as the measurements, has nothing to discover.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -29,6 +29,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from semantify.errors import DatasetError, DescriptorSetError, InputError, UnknownNameError
+from semantify.progress import Progress, Status
 from semantify.selection.clusters import DEFAULT_K_RANGE
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -43,7 +44,6 @@ TEXT_BATCH = 256
 DESCRIPTORS_FILE = "descriptors.json"
 REPORT_FILE = "discovery.json"
 
-Progress = Callable[[int, int], None]
 
 
 # --------------------------------------------------------------------------------------------
@@ -180,7 +180,7 @@ def discover(
     scorer: Scorer | None = None,
     batch_size: int = TEXT_BATCH,
     progress: Progress | None = None,
-    step: Callable[[str], None] | None = None,
+    step: Status | None = None,
 ) -> Discovery:
     """Score ``words`` on the dataset's stored embeddings, keep the responsive ones and run the
     paper's selection on the ``candidates`` with the largest spread."""

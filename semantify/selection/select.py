@@ -30,7 +30,7 @@ computed on scores averaged over views. See ``docs/selection.md``.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from semantify.errors import SelectionError
+from semantify.progress import Status
 from semantify.selection.clusters import (
     DEFAULT_K_RANGE,
     Clusters,
@@ -288,7 +289,7 @@ def select_descriptors(
     standardise_votes: bool = False,
     rank_by: str = "variance",
     seed: int = 0,
-    progress: Callable[[str], None] | None = None,
+    progress: Status | None = None,
 ) -> SelectionResult:
     """Run the whole selection on ``(N, K)`` scores (averaged over views) and ``(N, views, E)``
     embeddings (an array, or a dataset's :meth:`~semantify.data.dataset.Dataset.column`, read one

@@ -15,27 +15,28 @@ from __future__ import annotations
 
 from typing import Any
 
-from semantify.data.engines.base import ENGINES, RAY_INSTALL, Engine, Job, OnSamples, Parts, ShardResult
+from semantify.data.engines.base import RAY_INSTALL, Engine, Job, Parts, ShardResult
+from semantify.data.settings import GenerationSettings
 from semantify.errors import InputError
 
-__all__ = ["ENGINES", "RAY_INSTALL", "Engine", "Job", "OnSamples", "Parts", "ShardResult", "get_engine"]
+__all__ = ["RAY_INSTALL", "Engine", "Job", "Parts", "ShardResult", "get_engine"]
 
 
-def get_engine(name: str | Engine | None = "local", *, address: str | None = None,
-               gpus_per_scorer: float = 0.0, **options: Any) -> Engine:
-    """An engine by name: ``local`` or ``ray`` (``address``: a running cluster; ``gpus_per_scorer``:
-    GPUs each scorer actor asks for). ``--engine ray`` without Ray installed says how to get it."""
-    if isinstance(name, Engine):
-        return name
-    name = (name or "local").strip().lower()
-    if name not in ENGINES:
-        raise InputError(f"--engine {name!r}: choose one of {', '.join(ENGINES)}")
-    if float(gpus_per_scorer) < 0:
-        raise InputError(f"--gpus-per-scorer {gpus_per_scorer}: give 0 or more GPUs (fractions share a GPU)")
-    if name == "local":
-        if address:
+def get_engine(settings: GenerationSettings | Engine | str | None = "local", **options: Any) -> Engine:
+    """The engine of ``settings`` (its ``engine``, ``address`` and ``gpus_per_scorer``), or an
+    engine by name with those as keywords: ``local`` or ``ray`` (``address``: a running cluster;
+    ``gpus_per_scorer``: GPUs each scorer actor asks for; other ``options`` go to
+    :class:`~semantify.data.engines.ray_engine.RayEngine`). ``--engine ray`` without Ray installed
+    says how to get it."""
+    if isinstance(settings, Engine):
+        return settings
+    if not isinstance(settings, GenerationSettings):
+        known = {k: options.pop(k) for k in ("address", "gpus_per_scorer") if k in options}
+        settings = GenerationSettings(model="-", engine=settings or "local", **known)  # only the engine fields count
+    if settings.engine == "local":
+        if settings.address:
             raise InputError("--address is the Ray cluster to run on: use it with --engine ray")
-        if float(gpus_per_scorer) > 0:
+        if settings.gpus_per_scorer > 0:
             raise InputError("--gpus-per-scorer is for Ray's scorer actors: use it with --engine ray "
                              "(a local run uses --device)")
         from semantify.data.engines.local import LocalEngine
@@ -43,4 +44,4 @@ def get_engine(name: str | Engine | None = "local", *, address: str | None = Non
         return LocalEngine()
     from semantify.data.engines.ray_engine import RayEngine
 
-    return RayEngine(address=address, gpus_per_scorer=float(gpus_per_scorer), **options)
+    return RayEngine(address=settings.address, gpus_per_scorer=settings.gpus_per_scorer, **options)

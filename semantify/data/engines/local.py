@@ -4,13 +4,14 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Iterator
 
-from semantify.data.engines.base import Engine, Job, OnSamples, Parts, ShardResult
+from semantify.data.engines.base import Engine, Job, Parts, ShardResult
+from semantify.progress import Tally
 
 
 class LocalEngine(Engine):
     name = "local"
 
-    def run(self, job: Job, shards: Iterable[range], on_samples: OnSamples, parts: Parts = None) -> Iterator[ShardResult]:
+    def run(self, job: Job, shards: Iterable[range], tally: Tally, parts: Parts = None) -> Iterator[ShardResult]:
         from semantify.data.engines.work import BatchWork, assemble
 
         if parts is None:
@@ -23,7 +24,7 @@ class LocalEngine(Engine):
                 batches = []
                 for indices in job.batches(shard):
                     batches.append(work.batch(indices))
-                    on_samples(len(indices))
+                    tally.add(len(indices))
                 yield assemble(shard, batches)
         finally:
             if owned:

@@ -27,8 +27,9 @@ from collections import deque
 from collections.abc import Iterable, Iterator
 from typing import Any
 
-from semantify.data.engines.base import RAY_INSTALL, Engine, Job, OnSamples, Parts, ShardResult
+from semantify.data.engines.base import RAY_INSTALL, Engine, Job, Parts, ShardResult
 from semantify.errors import EngineError, SemantifyError
+from semantify.progress import Tally
 
 #: batches waiting on each render worker (one running, one queued: no idle gap between them)
 IN_FLIGHT = 2
@@ -205,13 +206,13 @@ class RayEngine(Engine):
             ) from None
         return True
 
-    def run(self, job: Job, shards: Iterable[range], on_samples: OnSamples, parts: Parts = None) -> Iterator[ShardResult]:
+    def run(self, job: Job, shards: Iterable[range], tally: Tally, parts: Parts = None) -> Iterator[ShardResult]:
         ray = import_ray()
         started = self._connect(ray)
         pool = None
         try:
             pool = _Pool(ray, self, job)
-            yield from pool.run(shards, on_samples)
+            yield from pool.run(shards, tally)
         finally:
             if pool is not None:
                 pool.stop()
@@ -282,7 +283,7 @@ class _Pool:
                 "run the same command again to resume"
             ) from None
 
-    def run(self, shards: Iterable[range], on_samples: OnSamples) -> Iterator[ShardResult]:
+    def run(self, shards: Iterable[range], tally: Tally) -> Iterator[ShardResult]:
         """Batches go to the least busy worker, in shard order, taken from ``shards`` lazily
         (a run of 10^9 samples plans nothing ahead); a shard is yielded once all its batches
         are back."""
@@ -329,7 +330,7 @@ class _Pool:
             result = self._get(done[0])
             results[s][b] = result
             submit()
-            on_samples(len(result["indices"]))
+            tally.add(len(result["indices"]))
             if all(part is not None for part in results[s]):
                 yield assemble(ranges.pop(s), results.pop(s))
 

@@ -2,7 +2,7 @@
 :mod:`semantify.data.rescore` does (vertices -> render -> embed).
 
 :class:`BatchWork` holds a model, a renderer and a scorer (given as objects by the local engine,
-rebuilt from a :class:`~semantify.data.engines.Job`'s references in a Ray worker) and the fixed
+rebuilt from a :class:`~semantify.data.engines.Job`'s manifest in a Ray worker) and the fixed
 cameras. A batch can also be done in two halves on two workers: :meth:`BatchWork.render` on a
 CPU worker, then :meth:`BatchWork.score` on a scorer worker (which may hold a GPU).
 """
@@ -26,8 +26,9 @@ class BatchWork:
         from semantify.data.rescore import MeshScorer
 
         self.job, self.model, self.renderer, self.scorer = job, model, renderer, scorer
-        self.mesh = MeshScorer(model, job.space, scorer, views=job.views, size=job.size, renderer=renderer,
-                               margin=job.margin, needs_images=job.needs_images)
+        m = job.manifest
+        self.mesh = MeshScorer(model, job.space, scorer, views=m["views"], size=m["size"], renderer=renderer,
+                               margin=m["camera"]["margin"], needs_images=job.needs_images)
         self.sampler = model.spaces[job.space].sampler
 
     @classmethod
@@ -35,7 +36,7 @@ class BatchWork:
         """Rebuild what the job names (model, and the renderer and/or scorer a half needs)."""
         from semantify.plugins import rebuild
 
-        model = rebuild("model", job.model, model_path=job.model_path)
+        model = rebuild("model", job.model, model_path=job.settings.model_path)
         renderer = rebuild("renderer", job.renderer) if render and job.renderer is not None else None
         scorer = rebuild("scorer", job.scorer, model=model) if score else None
         return cls(job, model, renderer, scorer)
