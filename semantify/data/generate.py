@@ -136,11 +136,10 @@ def generate_dataset(
     scorer = scorer if scorer is not None and not isinstance(scorer, str) else build_scorer(settings)
     scorer.bind(model)
 
-    if renderer is None or isinstance(renderer, str):
+    own_renderer = renderer is None or isinstance(renderer, str)
+    if own_renderer:  # the settings' (the default for a scorer that reads images)
         name = settings.picture_renderer(scorer.needs_images)
-        renderer, own_renderer = (build("renderer", name), True) if name is not None else (None, False)
-    else:
-        own_renderer = False
+        renderer = build("renderer", name) if name is not None else None
     picture_renderer = renderer
     own_picture = False
     if picture_renderer is None:  # image-free scorer: still draw what was scored
