@@ -372,7 +372,7 @@ class FitProgress:
     :data:`~semantify.progress.Status`; every method is optional (no-ops here). The CLI
     subclasses it to show a progress bar per stage."""
 
-    def generating(self, done: int, total: int, **info: Any) -> None:
+    def generating(self, done: int, total: int, /, **info: Any) -> None:
         """Samples of the dataset done so far (also when they were already on disk)."""
 
     def selecting(self, message: str) -> None:
@@ -381,7 +381,7 @@ class FitProgress:
     def selected(self, result: SelectionResult) -> None:
         """The selection is done (before training starts)."""
 
-    def training(self, epoch: int, epochs: int, **losses: float) -> None:
+    def training(self, epoch: int, epochs: int, /, **losses: float) -> None:
         """An epoch of training is done (``train_loss``, ``val_loss``)."""
 
     def preparing(self, message: str) -> None:

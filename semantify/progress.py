@@ -25,19 +25,19 @@ class Tally:
     def __init__(self, progress: Progress | None, total: int, done: int = 0, **info: Any):
         self.progress, self.total, self.done, self.info = progress, int(total), int(done), info
 
-    def set(self, done: int, **info: Any) -> None:
+    def set(self, done: int, /, **info: Any) -> None:
         self.done = int(done)
         if self.progress is not None:
             self.progress(self.done, self.total, **self.info, **info)
 
-    def add(self, n: int = 1, **info: Any) -> None:
+    def add(self, n: int = 1, /, **info: Any) -> None:
         self.set(self.done + int(n), **info)
 
     def part(self, offset: int) -> Progress:
         """A progress for a part of the task that counts its own units from 0: reported as
         ``offset`` + its count, out of the whole task's total (one bar over several phases)."""
 
-        def report(done: int, _total: int, **info: Any) -> None:
+        def report(done: int, _total: int, /, **info: Any) -> None:
             self.set(offset + done, **info)
 
         return report

@@ -29,3 +29,26 @@ def test_training_reports_each_epoch_with_its_losses():
                  progress=lambda done, total, **losses: seen.append((done, total, sorted(losses))))
     assert [(d, t) for d, t, _ in seen] == [(1, 3), (2, 3), (3, 3)]
     assert all({"train_loss", "val_loss"} <= set(keys) for _, _, keys in seen)
+
+
+def test_fit_model_reports_the_samples_and_every_epoch_to_its_stages(tmp_path):
+    from semantify.data.settings import GenerationSettings
+    from semantify.pipeline import FitProgress, fit_model
+
+    class Seen(FitProgress):
+        def __init__(self):
+            self.samples, self.epochs = [], []
+
+        def generating(self, done, total, /, **info):
+            self.samples.append((done, total))
+
+        def training(self, epoch, epochs, /, **losses):
+            self.epochs.append((epoch, epochs, sorted(losses)))
+
+    seen = Seen()
+    settings = GenerationSettings(model="toy", scorer="measure", samples=60, size=32, views="front")
+    fit_model(tmp_path / "run", settings, method="paper", consistency=False, epochs=3, use_wordnet=False,
+              k_range="2..3", hidden=(8,), progress=seen)
+    assert seen.samples[0] == (0, 60) and seen.samples[-1] == (60, 60)
+    assert [(e, n) for e, n, _ in seen.epochs] == [(1, 3), (2, 3), (3, 3)]
+    assert all(keys == ["train_loss", "val_loss"] for _, _, keys in seen.epochs)

@@ -160,7 +160,7 @@ def progress_bars(description: str, *, unit: str | None = None, transient: bool 
             tasks[stage] = bar.add_task(stage, total=total, completed=done, first=done, t0=time.monotonic(), note="")
         return tasks[stage]
 
-    def progress(done: int, total: int, **info: Any) -> None:
+    def progress(done: int, total: int, /, **info: Any) -> None:
         stage = str(info.get("stage", description))
         if stage not in tasks and not shown and total and done >= total:
             return  # everything is on disk already: nothing to show

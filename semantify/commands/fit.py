@@ -228,7 +228,7 @@ class _FitBars(FitProgress):
             self._stage = stage
         return self._update
 
-    def generating(self, done: int, total: int, **info: Any) -> None:
+    def generating(self, done: int, total: int, /, **info: Any) -> None:
         self._enter("generating", progress_bars("generating", unit="samples"))(done, total, **info)
 
     def selecting(self, message: str) -> None:
@@ -243,7 +243,7 @@ class _FitBars(FitProgress):
             return
         self._enter("preparing", _spinner(message)).update(message)
 
-    def training(self, epoch: int, epochs: int, **losses: float) -> None:
+    def training(self, epoch: int, epochs: int, /, **losses: float) -> None:
         self._enter("training", progress_bars("training"))(epoch, epochs, **losses)
 
     def close(self) -> None:

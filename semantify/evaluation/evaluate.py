@@ -331,10 +331,6 @@ def evaluate_bundle(
     :param renderer: a renderer name or instance for render-and-recover (``None``: the dataset's)
     :param progress: ``progress(done, total, stage=...)`` (see :mod:`semantify.progress`)
     """
-
-    def tick(stage):
-        return in_stage(progress, stage)
-
     model = bundle.model
     delta = descriptor_displacements(bundle, pose)
     coverage = coverage_overlap(delta, theta, bundle.descriptors)
@@ -347,14 +343,15 @@ def evaluate_bundle(
         delta=delta,
     )
     if targets > 0:
-        report.expressiveness = expressiveness(bundle, targets, steps=steps, lr=lr, seed=seed, pose=pose, tick=tick)
+        report.expressiveness = expressiveness(bundle, targets, steps=steps, lr=lr, seed=seed, pose=pose,
+                                               progress=progress)
     if fidelity:
         from semantify.errors import SemantifyError
         from semantify.evaluation.fidelity import bundle_fidelity
 
         try:
             report.fidelity = bundle_fidelity(bundle, steps=fidelity_steps, shapes=fidelity_shapes, seed=seed,
-                                              renderer=renderer, progress=tick("slider fidelity"))
+                                              renderer=renderer, progress=in_stage(progress, "slider fidelity"))
         except SemantifyError as exc:
             report.notes.append(f"slider fidelity skipped: {exc}")
     if recover is None:
@@ -374,17 +371,16 @@ def evaluate_bundle(
 
 def expressiveness(
     bundle: Bundle, targets: int, *, steps: int = 1000, lr: float = 0.05, seed: int = 0, pose: Any = None,
-    tick: Callable[[str], Any] | None = None,
+    progress: Progress | None = None,
 ) -> dict[str, Any]:
     """Fit descriptor values, and the raw coefficients as the baseline, to ``targets`` held-out
     shapes; the errors (mm), steps and coefficient errors of both, beside the neutral mesh's."""
-    tick = tick or (lambda stage: None)
     model = bundle.model
     coefficients = held_out_coefficients(model, bundle.space, targets, seed)
     target_vertices = model.vertices_array(pose=pose, **{bundle.space: coefficients})
     options = {"steps": steps, "lr": lr}
-    sem = fit_descriptors(bundle, target_vertices, pose, progress=tick("expressiveness: descriptors"), **options)
-    raw = fit_raw_coefficients(model, bundle.space, target_vertices, pose, progress=tick("expressiveness: raw"), **options)
+    sem = fit_descriptors(bundle, target_vertices, pose, progress=in_stage(progress, "expressiveness: descriptors"), **options)
+    raw = fit_raw_coefficients(model, bundle.space, target_vertices, pose, progress=in_stage(progress, "expressiveness: raw"), **options)
     neutral = mean_vertex_error_mm(model.neutral_vertices()[None], target_vertices)
     return {
         "targets": int(targets),

@@ -301,7 +301,7 @@ def fit_network(net, xs, ys, xv, yv, *, epochs, batch_size, lr, generator, progr
             )
         history.append(record)
         if progress is not None:
-            progress(epoch, epochs, **record)
+            progress(epoch, epochs, train_loss=record["train_loss"], val_loss=record["val_loss"])
     return history
 
 

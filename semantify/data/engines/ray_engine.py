@@ -10,9 +10,9 @@ once, then compute batch after batch:
   so GPU nodes encode while CPU nodes render. Images go from one to the other through Ray's
   object store, not through the driver.
 
-Only JSON-able references and numpy arrays travel (Ray serialises them); nothing is written
-on the workers and no shared file system is needed: the driver writes every shard atomically,
-so the folder resumes exactly as a local run's. A worker process that dies (killed, node lost)
+Only the job (its manifest and settings: plain values) and numpy arrays travel (Ray serialises
+them); nothing is written on the workers and no shared file system is needed: the driver writes
+every shard atomically, so the folder resumes exactly as a local run's. A worker process that dies (killed, node lost)
 is restarted by Ray and its batches retried (``max_retries`` times); an error in our code on a
 worker (a missing model file, an unknown plugin, an import error) is not retried: the run stops
 with one line naming it.
