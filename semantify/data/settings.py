@@ -202,7 +202,7 @@ class GenerationSettings:
         return self.renderer if self.renderer is not None or not needs_images else DEFAULT_RENDERER
 
     @classmethod
-    def of_parts(cls, model: Any, scorer: Any, renderer: Any = None, **changes: Any) -> GenerationSettings:
+    def of_parts(cls, model: Any, scorer: Any, renderer: Any = None, /, **changes: Any) -> GenerationSettings:
         """Settings naming given objects (their references: the model's options, the scorer's
         options under the settings' names)."""
         ref = model.reference()
