@@ -4,23 +4,25 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
+from semantify.commands._options import ModelPathOpt, progress_bars
+
+if TYPE_CHECKING:  # pragma: no cover
+    from semantify.mapping.bundle import Bundle
+
 BundleArg = Annotated[Path, typer.Argument(help="A bundle folder written by `semantify train`.", show_default=False)]
-ModelPathOpt = Annotated[
-    Path | None, typer.Option("--model-path", help="Folder with the model's official files (licensed models).")
-]
 
 
-def _load(bundle: Path, model_path: Path | None):
+def _load(bundle: Path, model_path: str | None) -> Bundle:
     from semantify.mapping.bundle import load_bundle
 
     return load_bundle(bundle, model_path=model_path)
 
 
-def _load_showing(bundle: Path, model_path: Path | None, quiet: bool = False):
+def _load_showing(bundle: Path, model_path: str | None, quiet: bool = False) -> Bundle:
     """:func:`_load` with a spinner (plain line when piped): building a model can take a while."""
     from contextlib import nullcontext
 
@@ -84,17 +86,13 @@ def image_to_shape_command(
 ) -> None:
     """Zero-shot shape from photos: descriptor scores, coefficients, mesh, and photo | render PNG."""
     from semantify.apps.image_to_shape import image_to_shape_files
-    from semantify.commands._progress import progress_bar
     from semantify.io.atomic import check_writable
 
     check_writable(out, "--out", folder=True)
     b = _load_showing(bundle, model_path, quiet=as_json)
-    with progress_bar(transient=True, disable=as_json) as bar:
-        task = bar.add_task("fitting photos", total=len(images))
-        results = image_to_shape_files(
-            b, images, out, clamp=not no_clamp, mesh_format=mesh_format, overwrite=force,
-            progress=lambda done, total: bar.update(task, completed=done),
-        )
+    with progress_bars("fitting photos", transient=True, disable=as_json) as progress:
+        results = image_to_shape_files(b, images, out, clamp=not no_clamp, mesh_format=mesh_format, overwrite=force,
+                                       progress=progress)
     if as_json:
         typer.echo(json.dumps([{"image": str(r.image), **r.fit.to_json(),
                                 "files": {k: str(v) for k, v in r.files.items()}} for r in results], indent=2))
@@ -155,17 +153,15 @@ def export_command(
     typer.echo(f"wrote {result.mesh_path} ({len(result.vertices)} vertices) and {result.parameters_path}")
 
 
-def _export_shape_keys(b, out: Path, both_directions: bool, samples: int, seed: int, force: bool) -> None:
+def _export_shape_keys(b: Bundle, out: Path, both_directions: bool, samples: int, seed: int, force: bool) -> None:
     from rich.console import Console
     from rich.table import Table
 
     from semantify.apps.shapekeys import write_shape_keys
-    from semantify.commands._progress import progress_bar
 
-    with progress_bar(transient=True) as bar:
-        task = bar.add_task("fitting shape keys", total=None)
+    with progress_bars("fitting shape keys", transient=True) as progress:
         result = write_shape_keys(b, out, both_directions=both_directions, samples=samples, seed=seed, overwrite=force,
-                                  progress=lambda done, total: bar.update(task, completed=done, total=total))
+                                  progress=progress)
     keys = result.keys
     table = Table("shape key", "weight 0 -> 1", "error mm (mean)", "error mm (max)", "moves mm (max)",
                   title=f"shape keys: least-squares fit on {samples} slider settings")
@@ -201,7 +197,6 @@ def evaluate_command(
     """Coverage and overlap per descriptor, expressiveness against raw coefficients, slider fidelity,
     render-and-recover."""
     from semantify.commands._options import table_console
-    from semantify.commands._progress import progress_bar
     from semantify.evaluation.evaluate import evaluate_bundle
     from semantify.evaluation.report import summary_rows, write_report
     from semantify.io.atomic import check_writable
@@ -211,14 +206,7 @@ def evaluate_command(
     check_replaceable(out, "evaluation", "evaluate --out")  # before the evaluation runs, not after
     check_writable(out, "--out", folder=True)
     b = _load_showing(bundle, model_path, quiet=as_json)
-    with progress_bar(transient=True, disable=as_json) as bar:
-        tasks: dict[str, int] = {}
-
-        def progress(stage, done, total):
-            if stage not in tasks:
-                tasks[stage] = bar.add_task(stage, total=total)
-            bar.update(tasks[stage], completed=done)
-
+    with progress_bars("evaluating", transient=True, disable=as_json) as progress:
         report = evaluate_bundle(b, theta=theta, targets=targets, steps=steps, seed=seed, recover=recover,
                                  fidelity=fidelity, fidelity_steps=fidelity_steps, fidelity_shapes=fidelity_shapes,
                                  fidelity_starts=fidelity_starts, progress=progress)
