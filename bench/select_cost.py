@@ -13,7 +13,8 @@ the repository root::
 What it measured on the 2-core development machine, busy with other work (load average 17):
 3 words 200 s before the controllable selection ran its score model and reach search on one
 torch thread, with the search cut to the columns it tries (54 s after, of which the command's
-imports, WordNet and the CLIP model take most; on an idle machine a few seconds).
+imports, WordNet and the CLIP model take most). On the idle machine (load 0.3, one run each):
+3 words 20.1 s, 1,500 words 28.4 s.
 """
 
 from __future__ import annotations
