@@ -9,8 +9,8 @@ import pickle
 import subprocess
 import sys
 import zipfile
-from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -36,16 +36,10 @@ from tests.fixtures.modelfiles import (
 SEMANTIFY = Path(sys.executable).with_name("semantify")
 
 
-def find_model_file(
-    label: str,
-    names: Sequence[str],
-    model_path: str | os.PathLike | None = None,
-    homepage: str = "",
-    layouts: Sequence[str] = ("", "models"),
-    accept_given_file: bool = True,
-) -> Path:
-    """The path of the first file found by :func:`locate`, or its not-found error (what a plugin does)."""
-    status = locate(label, names, model_path, homepage, layouts, accept_given_file)
+def find_model_file(*args: Any, **kwargs: Any) -> Path:
+    """The path of the first file :func:`locate` finds (same arguments), or its not-found error,
+    as a plugin does."""
+    status = locate(*args, **kwargs)
     if status.path is None:
         raise ModelFilesNotFoundError(status.message())
     return status.path

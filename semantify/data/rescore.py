@@ -156,9 +156,6 @@ class MeshScorer:
             emb = self.scorer.embed_samples(vertices=vertices, faces=self.model.faces)
         return np.asarray(emb, np.float32)
 
-    def embeddings(self, coefficients: np.ndarray) -> np.ndarray:
-        return self.embed(vertices=self.vertices(coefficients))
-
     def scores(self, coefficients: np.ndarray, descriptors: Sequence[str], templates: Sequence[str] = ()) -> np.ndarray:
         """``(B, K)`` scores of ``descriptors`` (with the prompt ``templates``, for a text scorer)."""
         emb = self.embed(vertices=self.vertices(coefficients))
