@@ -15,7 +15,7 @@ import json
 import math
 import shutil
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from functools import cached_property
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -435,6 +435,22 @@ class Bundle:
                          f"{' at ' + others if others else ''}: nearest {self.format_value(name, nearest)}")
         return lines
 
+    def nearest_reachable(self, values: Mapping[str, float] | None = None, first: str | None = None) -> dict[str, float]:
+        """``values`` (missing ones at their defaults) with the first of them that is out of
+        reach (:meth:`reachable`; ``first``, the one just asked for, is looked at first, then the
+        bundle's order) moved to the nearest value the others leave it, and the others kept: the
+        body :meth:`unreachable`'s first line names as nearest (the sliders page shows it). A
+        reachable request comes back unchanged."""
+        self.values_vector(values)  # names and numbers checked
+        full = {d: float((values or {}).get(d, self.defaults[d])) for d in self.descriptors}
+        reach = self.reachable(full)
+        for name in ([first] if first in full else []) + [d for d in self.descriptors if d != first]:
+            lo, hi = reach[name]
+            if not lo - 1e-9 <= full[name] <= hi + 1e-9:
+                full[name] = float(min(max(full[name], lo), hi))
+                break
+        return full
+
     @cached_property
     def rescore(self) -> Any:
         """``(B, D)`` coefficients -> ``(B, K)`` scores measured on their meshes by the bundle's
@@ -446,13 +462,16 @@ class Bundle:
         return MeshScorer.from_facts(self.model, self.space, scorer, facts).rescore(self.descriptors, self.templates)
 
     def solve(self, values: Mapping[str, float] | None = None, iterations: int = SOLVE_ITERATIONS,
-              tolerance: float = SOLVE_TOLERANCE) -> tuple[np.ndarray, dict[str, float]]:
+              tolerance: float = SOLVE_TOLERANCE, stop: Callable[[], bool] | None = None,
+              ) -> tuple[np.ndarray, dict[str, float]]:
         """``(D,)`` coefficients whose mesh *measures* what ``values`` ask (others at their
         defaults), and what it measures: the mapper's answer, then the request corrected by
         what the mesh missed (``asked + (asked - measured)``, at most ``iterations`` times, the
         best kept), until every descriptor is within ``tolerance`` of its range. The mapper is
         close to honest, so this converges where the values are reachable; it scores one mesh
-        a step with the bundle's scorer (a few tens of ms for Anny's ``measure``)."""
+        a step with the bundle's scorer (a few tens of ms for Anny's ``measure``). ``stop``,
+        asked before each correction, ends it early (the best so far is returned): the sliders
+        page stops a solve whose values a newer move has replaced."""
         target = self.values_vector(values).astype(np.float64)
         span = np.array([max(self.ranges[d][1] - self.ranges[d][0], 1e-12) for d in self.descriptors])
         request = target.copy()
@@ -464,7 +483,7 @@ class Bundle:
             error = float(np.abs(miss).max())
             if best is None or error < best[0]:
                 best = (error, coefficients, measured)
-            if error <= tolerance:
+            if error <= tolerance or (stop is not None and stop()):
                 break
             request = request - miss * span
         _, coefficients, measured = best
