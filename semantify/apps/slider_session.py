@@ -4,13 +4,25 @@
 change refits the descriptor values through the mapper), resets, randomises, fits a photo, takes
 a pose and saves the mesh with its parameters. The web app (:mod:`semantify.apps.sliders`) holds
 one per bundle; tests and scripts drive it directly.
+
+Two more things follow every change of the values:
+
+- what the model can reach: ``reach`` (per slider, the part of its range the others leave
+  reachable, :meth:`~semantify.mapping.bundle.Bundle.reachable`) and ``notice`` (one line when
+  a value asked for is outside it). The body is then made at the nearest reachable value
+  (``body_values``), so the figure shown is always one the model makes; the slider keeps the
+  value asked for.
+- the exact body: the mapper's body comes at once; :meth:`SliderSession.make_exact` (the app
+  runs it in the background) replaces it by the body :meth:`~semantify.mapping.bundle.Bundle.solve`
+  finds, which *measures* the values, where the bundle's scorer measures meshes (``measure``).
 """
 
 from __future__ import annotations
 
 import datetime
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -31,6 +43,18 @@ def finite(value: Any, name: str) -> float:
     if not math.isfinite(number):
         raise InputError(f"{name}: {value!r} is not a finite number; slider values must be finite")
     return number
+
+
+@dataclass(frozen=True)
+class ExactBody:
+    """What :meth:`SliderSession.solve_exact` found for the values of one state of a session."""
+
+    generation: int  # the session's state it was solved for
+    values: dict[str, float]  # the values asked (the session's ``body_values``)
+    coefficients: np.ndarray
+    measured: dict[str, float]  # what its mesh measures
+
+
 def bundle_title(bundle: Bundle) -> str:
     """What a bundle's panel is called: its model and scorer (``anny + measure``)."""
     model = (getattr(bundle, "model_reference", None) or {}).get("name") or "model"
@@ -44,9 +68,12 @@ class SliderSession:
     :param bundle: a loaded :class:`~semantify.mapping.bundle.Bundle`
     :param pose: one of ``bundle.model.poses`` or ``None``
     :param seed: seeds the random button
+    :param exact: show the body that measures the values (:meth:`make_exact`); ``None``: where the
+        bundle's scorer measures meshes (reads no images), so solving is a few scorings of a mesh
     """
 
-    def __init__(self, bundle: Bundle, pose: Any = None, seed: int = 0, name: str | None = None):
+    def __init__(self, bundle: Bundle, pose: Any = None, seed: int = 0, name: str | None = None,
+                 exact: bool | None = None):
         import torch
 
         self.bundle = bundle
@@ -76,20 +103,53 @@ class SliderSession:
         self.coefficients = np.zeros(space.dim, np.float32)
         self.vertices = np.zeros((0, 3), np.float32)
         self.fit_error_mm: float | None = None  # of the descriptor values after a raw change
+        #: the values the body is made from: ``values`` with the first one out of reach (the one just
+        #: moved is looked at first) moved to the nearest the others leave it; ``values`` when all are in reach
+        self.body_values: dict[str, float] = dict(self.defaults)
+        #: per slider, the ``(low, high)`` it can reach with the others at ``values``
+        self.reach: dict[str, tuple[float, float]] = dict(self.ranges)
+        #: one line when a value asked for is out of reach (as ``Bundle.unreachable`` says it), else None
+        self.notice: str | None = None
+        #: whether the body is corrected to measure the values; see :meth:`make_exact`
+        self.exact = (not bundle.needs_images and bundle.scorer_reference is not None) if exact is None else bool(exact)
+        #: why exact bodies were turned off (the bundle's scorer could not measure its descriptors)
+        self.exact_error: str | None = None
+        #: what the body shown measures, once it is the exact one (None: the mapper's body)
+        self.measured: dict[str, float] | None = None
+        #: counts the changes of the body asked for; an exact body found for an older one is dropped
+        self.generation = 0
+        self._from_values = True  # the body comes from the descriptor values (not raw coefficients)
+        self._exact_ready = False  # the bundle's scorer is built and measures its descriptors
         self._scorer = None  # built on the first photo
         self._predict()
 
     # -- the fast path -------------------------------------------------------------------
-    def _predict(self) -> None:
+    def _predict(self, first: str | None = None) -> None:
+        """The mapper's body for ``values`` (moved into reach; ``first``: the value just asked)."""
         import torch
 
+        self._follow_reach(first)
         with torch.inference_mode():
             for i, d in enumerate(self.descriptors):
-                self._scores[0, i] = self.values[d]
+                self._scores[0, i] = self.body_values[d]
             coefs = self.bundle.network(self._scores)
             self.coefficients = coefs[0].numpy().astype(np.float32, copy=True)
             self.vertices = self.model.vertices(pose=self.pose, **{self.space: coefs})[0].numpy()
         self.fit_error_mm = None
+        self._changed_body(from_values=True)
+
+    def _follow_reach(self, first: str | None = None, report: bool = True) -> None:
+        """``reach``, ``notice`` and ``body_values`` for the current ``values``."""
+        self.reach = self.bundle.reachable(self.values)
+        asked = {d: self.values[d] for d in ([first] if first in self.values else []) + self.descriptors}
+        lines = self.bundle.unreachable(asked) if report else []
+        self.notice = lines[0] if lines else None
+        self.body_values = self.bundle.nearest_reachable(self.values, first=first) if lines else dict(self.values)
+
+    def _changed_body(self, from_values: bool) -> None:
+        self.generation += 1
+        self.measured = None
+        self._from_values = from_values
 
     def _vertices_from_coefficients(self) -> None:
         import torch
@@ -110,18 +170,21 @@ class SliderSession:
         return float(min(max(finite(value, name), lo), hi))
 
     def set_value(self, name: str, value: float) -> np.ndarray:
-        """Set one descriptor (clamped to its slider range); returns the new vertices."""
+        """Set one descriptor (clamped to its slider range); returns the new vertices (the
+        mapper's body, at the nearest reachable value when this one is out of reach)."""
         self.check_name(name)
         self.values[name] = self.clamp(name, value)
-        self._predict()
+        self._predict(first=name)
         return self.vertices
 
-    def set_values(self, values: Mapping[str, float]) -> np.ndarray:
+    def set_values(self, values: Mapping[str, float], moved: str | None = None) -> np.ndarray:
+        """Set several descriptors; ``moved``: the one the user just moved (its value is the one
+        kept, and reported, when the values cannot all be made together)."""
         for name in values:
             self.check_name(name)
         for name, value in values.items():
             self.values[name] = self.clamp(name, value)
-        self._predict()
+        self._predict(first=moved)
         return self.vertices
 
     def reset(self) -> np.ndarray:
@@ -154,10 +217,16 @@ class SliderSession:
         self.coefficients = self.coefficients.copy()
         lo, hi = self.raw_ranges[index]
         self.coefficients[index] = float(min(max(finite(value, self.coefficient_names[index]), lo), hi))
+        self._raw_changed(fit)
+        return self.vertices
+
+    def _raw_changed(self, fit: bool) -> None:
+        """The body comes from raw coefficients: no request to report, nothing to solve."""
         self._vertices_from_coefficients()
         if fit:
             self.fit_values_to_mesh()
-        return self.vertices
+        self._follow_reach(report=False)
+        self._changed_body(from_values=False)
 
     def set_coefficients(self, coefficients: Sequence[float], fit: bool = True) -> np.ndarray:
         c = np.asarray([finite(v, "a coefficient") for v in np.asarray(coefficients, np.float64).reshape(-1)], np.float32)
@@ -165,9 +234,7 @@ class SliderSession:
             raise InputError(f"{len(c)} coefficients given; the {self.space!r} space has {len(self.coefficient_names)}")
         low, high = np.array(self.raw_ranges, np.float32).T
         self.coefficients = np.clip(c, low, high).astype(np.float32)
-        self._vertices_from_coefficients()
-        if fit:
-            self.fit_values_to_mesh()
+        self._raw_changed(fit)
         return self.vertices
 
     def reset_raw(self) -> np.ndarray:
@@ -190,6 +257,65 @@ class SliderSession:
         self.values = {d: self.clamp(d, float(v)) for d, v in zip(self.descriptors, result.parameters[0], strict=True)}
         self.fit_error_mm = float(result.error_mm[0])
         return self.fit_error_mm
+
+    # -- the exact body ------------------------------------------------------------------
+    def exact_request(self) -> tuple[int, dict[str, float]] | None:
+        """``(generation, values)`` to solve for, or None when there is nothing to do: the body
+        shown is exact already, it came from raw coefficients, or exact bodies are off."""
+        if not self.exact or not self._from_values or self.measured is not None:
+            return None
+        return self.generation, dict(self.body_values)
+
+    def solve_exact(self, request: tuple[int, dict[str, float]],
+                    stop: Callable[[], bool] | None = None) -> ExactBody | None:
+        """The body that measures ``request``'s values (:meth:`~semantify.mapping.bundle.Bundle.solve`,
+        as ``export --exact``); changes nothing here. A scorer that cannot measure the bundle's
+        descriptors turns exact bodies off (``exact_error`` says why) and gives None."""
+        generation, values = request
+        if not self.prepare_exact():
+            return None
+        try:
+            coefficients, measured = self.bundle.solve(values, stop=stop)
+        except Exception as exc:  # noqa: BLE001 - the mapper's body stays; the page says why
+            self._exact_failed(exc)
+            return None
+        return ExactBody(generation, values, np.asarray(coefficients, np.float32).copy(), measured)
+
+    def prepare_exact(self) -> bool:
+        """Build the bundle's scorer and score the body once (seconds, the first time; the app
+        does it outside the bundle's lock); False, and exact bodies off, where that fails (a
+        scorer that has no measure of one of the bundle's descriptors)."""
+        if not self.exact:
+            return False
+        if not self._exact_ready:
+            try:
+                self.bundle.rescore(self.coefficients.copy()[None])
+            except Exception as exc:  # noqa: BLE001 - the mapper's body stays; the page says why
+                self._exact_failed(exc)
+                return False
+            self._exact_ready = True
+        return True
+
+    def _exact_failed(self, exc: Exception) -> None:
+        from semantify.errors import SemantifyError
+
+        self.exact = False
+        self.exact_error = str(exc) if isinstance(exc, SemantifyError) else f"{type(exc).__name__}: {exc}"
+
+    def show_exact(self, found: ExactBody | None) -> bool:
+        """Show ``found`` when it was solved for the body asked now (no change since); else False."""
+        if found is None or found.generation != self.generation or not self._from_values:
+            return False
+        self.coefficients = found.coefficients.copy()
+        self._vertices_from_coefficients()
+        self.measured = dict(found.measured)
+        return True
+
+    def make_exact(self, stop: Callable[[], bool] | None = None) -> bool:
+        """Replace the mapper's body by the one that measures the values (where ``exact``);
+        True when the body shown changed. The app does this in the background after each move."""
+        request = self.exact_request()
+        return request is not None and self.show_exact(self.solve_exact(request, stop=stop))
 
     # -- pose, photo, saving -------------------------------------------------------------
     def _check_pose(self, pose: Any) -> None:
@@ -224,7 +350,12 @@ class SliderSession:
     def parameters(self) -> dict[str, Any]:
         from semantify.apps.export import parameters_document
 
-        return parameters_document(self.bundle, self.values, self.coefficients, pose=self.pose)
+        extra: dict[str, Any] = {}
+        if self.body_values != self.values:  # out of reach: the body was made at the nearest values
+            extra["requested"] = {d: float(self.values[d]) for d in self.descriptors}
+        if self.measured is not None:
+            extra["measured"] = {d: float(self.measured[d]) for d in self.descriptors}
+        return parameters_document(self.bundle, self.body_values, self.coefficients, pose=self.pose, extra=extra)
 
     def save(self, folder: str | Path, formats: Sequence[str] = ("glb",), stem: str | None = None) -> list[Path]:
         """Write the current mesh (one file per format) and its parameters JSON into ``folder``."""

@@ -19,10 +19,22 @@ arrive while an update runs are coalesced: the next update reads the latest valu
 The two modes stay in sync: moving a descriptor slider updates the raw sliders to the
 predicted coefficients; moving a raw slider updates the descriptor sliders to the values
 that best explain the new mesh (a short Adam fit through the mapper, warm-started).
+
+What the model can reach: after every change each descriptor slider's track marks (an orange
+stretch, made of slider marks) the part the other sliders' values leave out of reach
+(``Bundle.reachable``), and a value asked for outside it is reported in one line under the
+sliders; the body is then the one at the nearest reachable value.
+
+Exact bodies: where the bundle's scorer measures meshes, a background thread replaces the
+mapper's body by the one that measures the values (``Bundle.solve``, as ``export --exact``),
+once the sliders have rested for ``SETTLE_S``. It holds the bundle's lock while it solves and
+stops between corrections as soon as a move or a button waits, so a move waits at most one
+scoring; the move's own update then runs as before.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 import socket
 import threading
@@ -39,6 +51,28 @@ from semantify.apps.slider_session import SliderSession
 from semantify.errors import InputError
 
 MESH_COLOR = (205, 170, 150)
+#: after a move, the exact body is solved once the sliders have rested this long (seconds): a
+#: drag shows the mapper's bodies, and no solve runs for values already left behind
+SETTLE_S = 0.1
+#: the out-of-reach part of a track is drawn with marks this far apart (share of the range),
+#: close enough for the page's style to join them into one bar
+REACH_MARK_SPACING = 0.015
+#: colour of the out-of-reach part of a track
+REACH_COLOR = "#e8590c"
+#: the page's style for the marks: viser draws a slider's marks as dots; unlabelled ones (only
+#: the out-of-reach marks are) become one solid bar, and the end labels stay above the track's ends
+#: as viser places its own (constant text: nothing from a bundle or a client goes into it)
+REACH_STYLE = (
+    "<style>"
+    ".mantine-Slider-markWrapper:not(:has(.mantine-Slider-markLabel)) .mantine-Slider-mark {"
+    f"background: {REACH_COLOR} !important; border-color: {REACH_COLOR} !important;"
+    "border-radius: 0 !important; transform: scale(1.5, 1.25) !important; }"
+    ".mantine-Slider-markWrapper:first-of-type .mantine-Slider-markLabel {"
+    "transform: translate(-0.1rem, 0.03rem) !important; }"
+    ".mantine-Slider-markWrapper:last-of-type .mantine-Slider-markLabel {"
+    "transform: translate(-85%, 0.03rem) !important; }"
+    "</style>"
+)
 
 
 # --------------------------------------------------------------------------------------------
@@ -115,6 +149,43 @@ def slider_label(name: str, unit: str | None) -> str:
     return f"{name} ({pretty_unit(unit)})" if unit else name
 
 
+def reach_marks(lo: float, hi: float, reach: tuple[float, float], precision: int,
+                spacing: float = REACH_MARK_SPACING) -> tuple[tuple[float, str | None], ...]:
+    """A descriptor slider's marks: its two ends, labelled with the number box's decimals, and
+    unlabelled marks every ``spacing`` of the range over the part of the track outside
+    ``reach`` (its reachable ``(low, high)``), from the track's end to the reach's, both included;
+    the page's style (``REACH_STYLE``) joins those into one bar."""
+    span = max(hi - lo, 1e-12)
+    r_lo, r_hi = max(lo, float(reach[0])), min(hi, float(reach[1]))
+    marks: list[tuple[float, str | None]] = [(float(lo), f"{lo:.{precision}f}")]
+    for a, b in ((lo, r_lo), (r_hi, hi)):
+        if b - a > 1e-9 * span:
+            n = max(2, math.ceil((b - a) / (spacing * span)) + 1)
+            marks.extend((float(x), None) for x in np.linspace(a, b, n))
+    marks.append((float(hi), f"{hi:.{precision}f}"))
+    return tuple(marks)
+
+
+def set_slider_marks(handle: Any, marks: Sequence[tuple[float, str | None]]) -> bool:
+    """Replace a viser slider's marks. viser takes them in public only when the slider is made
+    (``add_slider(marks=...)``); after that they are its ``_marks`` prop, which it sends to the
+    browsers as it sends any other. False (nothing changed) where this viser has no such prop:
+    the tracks then keep their first marks, and the hint and the line below still tell."""
+    props = getattr(getattr(handle, "_impl", None), "props", None)
+    if "_marks" not in getattr(type(props), "__dataclass_fields__", {}):
+        return False
+    from viser._messages import GuiSliderMark
+
+    handle._marks = tuple(GuiSliderMark(value=float(v), label=label) for v, label in marks)
+    return True
+
+
+def reach_notice(line: str | None) -> str:
+    """The page's line for a value out of reach (``Bundle.unreachable``'s, units as the labels
+    write them; markdown, its text escaped), or nothing."""
+    return f"\u26a0 {page_text(pretty_unit(line))} (the body shown)" if line else ""
+
+
 #: characters the number box beside a viser slider shows without clipping (its width is fixed:
 #: 3rem, about 34 px for text at viser's 12 px font, which holds five digits and a point, not six;
 #: measured by tests/test_sliders.py in chromium)
@@ -150,11 +221,36 @@ class _Controls:
         self.folder = None
         self.mesh = None
         self.sliders: dict[str, Any] = {}
+        self.hints: dict[str, str] = {}  # each descriptor slider's hint without its reach
+        self.marks: dict[str, tuple] = {}  # the marks each descriptor slider was last sent
         self.raw: list[Any] = []
         self.status = None
+        self.reach_note = None  # the line that reports a value out of reach
         self.pending: str | None = None  # "values" or "raw": which sliders changed last
+        self.moved: str | None = None  # the descriptor slider moved last
         self.lock = threading.Lock()
+        self.waiting = 0  # threads waiting for the lock (a solve holding it stops for them)
+        self.waiting_lock = threading.Lock()
         self.last_update_ms: float | None = None
+
+    def must_yield(self) -> bool:
+        """Whether a solve holding the lock should stop: a move is pending or someone waits."""
+        return self.pending is not None or self.waiting > 0
+
+    @contextlib.contextmanager
+    def held(self):
+        """The bundle's lock, for a caller that waits for it (a solve holding it stops soon)."""
+        with self.waiting_lock:
+            self.waiting += 1
+        try:
+            self.lock.acquire()
+        finally:
+            with self.waiting_lock:
+                self.waiting -= 1
+        try:
+            yield
+        finally:
+            self.lock.release()
 
 
 class SlidersApp:
@@ -166,6 +262,8 @@ class SlidersApp:
 
     :param layout: ``"side by side"`` or ``"one at a time"`` (with a dropdown to switch)
     :param save_dir: the folder the save button writes to (changeable in the page)
+    :param exact: show the bodies that measure the values (``None``: for bundles whose scorer
+        measures meshes; see :meth:`SliderSession.make_exact`)
     """
 
     def __init__(
@@ -178,6 +276,7 @@ class SlidersApp:
         layout: str = "side by side",
         seed: int = 0,
         allow_origins: Sequence[str] = (),
+        exact: bool | None = None,
     ):
         if not bundles:
             raise InputError("no bundle given; pass one or more bundle folders")
@@ -186,7 +285,7 @@ class SlidersApp:
         self.host, self.port = host, int(port)
         self.names = unique_names(bundles)
         self.sessions: dict[str, SliderSession] = {
-            name: SliderSession(b, pose=pose, seed=seed + i, name=name)
+            name: SliderSession(b, pose=pose, seed=seed + i, name=name, exact=exact)
             for i, (name, b) in enumerate(zip(self.names, bundles, strict=True))
         }
         self.save_dir = Path(save_dir).expanduser().absolute()
@@ -197,6 +296,12 @@ class SlidersApp:
         self._local = threading.local()
         self.errors: list[str] = []  # messages shown in the page (e.g. an unreadable photo)
         self._offsets = self._placements()
+        # the exact bodies' thread: bundle name -> when its solve was last asked for
+        self._wanted: dict[str, float] = {}
+        self._solving: str | None = None
+        self._wake = threading.Condition()
+        self._stopping = False
+        self._solver: threading.Thread | None = None
 
     # -- lifecycle -----------------------------------------------------------------------
     @property
@@ -225,9 +330,21 @@ class SlidersApp:
         self.server = server
         self._build_scene()
         self._build_gui()
+        self._stopping = False
+        if any(s.exact for s in self.sessions.values()):
+            self._solver = threading.Thread(target=self._solve_loop, name="semantify-exact-bodies", daemon=True)
+            self._solver.start()
+            for name in self.names:
+                self._want_exact(name)
         return self
 
     def stop(self) -> None:
+        with self._wake:
+            self._stopping = True
+            self._wake.notify_all()
+        if self._solver is not None:
+            self._solver.join()
+            self._solver = None
         if self.server is not None:
             with _quiet_stdout():
                 self.server.stop()
@@ -256,16 +373,27 @@ class SlidersApp:
         return bundle
 
     def state(self) -> dict[str, dict[str, Any]]:
-        """Per bundle: the descriptor values, coefficients, pose and vertices (copies)."""
+        """Per bundle: the descriptor values (as the sliders show them), the values the body is
+        made from, coefficients, pose, vertices, what the body measures (once exact, else None)
+        and the page's line about a value out of reach (None when all are in reach)."""
         return {
             name: {
                 "values": dict(s.values),
+                "body_values": dict(s.body_values),
                 "coefficients": s.coefficients.copy(),
                 "pose": s.pose,
                 "vertices": s.vertices.copy(),
+                "measured": None if s.measured is None else dict(s.measured),
+                "notice": s.notice,
             }
             for name, s in self.sessions.items()
         }
+
+    def wait_until_settled(self, timeout: float = 120.0) -> bool:
+        """Block until no exact body is being solved or waits to be (False if ``timeout`` passed first)."""
+        with self._wake:
+            return self._wake.wait_for(lambda: self._solving is None and (not self._wanted or self._solver is None),
+                                       timeout=timeout)
 
     def mesh_vertices(self, bundle: str | None = None) -> np.ndarray:
         """The vertices the server holds for the bundle's mesh (what browsers are sent)."""
@@ -280,11 +408,13 @@ class SlidersApp:
         session = self.sessions[name]
         session.check_name(descriptor)
         value = session.clamp(descriptor, value)
-        handle = self._controls[name].sliders.get(descriptor)
+        c = self._controls[name]
+        handle = c.sliders.get(descriptor)
         if handle is None:  # not started: update the state only
             session.set_value(descriptor, value)
             return
         handle.value = value
+        self._settle(name)
 
     def set_raw(self, coefficient: str | int, value: float, bundle: str | None = None) -> None:
         """Move a raw-coefficient slider as a user would."""
@@ -297,6 +427,7 @@ class SlidersApp:
             return
         lo, hi = c.raw[index].min, c.raw[index].max
         c.raw[index].value = float(min(max(value, lo), hi))
+        self._settle(name)
 
     # -- scene ---------------------------------------------------------------------------
     def _placements(self) -> dict[str, np.ndarray]:
@@ -358,8 +489,11 @@ class SlidersApp:
 
         gui = self.server.gui
         gui.configure_theme(control_width="large")
+        gui.add_html(REACH_STYLE)
         gui.add_markdown(
             "**Semantify**: each slider is a word; move it to make the shape more or less so. "
+            f"<span style=\"color: {REACH_COLOR}\">Orange</span> on a track: values the model cannot make "
+            "with the other sliders where they are. "
             "*Raw coefficients* shows the model's own axes (the baseline)."
         )
         self._shown = self.names[0]
@@ -390,13 +524,17 @@ class SlidersApp:
                         lo, hi = s.ranges[d]
                         unit = s.units.get(d)
                         shown = f" {pretty_unit(unit)}" if unit else ""
-                        handle = gui.add_slider(slider_label(d, unit), min=lo, max=hi, step=_nice_step(lo, hi),
-                                                initial_value=s.values[d],
-                                                hint=f"{d}{' in ' + pretty_unit(unit) if unit else ''}: "
-                                                     f"{lo:.4g} .. {hi:.4g}{shown}")
+                        step = _nice_step(lo, hi)
+                        marks = reach_marks(lo, hi, s.reach[d], box_precision(lo, hi, step))
+                        c.hints[d] = f"{d}{' in ' + pretty_unit(unit) if unit else ''}: {lo:.4g} .. {hi:.4g}{shown}"
+                        handle = gui.add_slider(slider_label(d, unit), min=lo, max=hi, step=step,
+                                                initial_value=s.values[d], marks=marks,
+                                                hint=self._reach_hint(name, d))
                         handle.precision = box_precision(lo, hi, handle.step)
-                        handle.on_update(lambda _e, n=name: self._changed(n, "values"))
+                        handle.on_update(lambda _e, n=name, d=d: self._changed(n, "values", moved=d))
                         c.sliders[d] = handle
+                        c.marks[d] = marks
+                    c.reach_note = gui.add_markdown(reach_notice(s.notice))
                     buttons = gui.add_button_group("", ["reset", "random"])
                     buttons.on_click(lambda e, n=name: self._button(n, e.target.value))
                 with tabs.add_tab("raw coefficients"):
@@ -426,37 +564,110 @@ class SlidersApp:
     def _quiet(self) -> bool:
         return getattr(self._local, "quiet", False)
 
-    def _changed(self, name: str, source: str) -> None:
+    def _changed(self, name: str, source: str, moved: str | None = None) -> None:
         """A slider moved. Coalesce: whoever holds the lock processes the latest values."""
         if self._quiet:
             return
         c = self._controls[name]
+        if moved is not None:
+            c.moved = moved
         c.pending = source
+        self._drain(name)
+
+    def _drain(self, name: str) -> None:
+        """Process the pending move unless another thread holds the lock (it processes it then:
+        each holder looks again after it lets go)."""
+        c = self._controls[name]
         while c.pending is not None:
             if not c.lock.acquire(blocking=False):
-                return  # the running update picks up the latest slider values
+                return  # the running update (or solve, which stops for it) picks up the latest values
             try:
-                while c.pending is not None:
-                    source, c.pending = c.pending, None
-                    try:
-                        self._apply(name, source)
-                    except Exception as exc:  # noqa: BLE001 - shown in the page, the app keeps running
-                        self._report(name, exc)
+                self._apply_pending(name)
             finally:
                 c.lock.release()
+
+    def _settle(self, name: str) -> None:
+        """Wait until the moves sent so far are shown (for scripted moves: they return after it)."""
+        c = self._controls[name]
+        with c.held():
+            self._apply_pending(name)
+        self._drain(name)  # a move that came while it held the lock
+
+    def _apply_pending(self, name: str) -> None:
+        """Under the lock: apply the latest move, again while more arrive meanwhile."""
+        c = self._controls[name]
+        while c.pending is not None:
+            source, c.pending = c.pending, None
+            try:
+                self._apply(name, source)
+            except Exception as exc:  # noqa: BLE001 - shown in the page, the app keeps running
+                self._report(name, exc)
 
     def _apply(self, name: str, source: str) -> None:
         s, c = self.sessions[name], self._controls[name]
         t0 = time.perf_counter()
         if source == "values":
-            s.set_values({d: float(h.value) for d, h in c.sliders.items()})
+            s.set_values({d: float(h.value) for d, h in c.sliders.items()}, moved=c.moved)
         else:
             s.set_coefficients([float(h.value) for h in c.raw], fit=True)
         self._push(name, sync="raw" if source == "values" else "values")
         c.last_update_ms = (time.perf_counter() - t0) * 1000
+        self._want_exact(name)
+
+    # -- exact bodies (a background thread) ----------------------------------------------
+    def _want_exact(self, name: str) -> None:
+        """Ask for the exact body of the bundle's current values (solved once the sliders rest)."""
+        if self._solver is None or not self.sessions[name].exact:
+            return
+        with self._wake:
+            self._wanted[name] = time.monotonic()
+            self._wake.notify_all()
+
+    def _solve_loop(self) -> None:
+        while True:
+            with self._wake:
+                while not self._stopping:
+                    due = {n: t + SETTLE_S - time.monotonic() for n, t in self._wanted.items()}
+                    ready = [n for n, left in due.items() if left <= 0]
+                    if ready:
+                        break
+                    self._wake.wait(min(due.values()) if due else None)
+                if self._stopping:
+                    return
+                name = ready[0]
+                del self._wanted[name]
+                self._solving = name
+            try:
+                self._solve(name)
+            except Exception as exc:  # noqa: BLE001 - shown in the page, the thread serves on
+                self._report(name, exc)
+            finally:
+                with self._wake:
+                    self._solving = None
+                    self._wake.notify_all()
+
+    def _solve(self, name: str) -> None:
+        """Solve the bundle's exact body under its lock, stopping for any move or button."""
+        s, c = self.sessions[name], self._controls[name]
+        s.prepare_exact()  # the scorer is built outside the lock: seconds, the first time
+        with c.lock:
+            request = s.exact_request()
+            found = None
+            if request is not None and not c.must_yield():  # else a move or a button came first
+                found = s.solve_exact(request, stop=lambda: c.must_yield() or self._stopping)
+            if c.must_yield() or self._stopping:
+                found = None  # stopped early: asked again once the sliders rest
+            if s.show_exact(found):
+                self._push(name, sync="raw")
+            elif s.exact_error is not None:
+                self._push(name, sync="none")  # the status says why the mapper's body stays
+        self._drain(name)
+        if s.exact_request() is not None:  # stopped early (or a newer state came): solve it once at rest
+            self._want_exact(name)
 
     def _push(self, name: str, sync: str = "both") -> None:
-        """Send the session's vertices to the mesh and show its values on the other sliders."""
+        """Send the session's vertices to the mesh, show its values on the other sliders, what
+        each track can reach, and the lines under the sliders."""
         s, c = self.sessions[name], self._controls[name]
         if c.mesh is not None:
             c.mesh.vertices = s.vertices
@@ -470,20 +681,56 @@ class SlidersApp:
                     h.value = float(min(max(s.coefficients[i], h.min), h.max))
         finally:
             self._local.quiet = False
+        self._show_reach(name)
         if c.status is not None:
-            note = f"fit to the raw mesh: {s.fit_error_mm:.1f} mm" if s.fit_error_mm is not None else ""
-            c.status.content = page_text(note)
+            c.status.content = page_text(self._status_line(s))
+
+    def _status_line(self, s: SliderSession) -> str:
+        if s.fit_error_mm is not None:
+            return f"fit to the raw mesh: {s.fit_error_mm:.1f} mm"
+        if s.measured is not None:
+            return "the body measures " + ", ".join(
+                f"{d} {v:.4g}{' ' + pretty_unit(s.units[d]) if s.units.get(d) else ''}" for d, v in s.measured.items())
+        if s.exact_error is not None:
+            return f"the mapper's body is shown (exact bodies are off: {s.exact_error})"
+        return ""
+
+    def _reach_hint(self, name: str, descriptor: str) -> str:
+        s, c = self.sessions[name], self._controls[name]
+        lo, hi = s.reach[descriptor]
+        if (lo, hi) == tuple(s.ranges[descriptor]):
+            return c.hints[descriptor]
+        unit = s.units.get(descriptor)
+        return f"{c.hints[descriptor]}; reachable with the others where they are: {lo:.4g} .. {hi:.4g}" + (
+            f" {pretty_unit(unit)}" if unit else "")
+
+    def _show_reach(self, name: str) -> None:
+        """Each descriptor slider's marks and hint for the part it can reach now; the line for a
+        value out of reach. Only what changed is sent."""
+        s, c = self.sessions[name], self._controls[name]
+        for d, h in c.sliders.items():
+            marks = reach_marks(h.min, h.max, s.reach[d], h.precision)
+            if marks != c.marks.get(d):
+                set_slider_marks(h, marks)
+                c.marks[d] = marks
+                h.hint = self._reach_hint(name, d)
+        if c.reach_note is not None:
+            note = reach_notice(s.notice)
+            if c.reach_note.content != note:
+                c.reach_note.content = note
 
     def _locked(self, name: str, action: Callable[[], Any]) -> bool:
         """Run a button's action under the bundle's lock; an error is shown in the page."""
         c = self._controls[name]
-        with c.lock:
+        with c.held():
             try:
                 action()
             except Exception as exc:  # noqa: BLE001 - shown in the page, the app keeps running
                 self._report(name, exc)
                 return False
             self._push(name)
+        self._drain(name)  # a move that came while the action held the lock
+        self._want_exact(name)
         return True
 
     def _report(self, name: str, exc: Exception) -> None:
@@ -556,12 +803,15 @@ def serve(
     torch_threads: int | None = 1,
     image: str | Path | None = None,
     allow_origins: Sequence[str] = (),
+    exact: bool | None = None,
 ) -> SlidersApp:
     """Load bundles and start the app (returns it running; call ``serve_forever()`` to block).
 
     :param image: start every bundle from this photo's zero-shot fit (CLIP bundles)
     :param allow_origins: pages of other origins that may use the sliders (``"*"``: any); by
         default only the server's own page may
+    :param exact: show the bodies that measure the values (``None``: where the bundle's scorer
+        measures meshes, e.g. ``measure``; ``False``: the mapper's bodies)
     :param torch_threads: torch's intra-op threads for this process; 1 is fastest for one
         slider's ``(1, K)`` forward pass (with 2+ threads on a busy machine an update can take
         20 ms instead of 1 ms). ``None`` leaves torch's setting alone.
@@ -574,7 +824,7 @@ def serve(
         torch.set_num_threads(int(torch_threads))
     bundles = [load_bundle(p, model_path=model_path) for p in bundle_paths]
     app = SlidersApp(bundles, host=host, port=port, pose=pose, save_dir=save_dir, layout=layout,
-                     allow_origins=allow_origins)
+                     allow_origins=allow_origins, exact=exact)
     if image is not None:  # before the server starts, so an unreadable photo leaves no server behind
         from semantify.apps.image_to_shape import load_image
 

@@ -51,6 +51,11 @@ def sliders_command(
         list[str] | None, typer.Option("--allow-origin", help="Let pages of this origin use the sliders too, e.g. "
                                        "http://lab:8080 (repeatable; * for any). Default: only the app's own page.")
     ] = None,
+    exact: Annotated[
+        bool | None, typer.Option("--exact/--no-exact", show_default=False,
+                                  help="After each move, show the body that measures the values (as export --exact), "
+                                       "not the mapper's. Default: for bundles whose scorer measures meshes (measure).")
+    ] = None,
 ) -> None:
     """Open the web sliders: one slider per descriptor, the mesh updates as you move them."""
     from semantify.apps.sliders import check_port_free, serve
@@ -67,7 +72,7 @@ def sliders_command(
     with status(f"starting the sliders for {', '.join(map(str, bundles))} (building the model)", logged=False):
         app = serve(bundles, host=host, port=port, model_path=model_path, pose=pose, save_dir=save_dir,
                     layout="one at a time" if one_at_a_time else "side by side", image=image,
-                    allow_origins=allow_origin or ())
+                    allow_origins=allow_origin or (), exact=exact)
     typer.echo(f"sliders for {', '.join(app.names)} at {app.url}  (Ctrl-C to stop)")
     app.serve_forever()
 
