@@ -264,6 +264,7 @@ def test_browser_marks_what_anny_cannot_reach_and_reports_a_request_outside_it(a
         assert app.state()[name]["body_values"]["volume"] == pytest.approx(anny.reachable(asked)["volume"][1])
         app.wait_until_settled()
         ActionChains(driver).move_to_element(driver.find_element(By.TAG_NAME, "canvas")).perform()  # no tooltip
+        driver.execute_script("document.activeElement.blur()")  # nor the focused thumb's label
         time.sleep(1.0)  # the last update reaches the page before the picture
         ARTIFACTS.mkdir(exist_ok=True)
         driver.save_screenshot(str(ARTIFACTS / "sliders-reach.png"))
