@@ -239,6 +239,9 @@ def random_pool(scores: Any, ranges: dict[str, tuple[float, float]], words: Sequ
 
 #: bodies sampled in the model's bounds and scored by the score model for the reachable ranges
 REACH_SAMPLES = 12_000
+#: consistency training draws its settings over the bodies the model makes (the reachable
+#: points), not uniformly over the slider box (docs/selection.md has the measurements)
+CONSISTENCY_REGION = True
 
 
 def reachable_points(scores: Any, surrogate: Any, sampler: Any, seed: int, count: int = REACH_SAMPLES) -> Any:
@@ -349,8 +352,10 @@ def run_training(
 
         mesh = MeshScorer.from_facts(model, dataset.space, dataset.scorer(), dataset.manifest)
         rescore = mesh.rescore(words, templates)
+        sampler = model.spaces[dataset.space].sampler
+        region = reachable_points(scores, surrogate, sampler, seed) if CONSISTENCY_REGION else None
         result, final = train_consistent(scores, dataset.coefficients, words, low, high, bounds, surrogate=surrogate,
-                                         rescore=rescore, seed=seed, **options)
+                                         rescore=rescore, region=region, seed=seed, **options)
         reach_points = reachable_points(scores, final or surrogate, model.spaces[dataset.space].sampler, seed)
     else:
         reach_points = None

@@ -5,13 +5,20 @@ descriptors correlate, the samples lie along a narrow band of the slider box, an
 moved with the others held leaves that band: there the network extrapolates, and the mesh it
 makes scores something else (on Anny, a smaller volume at the same girths made a larger body).
 
-The consistency loss asks, on settings drawn uniformly over the whole slider box, that the
-scores of the predicted coefficients equal the requested ones (errors in units of each
-slider's range)::
+The consistency loss asks, on slider settings, that the scores of the predicted coefficients
+equal the requested ones (errors in units of each slider's range)::
 
     loss = mse(regression on the samples)
-         + weight * mean(((score(mapper(s)) - s) / range) ** 2)        s ~ U(slider box)
+         + weight * mean(((score(mapper(s)) - s) / range) ** 2)        s ~ the reachable region
          + prior * mean(((mapper(s) - mean) / std) ** 2)
+
+The settings ``s`` are drawn over the bodies the model makes (:func:`draw_settings`: reachable
+points moved a little, and a share uniform over the box), not uniformly over the slider box:
+the box's corners hold bodies the model cannot make, and fitting them there cost accuracy
+where a user's bodies are (on Anny, from real samples, a height step moved height by half of
+what it asked; docs/selection.md has the measurements). The weight is large: the regression
+answer ``E[c | s]`` does not score ``s`` when scores are not linear in ``c``, so the regression
+term only chooses among the coefficients that score right.
 
 ``score`` is a :class:`~semantify.selection.surrogate.Surrogate` learnt from the dataset (coefficients ->
 scores) or any differentiable ``(B, D) -> (B, K)`` torch function, e.g. the model's vertices
@@ -31,17 +38,21 @@ from semantify.errors import InputError
 from semantify.progress import Progress, Status, Tally
 
 #: weight of the consistency term against the regression term
-WEIGHT = 20.0
+WEIGHT = 3000.0
 #: weight of the typicality prior (standardised coefficients, squared)
 PRIOR = 0.01
 #: slider settings drawn per training batch
 BOX_BATCH = 256
 #: rounds of scoring the mapper's meshes for real and learning the surrogate again
-ROUNDS = 2
+ROUNDS = 4
 #: slider settings whose meshes each round scores for real (at most; see :func:`round_size`)
 ROUND_SETTINGS = 256
 #: the fewest settings a round scores for real
 MIN_ROUND_SETTINGS = 32
+#: with a region, settings are its points moved by this much (share of each range, Gaussian)
+REGION_JITTER = 0.05
+#: with a region, this share of the settings is still drawn uniformly over the whole box
+BOX_SHARE = 0.25
 
 
 def round_size(samples: int) -> int:
@@ -61,21 +72,27 @@ def consistency_term(
     batch: int = BOX_BATCH,
     coef_mean: np.ndarray | None = None,
     coef_std: np.ndarray | None = None,
+    region: np.ndarray | None = None,
     seed: int = 0,
 ) -> Callable[[Any], Any]:
-    """``extra_loss(net)`` for :func:`semantify.mapping.mapper.train_mapper` (see the module docstring)."""
+    """``extra_loss(net)`` for :func:`semantify.mapping.mapper.train_mapper` (see the module
+    docstring); with ``region`` the settings come from :func:`draw_settings` instead of the box."""
     import torch
 
     lo = torch.as_tensor(np.asarray(low, np.float32))
     span = torch.clamp(torch.as_tensor(np.asarray(high, np.float32)) - lo, min=1e-12)
     mean = None if coef_mean is None else torch.as_tensor(np.asarray(coef_mean, np.float32))
     std = None if coef_std is None else torch.as_tensor(np.asarray(coef_std, np.float32))
+    points = None if region is None else torch.as_tensor(np.asarray(region, np.float32))
     gen = torch.Generator().manual_seed(int(seed) + 101)
     if not weight >= 0 or not prior >= 0 or batch < 1:
         raise InputError(f"consistency weight and prior must be >= 0 and the batch positive (got {weight}, {prior}, {batch})")
 
     def extra_loss(net):
-        s = lo + span * torch.rand(int(batch), lo.shape[0], generator=gen)
+        if points is None:
+            s = lo + span * torch.rand(int(batch), lo.shape[0], generator=gen)
+        else:
+            s = draw_settings_torch(points, lo, span, int(batch), gen)
         c = net(s)
         loss = weight * torch.mean(((score_fn(c) - s) / span) ** 2)
         if prior > 0 and mean is not None and std is not None:
@@ -83,6 +100,37 @@ def consistency_term(
         return loss
 
     return extra_loss
+
+
+def draw_settings(region: np.ndarray, low: np.ndarray, high: np.ndarray, count: int,
+                  rng: np.random.Generator) -> np.ndarray:
+    """``(count, K)`` slider settings over the part of the box the model can make: points of
+    ``region`` (scores of bodies it makes, inside the box) moved by :data:`REGION_JITTER` of
+    each range, and :data:`BOX_SHARE` of them uniform over the box (so the mapper stays sane
+    where a user asks for a body it cannot make)."""
+    low, high = np.asarray(low, np.float64), np.asarray(high, np.float64)
+    span = np.maximum(high - low, 1e-12)
+    box = int(round(BOX_SHARE * count))
+    near = region[rng.integers(0, len(region), count - box)] + REGION_JITTER * span * rng.standard_normal((count - box, len(span)))
+    return np.clip(np.concatenate([near, rng.uniform(low, high, size=(box, len(span)))]), low, high).astype(np.float32)
+
+
+def draw_settings_torch(points: Any, lo: Any, span: Any, count: int, gen: Any) -> Any:
+    """:func:`draw_settings` with torch tensors and generator (drawn each training step)."""
+    import torch
+
+    box = int(round(BOX_SHARE * count))
+    pick = torch.randint(0, points.shape[0], (count - box,), generator=gen)
+    near = points[pick] + REGION_JITTER * span * torch.randn(count - box, points.shape[1], generator=gen)
+    uniform = lo + span * torch.rand(box, points.shape[1], generator=gen)
+    return torch.minimum(torch.maximum(torch.cat([near, uniform]), lo), lo + span)
+
+
+def region_points(scores: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray | None:
+    """The rows of ``(N, K)`` scores inside the box ``[low, high]`` (None when none are)."""
+    s = np.asarray(scores, np.float64)
+    inside = s[np.all((s >= low) & (s <= high), axis=1)]
+    return inside if len(inside) else None
 
 
 def train_consistent(
@@ -101,6 +149,7 @@ def train_consistent(
     rescore: Callable[[np.ndarray], np.ndarray] | None = None,
     rounds: int = ROUNDS,
     round_settings: int | None = None,
+    region: np.ndarray | None = None,
     seed: int = 0,
     epochs: int = 50,
     progress: Progress | None = None,
@@ -117,6 +166,10 @@ def train_consistent(
     finds the places the surrogate is wrong), and training goes on. Returns the
     :class:`~semantify.mapping.mapper.TrainResult`, with the consistency settings (and the surrogate's
     error at the mapper's outputs, per round) in its settings, and the surrogate (or None).
+
+    With ``region`` (``(R, K)`` scores of bodies the model makes, e.g. the reachable points) the
+    settings of the loss and of the rounds are drawn over that region (:func:`draw_settings`)
+    rather than uniformly over the box, whose corners hold bodies the model cannot make.
     """
     import torch
 
@@ -134,9 +187,11 @@ def train_consistent(
     train_idx, _ = split_indices(len(s), val_fraction, seed)
     prior_args = {"coef_mean": c[train_idx].mean(0), "coef_std": safe_std(c[train_idx])}
 
+    region = None if region is None else region_points(region, np.asarray(low), np.asarray(high))
+
     def term(fn, round_: int):
         return consistency_term(fn, low, high, weight=weight, prior=prior, batch=box_batch, seed=seed + 1000 * round_,
-                                **prior_args)
+                                region=region, **prior_args)
 
     first = epochs if rounds == 0 else max(1, epochs // 2)
 
@@ -149,7 +204,10 @@ def train_consistent(
     seen_c, seen_s = [c], [s]
     done = first
     for round_ in range(1, rounds + 1):
-        settings = rng.uniform(low, high, size=(int(round_settings), len(span))).astype(np.float32)
+        if region is None:
+            settings = rng.uniform(low, high, size=(int(round_settings), len(span))).astype(np.float32)
+        else:
+            settings = draw_settings(region, low, high, int(round_settings), rng)
         predicted = result.mapper.predict(settings)
         measured = np.asarray(rescore(predicted), np.float32)
         before = np.abs(surrogate.predict(predicted) - measured) / span
@@ -181,6 +239,8 @@ def train_consistent(
         "prior": float(prior),
         "box_batch": int(box_batch),
         "box": {"low": [float(v) for v in low], "high": [float(v) for v in high]},
+        "settings_drawn": "box" if region is None else {"region_points": int(len(region)), "jitter": REGION_JITTER,
+                                                         "box_share": BOX_SHARE},
         "score_model": "given" if given else "surrogate",
         "surrogate_holdout_error": dict(surrogate.holdout_error) if surrogate is not None else None,
         "rescoring_rounds": rounds_report,
