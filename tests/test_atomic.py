@@ -51,9 +51,9 @@ def test_a_resumed_dataset_removes_what_a_killed_run_left(tmp_path):
     from semantify.data.generate import generate
 
     out = tmp_path / "ds"
-    generate(out, model="toy", scorer="measure", samples=20, views="front")
+    generate(out, model="toy", scorer="measure", samples=20, views="front", size=32)
     left = [temp_path(out / "shard-00001.npz"), temp_path(out / "contact_sheet.png")]
     for p in left:
         p.write_bytes(b"half")
-    again = generate(out, model="toy", scorer="measure", samples=20, views="front")
+    again = generate(out, model="toy", scorer="measure", samples=20, views="front", size=32)
     assert again.num_samples == 20 and not any(p.exists() for p in left)

@@ -51,8 +51,8 @@ def extent_site(tmp_path_factory):
 @pytest.fixture(scope="module")
 def extent_run(extent_site, tmp_path_factory):
     root = tmp_path_factory.mktemp("extent")
-    gen = run_cli("generate", "--plugin", "toy", "--scorer", "extent", "--samples", "300",
-                  "--out", root / "dataset", path=extent_site)
+    gen = run_cli("generate", "--plugin", "toy", "--scorer", "extent", "--samples", "300", "--size", "32",
+                  "--out", root / "dataset", path=extent_site)  # meshes are scored: the contact sheet is drawn small
     assert gen.returncode == 0, gen.stderr
     train = run_cli("train", root / "dataset", "--descriptors", "height,width", "--epochs", "30", "--batch-size",
                     "64", "--lr", "0.003", "--out", root / "bundle", path=extent_site)
@@ -115,11 +115,11 @@ def test_a_dataset_written_before_capabilities_resumes_and_reports_them(tmp_path
     from semantify.data.dataset import open_dataset
     from semantify.data.generate import generate
 
-    first = generate(tmp_path / "ds", model="toy", scorer="measure", samples=40, views="front")
+    first = generate(tmp_path / "ds", model="toy", scorer="measure", samples=40, views="front", size=32)
     manifest = dict(first.manifest)
     assert manifest["capabilities"] == {"scorer": {"needs_images": False}, "renderer": None}
     del manifest["capabilities"]
     (tmp_path / "ds" / "manifest.json").write_text(json.dumps(manifest))
     assert open_dataset(tmp_path / "ds").capabilities["scorer"] == {"needs_images": False}
-    again = generate(tmp_path / "ds", model="toy", scorer="measure", samples=40, views="front")  # resumes
+    again = generate(tmp_path / "ds", model="toy", scorer="measure", samples=40, views="front", size=32)  # resumes
     assert again.num_samples == 40

@@ -366,13 +366,6 @@ def test_a_file_that_is_not_clip_says_so(tiny_clip, tmp_path):
 
 
 def test_clip_check_errors_name_its_weights_argument_not_generates_flag(tmp_path):
-    import subprocess
-    import sys
-
     missing = tmp_path / "ViT-B-32.pt"
-    result = subprocess.run([sys.executable, "-m", "semantify", "clip", "check", str(missing)], capture_output=True,
-                            text=True, timeout=120)
-    assert result.returncode == 2
-    line = result.stderr.strip()
-    assert line.startswith("error: ") and f"{missing} does not exist" in line and "\n" not in line
+    line = one_line_error(run_cli("clip", "check", missing), f"{missing} does not exist")
     assert "as WEIGHTS" in line and "--clip-weights" not in line  # clip check takes the path as its argument

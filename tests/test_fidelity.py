@@ -67,7 +67,7 @@ def toy_run(tmp_path_factory):
     from semantify.pipeline import default_descriptor_set, run_selection, run_training
 
     root = tmp_path_factory.mktemp("toy-fidelity")
-    ds = generate(root / "dataset", model="toy", scorer="measure", samples=1200, seed=0)
+    ds = generate(root / "dataset", model="toy", scorer="measure", samples=1200, seed=0, size=32)  # a small contact sheet
     selection = run_selection(ds, default_descriptor_set(ds), use_wordnet=False, k_range="2..4")
     path, _ = run_training(ds, selection.selected, root / "bundle", selection=selection, epochs=40,
                            batch_size=128, lr=2e-3, hidden=(128, 128))

@@ -24,8 +24,16 @@ from tests.fixtures.cli import one_line_error, run_cli
 
 @pytest.fixture(scope="module")
 def toy_measure(tmp_path_factory):
-    """2,000 toy-model samples scored with mesh measurements (no rendering needed)."""
-    return generate(tmp_path_factory.mktemp("data") / "toy", model="toy", scorer="measure", samples=2000, seed=0)
+    """2,000 toy-model samples scored with mesh measurements (no rendering needed; the contact
+    sheet is drawn small)."""
+    return generate(tmp_path_factory.mktemp("data") / "toy", model="toy", scorer="measure", samples=2000, seed=0,
+                    size=32)
+
+
+@pytest.fixture(scope="module")
+def toy_selection(toy_measure):
+    """The default selection on them (no WordNet), which the tests below read."""
+    return run_selection(toy_measure, default_descriptor_set(toy_measure), use_wordnet=False, k_range="2..5")
 
 
 def fake_dataset(model, options=None, space="shape", vocabulary=None):
@@ -55,8 +63,8 @@ def test_a_descriptor_missing_from_the_vocabulary_is_a_clear_error(toy_measure):
     assert check_vocabulary(toy_measure, ["Waist_Girth"]) == ["waist girth"]
 
 
-def test_selection_on_toy_measures_drops_the_flat_head_and_keeps_height(toy_measure):
-    result = run_selection(toy_measure, default_descriptor_set(toy_measure), use_wordnet=False, k_range="2..5")
+def test_selection_on_toy_measures_drops_the_flat_head_and_keeps_height(toy_selection):
+    result = toy_selection
     reasons = {c["descriptor"]: c["reason"] for c in result.report["candidates"]}
     assert reasons["head girth"].startswith("flat")  # the shape space does not move the head
     assert "height" in result.selected
@@ -104,8 +112,8 @@ def test_fewer_samples_than_clusters_is_a_clear_error(tmp_path):
         run_selection(ds, default_descriptor_set(ds), use_wordnet=False)
 
 
-def test_selection_report_can_be_the_descriptor_list_for_training(toy_measure, tmp_path):
-    result = run_selection(toy_measure, default_descriptor_set(toy_measure), use_wordnet=False, num_descriptors=3)
+def test_selection_report_can_be_the_descriptor_list_for_training(toy_measure, toy_selection, tmp_path):
+    result = toy_selection
     files = result.write(tmp_path / "sel")
     dset = resolve_descriptors(toy_measure, str(files["selection.json"]))
     assert list(dset.descriptors) == result.selected
@@ -125,8 +133,8 @@ def test_cli_select_writes_the_report_and_plots(toy_measure, tmp_path):
 
 def test_cli_fit_model_then_rerun_with_other_descriptors_reuses_the_dataset(tmp_path):
     out = tmp_path / "run"
-    common = ("fit-model", "--plugin", "toy", "--scorer", "measure", "--samples", "150", "--epochs", "10",
-              "--k-range", "2..4", "--no-wordnet", "--out", out)
+    common = ("fit-model", "--plugin", "toy", "--scorer", "measure", "--samples", "150", "--size", "32",
+              "--epochs", "10", "--k-range", "2..4", "--no-wordnet", "--out", out)
     r = run_cli(*common)
     assert r.returncode == 0, r.stderr
     assert "per-vertex error" in r.stdout and "mm" in r.stdout
@@ -135,7 +143,7 @@ def test_cli_fit_model_then_rerun_with_other_descriptors_reuses_the_dataset(tmp_
     shards = {p.name: p.stat().st_mtime_ns for p in (out / "dataset").glob("shard-*.npz")}
 
     again = run_cli(*common, "--descriptors", "height,waist girth", "--num-descriptors", "2", "--overwrite",
-                    "--no-consistency")  # what is tested is the reuse: the quicker training
+                    "--selection", "paper", "--no-consistency")  # what is tested is the reuse: the quicker selection and training
     assert again.returncode == 0, again.stderr
     assert {p.name: p.stat().st_mtime_ns for p in (out / "dataset").glob("shard-*.npz")} == shards
     rebuilt = load_bundle(out / "bundle")

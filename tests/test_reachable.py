@@ -6,18 +6,13 @@ measures and Anny's population option."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 from semantify.errors import BundleError, InputError
 from semantify.mapping.bundle import FORMAT_VERSION, load_bundle
-
-
-def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "semantify", *args], capture_output=True, text=True, timeout=300)
+from tests.fixtures.cli import run_cli
 
 
 def test_ratios_are_scored_from_the_measures_and_do_not_follow_size(toy_model):

@@ -28,7 +28,8 @@ def ok(result):
 @pytest.fixture(scope="module")
 def anny_dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("anny") / "dataset"
-    r = ok(run_cli("generate", "--plugin", "anny", "--scorer", "measure", "--samples", "60", "--out", out))
+    r = ok(run_cli("generate", "--plugin", "anny", "--scorer", "measure", "--samples", "60", "--size", "32",
+                   "--out", out))  # measured, not rendered: the contact sheet is drawn small
     assert "60" in r.stdout + r.stderr
     return out
 
@@ -85,7 +86,7 @@ def test_train_writes_a_bounded_bundle_with_units_and_real_random_bodies(anny_bu
 
 def test_fit_model_on_anny_reuses_a_dataset_and_writes_a_bundle(anny_dataset, tmp_path):
     shutil.copytree(anny_dataset, tmp_path / "run" / "dataset")
-    r = ok(run_cli("fit-model", "--plugin", "anny", "--scorer", "measure", "--samples", "60", "--epochs", "3",
+    r = ok(run_cli("fit-model", "--plugin", "anny", "--scorer", "measure", "--samples", "60", "--size", "32", "--epochs", "3",
                    "--hidden", "32,32", "--k-range", "2..3", "--no-wordnet", "--selection", "paper",
                    "--no-consistency", "--out", tmp_path / "run"))
     assert "selected (" in r.stdout and "done in" in r.stdout
@@ -141,7 +142,7 @@ def test_image_to_shape_on_an_anny_clip_bundle(tiny_clip, tmp_path):
     ok(run_cli("fit-model", "--plugin", "anny", "--scorer", "clip", "--clip-model", tiny_clip.model,
                "--clip-weights", tiny_clip.weights, "--samples", "24", "--views", "front", "--size",
                tiny_clip.image_size, "--k-range", "2..3", "--num-descriptors", "2", "--epochs", "2",
-               "--hidden", "32,32", "--no-wordnet", "--out", run))
+               "--hidden", "32,32", "--no-wordnet", "--no-consistency", "--out", run))  # what is tested is reading a photo
     bundle = semantify.load_bundle(run / "bundle")
     image = render_meshes(bundle.model, bundle.vertices()[None], ("front",), size=96)[0, 0]
     from PIL import Image

@@ -81,7 +81,9 @@ def test_fit_model_reaches_smal_constructor_options_from_the_cli(tmp_path):
     out = tmp_path / "run"
     r = run_cli("fit-model", "--plugin", "smal", "--model-path", tmp_path / "files", "--model-option", "family=dog",
                  "--model-option", "num_betas=20", "--scorer", "measure", "--samples", "120", "--views", "front",
-                 "--descriptors", "height,volume,chest girth", "--epochs", "3", "--out", out)
+                 "--descriptors", "height,volume,chest girth", "--epochs", "3", "--out", out,
+                 # what is tested is the options' way to the model: the quickest dataset, selection and training
+                 "--size", "32", "--no-wordnet", "--selection", "paper", "--no-consistency")
     assert r.returncode == 0, r.stderr
     manifest = json.loads((out / "dataset" / "manifest.json").read_text())
     assert manifest["model"]["options"] == {"num_betas": 20, "sampler": "normal", "family": "dog"}
