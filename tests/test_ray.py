@@ -1,6 +1,7 @@
 """Generation on Ray: the same files as a local run, retries, resuming, worker errors, the CLI.
 
-Every test shares one local Ray instance (``ray_cluster``: 2 CPUs, no GPU); runs are small.
+Every test shares one local Ray instance (``ray_cluster``: 2 CPUs, no GPU); runs are small, and
+those whose point is not several workers start one (each worker imports torch, CLIP, the model).
 """
 
 from __future__ import annotations
@@ -112,8 +113,8 @@ def test_a_killed_worker_is_retried_to_the_same_files(ray_cluster, toy_model, cl
             os.kill(pids[0], signal.SIGKILL)
             killed.append(pids[0])
 
-    generate_dataset(tmp_path / "ray", toy_model, scorer=clip, save_images=True, engine=ray_engine(),
-                     progress=kill_a_worker, **SMALL)
+    generate_dataset(tmp_path / "ray", toy_model, scorer=clip, save_images=True, engine=ray_engine(workers=1),
+                     progress=kill_a_worker, **SMALL)  # the only worker: the run goes on only if it is restarted
     assert killed and wait_until(lambda: killed[0] not in worker_pids())
     assert folder_files(tmp_path / "ray") == folder_files(local_run)
 
@@ -129,12 +130,13 @@ def test_an_interrupted_driver_resumes_to_the_same_files(ray_cluster, toy_model,
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        generate_dataset(out, toy_model, scorer=clip, save_images=True, engine=ray_engine(), progress=interrupt, **SMALL)
+        generate_dataset(out, toy_model, scorer=clip, save_images=True, engine=ray_engine(workers=1), progress=interrupt,
+                         **SMALL)
     written = open_dataset(out)
     assert 0 < written.num_samples < 20 and not list(out.glob(".*tmp*"))
     assert wait_until(lambda: not worker_pids()), "the interrupted run's workers are stopped"
     seen = []
-    generate_dataset(out, toy_model, scorer=clip, save_images=True, engine=ray_engine(),
+    generate_dataset(out, toy_model, scorer=clip, save_images=True, engine=ray_engine(workers=1),
                      progress=lambda d, t: seen.append(d), **SMALL)
     assert seen[0] == written.num_samples, "the resumed run starts after the finished shards"
     assert folder_files(out) == folder_files(local_run)
@@ -151,7 +153,7 @@ def test_a_worker_that_cannot_load_the_model_stops_the_run_with_its_error(ray_cl
     (tmp_path / "elsewhere").mkdir()
     with pytest.raises(EngineError) as err:
         generate_dataset(tmp_path / "ds", flame, scorer="measure", renderer=None, samples=8, size=32,
-                         model_path=str(tmp_path / "elsewhere"), engine=ray_engine())
+                         model_path=str(tmp_path / "elsewhere"), engine=ray_engine(workers=1))
     message = str(err.value)
     assert "Ray worker" in message and "cannot start" in message and "generic_model.pkl" in message
     assert len(message.splitlines()) == 1
@@ -169,7 +171,7 @@ def test_a_worker_that_cannot_load_the_model_stops_the_run_with_its_error(ray_cl
     request.getfixturevalue("fresh_plugins").register(Plugin(), "local-only")
     with pytest.raises(EngineError, match=r"cannot start: unknown model 'local-only'.*every Ray node needs"):
         generate_dataset(tmp_path / "ds2", semantify.get_model("local-only"), scorer="measure", renderer=None,
-                         samples=4, size=32, engine=ray_engine())
+                         samples=4, size=32, engine=ray_engine(workers=1))
 
 
 def run_process(*args):
@@ -186,7 +188,7 @@ def test_anny_on_ray_writes_the_files_of_a_local_run(ray_cluster, anny_model, tm
     anny = anny_model
     settings = {"scorer": "measure", "renderer": None, "samples": 30, "size": 32, "batch_size": 8}
     generate_dataset(tmp_path / "local", anny, **settings)
-    generate_dataset(tmp_path / "ray", anny, engine=ray_engine(), **settings)
+    generate_dataset(tmp_path / "ray", anny, engine=ray_engine(workers=1), **settings)
     assert folder_files(tmp_path / "ray") == folder_files(tmp_path / "local")
 
 
@@ -218,7 +220,7 @@ def test_without_ray_every_other_command_works_and_ray_says_how_to_install(tmp_p
     assert not (tmp_path / "ray").exists()
     ok = run_cli(*common, "--out", tmp_path / "local")
     assert ok.returncode == 0, ok.stderr
-    sel = run_cli("select", tmp_path / "local", "--k-range", "2..3", "--no-wordnet")
+    sel = run_cli("select", tmp_path / "local", "--k-range", "2..3", "--no-wordnet", "--selection", "paper")
     assert sel.returncode == 0, sel.stderr
     assert "--engine" in run_cli("generate", "--help").stdout
 
