@@ -202,7 +202,8 @@ def test_cli_discover_writes_a_descriptor_set_that_train_uses(clip_app_bundle, t
     assert spreads == sorted(spreads, reverse=True) and len(spreads) == 17
     bundle = tmp_path / "bundle"
     trained = run_cli("train", str(clip_app_bundle.dataset), "--descriptors", str(out / "descriptors.json"),
-                      "--out", str(bundle), "--epochs", "2", "--hidden", "16")
+                      "--out", str(bundle), "--epochs", "2", "--hidden", "16",
+                      "--no-consistency")  # what is tested is the descriptor list: no rendering rounds
     assert trained.returncode == 0, trained.stderr
     assert json.loads((bundle / "mapper.json").read_text())["descriptors"] == found["descriptors"]
 
