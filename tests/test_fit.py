@@ -123,7 +123,7 @@ def test_selection_report_can_be_the_descriptor_list_for_training(toy_measure, t
 def test_cli_select_writes_the_report_and_plots(toy_measure, tmp_path):
     out = tmp_path / "sel"
     r = run_cli("select", toy_measure.path, "--num-descriptors", "3", "--include", "width", "--k-range", "2..4",
-                "--out", out)
+                "--selection", "paper", "--out", out)  # the controllable pick: the tests above, and Anny's `select`
     assert r.returncode == 0, r.stderr
     report = json.loads((out / "selection.json").read_text())
     assert len(report["selected"]) == 3 and "width" in report["selected"]
