@@ -54,6 +54,7 @@ FIRST = (
 )
 
 
+@pytest.hookimpl(optionalhook=True)  # an xdist hook: no error where xdist is not loaded
 def pytest_xdist_auto_num_workers(config):
     """``-n auto``: one worker per core this process may use, at most :data:`MAX_WORKERS`."""
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
@@ -72,6 +73,8 @@ def pytest_collection_modifyitems(config, items):
     """Mark each test with its group (one already marked keeps its own); in an xdist worker, put
     the :data:`FIRST` groups first, each in its collection order (every worker collects the
     same). A run in one process keeps pytest's order."""
+    if not config.pluginmanager.hasplugin("xdist"):  # -p no:xdist: no groups to mark
+        return
     for item in items:
         if item.get_closest_marker("xdist_group") is None:
             item.add_marker(pytest.mark.xdist_group(xdist_group_of(item)))
