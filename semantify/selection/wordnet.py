@@ -26,6 +26,8 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
+from semantify.errors import SelectionError
+
 #: WordNet 3.0 lexicographer files (lexnames(5WN)): number, name, syntactic category
 LEXNAMES = (
     "adj.all", "adj.pert", "adv.all", "noun.Tops", "noun.act", "noun.animal", "noun.artifact",
@@ -96,6 +98,102 @@ def shadow_dir(source: Path, cache: Path | None = None) -> Path:
     return target
 
 
+class LemmaIndex(dict):
+    """nltk's ``lemma -> {pos: synset offsets}`` map, each lemma parsed from its index line on
+    first use: nltk parses all 147,000 lines of the four index files when its reader opens (about
+    4 s), where a selection looks up a few hundred words. The lines are read as nltk reads them
+    (same fields, same order of parts of speech, satellites split off the adjectives), so the
+    synsets found are nltk's; a look-up of a lemma WordNet lacks adds an empty entry, as nltk's
+    ``defaultdict`` does. Listing every lemma (``all_lemma_names``) parses them all."""
+
+    def __init__(self, lines: dict[str, dict[str, str]], satellites: set[int]):
+        super().__init__()
+        self._lines = lines  # index file suffix -> {lemma: its line}, in nltk's file order
+        self._satellites = satellites
+        self._complete = False
+
+    def _parse(self, lemma: str) -> dict[str, list[int]]:
+        entry: dict[str, list[int]] = {}
+        for suffix, lines in self._lines.items():
+            line = lines.get(lemma)
+            if line is None:
+                continue
+            try:
+                fields = line.split()
+                pos, count, pointers = fields[1], int(fields[2]), int(fields[3])
+                senses = int(fields[4 + pointers])
+                offsets = [int(x) for x in fields[6 + pointers : 6 + pointers + count]]
+                if count < 1 or senses != count or len(offsets) != count:
+                    raise ValueError(line)
+            except (IndexError, ValueError):
+                raise SelectionError(f"WordNet's index.{suffix} has a damaged line for {lemma!r}; reinstall the "
+                                     "WordNet database or pass --no-wordnet") from None
+            entry[pos] = offsets
+            if pos == "a":  # index.adj says "a" for satellites too: nltk lists them apart as "s"
+                entry["s"] = [o for o in offsets if o in self._satellites]
+        return entry
+
+    def __missing__(self, lemma: str) -> dict[str, list[int]]:
+        entry = self._parse(lemma)
+        self[lemma] = entry
+        return entry
+
+    def __contains__(self, lemma: object) -> bool:
+        if dict.__contains__(self, lemma):
+            return True
+        if self._complete or not isinstance(lemma, str) or not any(lemma in lines for lines in self._lines.values()):
+            return False
+        self[lemma] = self._parse(lemma)
+        return True
+
+    def _fill(self) -> None:
+        if not self._complete:
+            for lines in self._lines.values():
+                for lemma in lines:
+                    if not dict.__contains__(self, lemma):
+                        self[lemma] = self._parse(lemma)
+            self._complete = True
+
+    def __iter__(self):
+        self._fill()
+        return dict.__iter__(self)
+
+    def __len__(self) -> int:
+        self._fill()
+        return dict.__len__(self)
+
+    def keys(self):
+        self._fill()
+        return dict.keys(self)
+
+    def items(self):
+        self._fill()
+        return dict.items(self)
+
+    def values(self):
+        self._fill()
+        return dict.values(self)
+
+
+def _index_lines(path: Path) -> dict[str, str]:
+    """``{lemma: line}`` of a WordNet index file (its licence lines start with a space)."""
+    text = path.read_text(encoding="utf8")
+    return {line.split(None, 1)[0]: line for line in text.splitlines() if line.strip() and not line.startswith(" ")}
+
+
+def _satellite_offsets(path: Path) -> set[int]:
+    """The offsets of adjective satellite synsets in ``data.adj`` (as nltk's reader finds them)."""
+    out = set()
+    with open(path, encoding="utf8") as f:
+        for line in f:
+            if not line.strip() or line.startswith(" "):
+                continue
+            fields = line.split(None, 3)
+            if len(fields) >= 3 and fields[2] == "s":
+                out.add(int(fields[0]))
+    return out
+
+
 def _reader(root: Path) -> Any:
     import nltk.data
     from nltk.corpus.reader.wordnet import WordNetCorpusReader
@@ -105,10 +203,18 @@ def _reader(root: Path) -> Any:
         nltk.data.path.append(str(root))
 
     class EnglishWordNet(WordNetCorpusReader):
-        """English only: no Open Multilingual WordNet, so no sense-key mapping (needs index.sense)."""
+        """English only: no Open Multilingual WordNet, so no sense-key mapping (needs index.sense).
+        The index is read lazily (:class:`LemmaIndex`), the satellites with plain file reads."""
 
         def map_wn(self, version: str = "wordnet") -> None:
             return None
+
+        def _scan_satellites(self) -> None:
+            self.satellite_offsets = _satellite_offsets(Path(root) / "data.adj")
+
+        def _load_lemma_pos_offset_map(self) -> None:
+            lines = {suffix: _index_lines(Path(root) / f"index.{suffix}") for suffix in self._FILEMAP.values()}
+            self._lemma_pos_offset_map = LemmaIndex(lines, self.satellite_offsets)
 
     with warnings.catch_warnings():  # "multilingual functions are not available": fine here
         warnings.simplefilter("ignore")
