@@ -266,6 +266,12 @@ class Renderer(ABC):
 # --------------------------------------------------------------------------------------------
 # Scoring
 # --------------------------------------------------------------------------------------------
+def scaled_similarity(scale: float, sample_embeddings: np.ndarray, descriptor_embeddings: np.ndarray) -> np.ndarray:
+    """``scale * sample @ descriptor.T`` in float32: :meth:`Scorer.similarity`'s default, also
+    used on descriptor embeddings kept from an earlier run (the same numbers, bit for bit)."""
+    return scale * np.asarray(sample_embeddings, np.float32) @ np.asarray(descriptor_embeddings, np.float32).T
+
+
 class Scorer(ABC):
     """Embeds samples and descriptor texts into one space; scores are their similarities.
 
@@ -304,7 +310,7 @@ class Scorer(ABC):
 
     def similarity(self, sample_embeddings: np.ndarray, descriptor_embeddings: np.ndarray) -> np.ndarray:
         """``(..., K)`` scores; by default ``scale * sample @ descriptor.T``."""
-        return self.scale * np.asarray(sample_embeddings, np.float32) @ np.asarray(descriptor_embeddings, np.float32).T
+        return scaled_similarity(self.scale, sample_embeddings, descriptor_embeddings)
 
     scale: float = 1.0
 

@@ -207,6 +207,71 @@ def test_scoring_more_descriptors_reuses_the_stored_embeddings(toy_model, clip, 
     np.testing.assert_allclose(ds.scores(["tall"], scorer=rebuilt), ds.scores(["tall"]), atol=1e-6)
 
 
+def test_selecting_the_same_words_again_needs_no_clip_weights_and_writes_the_same_report(toy_model, tiny_clip,
+                                                                                          tmp_path):
+    """The words' text embeddings are kept under the scorer's weights hash (safetensors + JSON):
+    selecting the same words again builds no CLIP model (its weights may even be gone) and writes
+    the same selection.json, byte for byte; other words still need the weights."""
+    import shutil
+
+    import semantify
+    from semantify.data.generate import generate_dataset
+
+    weights = tmp_path / "weights" / "tiny-clip.safetensors"
+    weights.parent.mkdir()
+    shutil.copy(tiny_clip.weights, weights)
+    scorer = semantify.get_scorer("clip", model=tiny_clip.model, weights=str(weights))
+    ds = generate_dataset(tmp_path / "ds", toy_model, scorer=scorer, samples=24, size=SIZE)
+    env = {"SEMANTIFY_TEXT_CACHE": str(tmp_path / "cache")}
+    select = ("select", ds.path, "--k-range", "2..3", "--no-wordnet", "--selection", "paper")
+    first = run_cli(*select, "--descriptors", "tall,short,broad", "--out", tmp_path / "first", env=env)
+    assert first.returncode == 0, first.stderr
+    assert len(list((tmp_path / "cache").glob("*.safetensors"))) == 1
+    weights.unlink()
+    again = run_cli(*select, "--descriptors", "tall,short,broad", "--out", tmp_path / "again", env=env)
+    assert again.returncode == 0, again.stderr
+    assert (tmp_path / "again" / "selection.json").read_bytes() == (tmp_path / "first" / "selection.json").read_bytes()
+    other = run_cli(*select, "--descriptors", "tall,thin", "--out", tmp_path / "other", env=env)
+    assert "tiny-clip.safetensors" in one_line_error(other)
+
+
+@pytest.mark.parametrize("damage", ["truncated", "not json", "another shape", "nan", "fifo", "another key"])
+def test_a_damaged_kept_embedding_is_computed_again_and_scores_the_same(toy_model, clip, tmp_path, monkeypatch,
+                                                                       damage):
+    import hashlib
+
+    from safetensors.numpy import save
+
+    from semantify.data.dataset import open_dataset
+    from semantify.data.generate import generate_dataset
+
+    monkeypatch.setenv("SEMANTIFY_TEXT_CACHE", str(tmp_path / "cache"))
+    ds = generate_dataset(tmp_path / "ds", toy_model, scorer=clip, samples=8, size=SIZE)
+    words = ["tall", "short", "broad shoulders"]
+    fresh = open_dataset(ds.path).scores(words)
+    (tensors,) = (tmp_path / "cache").glob("*.safetensors")
+    meta = tensors.with_suffix(".json")
+    if damage == "truncated":
+        tensors.write_bytes(tensors.read_bytes()[:40])
+    elif damage == "not json":
+        meta.write_text("{\"key\": [1, 2")
+    elif damage in ("another shape", "nan"):  # whole files that agree with each other, but not with the key
+        values = np.full((3, 32), np.nan, np.float32) if damage == "nan" else np.full((2, 32), 0.5, np.float32)
+        tensors.write_bytes(save({"embeddings": values}))
+        record = json.loads(meta.read_text())
+        record.update(sha256=hashlib.sha256(tensors.read_bytes()).hexdigest(), shape=list(values.shape))
+        meta.write_text(json.dumps(record))
+    elif damage == "fifo":
+        tensors.unlink()
+        os.mkfifo(tensors)
+    else:
+        record = json.loads(meta.read_text())
+        record["key"]["descriptors"] = ["fat", "thin", "tall"]
+        meta.write_text(json.dumps(record))
+    again = open_dataset(ds.path).scores(words)  # a FIFO would block a plain read: this returns
+    assert np.array_equal(again, fresh)
+
+
 def test_open_dataset_explains_what_is_wrong(tmp_path, toy_model, measure):
     from semantify.data.dataset import open_dataset
     from semantify.data.generate import generate_dataset

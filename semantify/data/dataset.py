@@ -36,7 +36,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from semantify.errors import DatasetError, InputError
-from semantify.interfaces import MorphableModel, Scorer
+from semantify.interfaces import MorphableModel, Scorer, scaled_similarity
 from semantify.io.atomic import atomic_path, remove_stale_temps, write_json
 from semantify.io.atomic import copy_file as _copy_atomic
 from semantify.io.folders import folder_lock
@@ -298,19 +298,31 @@ class Dataset:
         """``(N, K)`` float32 scores of every sample for ``descriptors``, averaged over views.
 
         Only the descriptor texts are encoded (once); the stored sample embeddings are reused,
-        read one shard at a time, so they are never all in memory.
+        read one shard at a time, so they are never all in memory. The same words scored again
+        with the dataset's own scorer reuse the embeddings kept the first time
+        (:mod:`semantify.scoring.text_cache`): no scorer is built.
         """
-        if scorer is None:
-            if self._scorer is None:
-                self._scorer = self.scorer()
-            scorer = self._scorer
+        from semantify.scoring import text_cache
+
         words, templates = list(descriptors), list(templates) if templates else None
         column = self.column("embeddings")
-        if len(column) == 0:  # the scorer still checks the words
-            return np.asarray(scorer.scores(np.zeros(column.shape, np.float32), words, templates), np.float32)
+        key = text_cache.cache_key(self.manifest.get("scorer"), words, templates) if scorer is None else None
+        kept = text_cache.load(key) if len(column) and self._scorer is None else None
+        if kept is None:
+            if scorer is None:
+                if self._scorer is None:
+                    self._scorer = self.scorer()
+                scorer = self._scorer
+            if len(column) == 0:  # the scorer still checks the words
+                return np.asarray(scorer.scores(np.zeros(column.shape, np.float32), words, templates), np.float32)
         out = np.empty((len(column), len(words)), np.float32)
-        if type(scorer).scores is Scorer.scores:  # similarity to the descriptors' embeddings
+        if kept is not None:
+            emb, scale = kept
+            score = lambda chunk: scaled_similarity(scale, chunk, emb).mean(axis=1)  # noqa: E731
+        elif type(scorer).scores is Scorer.scores:  # similarity to the descriptors' embeddings
             emb = scorer.embed_descriptors(words, templates)
+            if key is not None and type(scorer).similarity is Scorer.similarity:
+                text_cache.store(key, emb, scorer.scale, scorer.reference())  # kept for next time
             score = lambda chunk: scorer.similarity(chunk, emb).mean(axis=1)  # noqa: E731
         else:  # a scorer with its own scores(): every shard in turn
             score = lambda chunk: scorer.scores(chunk, words, templates)  # noqa: E731
