@@ -62,11 +62,34 @@ def fail(message: str, code: int = 2) -> None:
 
 
 def usage_error_line(exc: Exception) -> str:
-    """A usage error (a bad option value, a missing argument) as one line pointing at the help."""
-    message = " ".join(exc.format_message().split()).rstrip(".")
+    """A usage error (a bad option value, a missing argument) as one line pointing at the help;
+    a value outside an option's limits says them all (``--seed must be a whole number from 0
+    to 4,294,967,295, not -1``), as the library's checks do."""
+    message = _out_of_limits(exc) or " ".join(exc.format_message().split()).rstrip(".")
     ctx = getattr(exc, "ctx", None)
     where = f"; see `{ctx.command_path} --help`" if ctx is not None else ""
     return f"error: {message}{where}"
+
+
+def _out_of_limits(exc: Exception) -> str | None:
+    """The message of a bad value for an option with limits (``min``/``max``), else None."""
+    import typing
+
+    from semantify.limits import limits_text
+
+    param = getattr(exc, "param", None)
+    lo, hi = getattr(param, "min", None), getattr(param, "max", None)
+    if param is None or (lo is None and hi is None) or not getattr(param, "opts", None):
+        return None
+    annotation = getattr(getattr(param, "type_descriptor", None), "annotation", None)
+    whole = annotation is int or int in typing.get_args(annotation)
+    try:  # the value as given, from the validation error typer raised it from
+        given = str(exc.__cause__.errors()[0]["input"])  # type: ignore[union-attr]
+    except Exception:  # noqa: BLE001 - another typer: its own message then
+        return None
+    shown = given if given.strip().lstrip("+-").replace(".", "", 1).isdigit() else repr(given[:40])
+    name = next((o for o in param.opts if o.startswith("--")), param.opts[0])
+    return f"{name} must be {limits_text(lo, hi, whole)}, not {shown}"
 
 
 def main() -> None:

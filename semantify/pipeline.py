@@ -12,8 +12,16 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from semantify.errors import BundleError, DescriptorSetError, InputError
+from semantify.limits import (
+    MAX_CANDIDATES,
+    check_candidates,
+    check_count,
+    check_hidden,
+    check_network,
+    check_seed,
+)
 from semantify.progress import Progress, Status
-from semantify.selection.clusters import DEFAULT_K_RANGE
+from semantify.selection.clusters import DEFAULT_K_RANGE, parse_k_range
 from semantify.selection.select import DEFAULT_THRESHOLD
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -177,12 +185,12 @@ def run_selection(
     """
     from semantify.selection.select import select_descriptors
 
-    if method not in SELECTION_METHODS:
-        raise InputError(f"selection method {method!r} is unknown; use one of {', '.join(SELECTION_METHODS)}")
+    k_range = check_selection_settings(num_descriptors, k_range, seed, method)
     check_dataset(dataset)
     words = check_vocabulary(dataset, descriptor_set.descriptors)
     include = check_vocabulary(dataset, include)
     words += [w for w in include if w not in words]
+    check_candidates(len(words), dataset.num_samples)  # before the (N, K) scores are allocated
     scores = dataset_scores(dataset, words, descriptor_set.templates)
     closed = dataset.vocabulary is not None
     result = select_descriptors(
@@ -202,6 +210,18 @@ def run_selection(
     result.report["descriptor_set"] = descriptor_set.name
     result.report["templates"] = list(descriptor_set.templates)
     return result
+
+
+def check_selection_settings(num_descriptors: int | None, k_range: str | tuple[int, int], seed: int,
+                             method: str) -> tuple[int, int]:
+    """What selection can check before a score is computed: the count, the cluster counts
+    (returned parsed), the seed and the method; one :class:`InputError` line each."""
+    if method not in SELECTION_METHODS:
+        raise InputError(f"selection method {method!r} is unknown; use one of {', '.join(SELECTION_METHODS)}")
+    if num_descriptors is not None:
+        check_count(num_descriptors, "--num-descriptors", 1, MAX_CANDIDATES)
+    check_seed(seed)
+    return parse_k_range(k_range)
 
 
 def model_bounds(model: Any, space: str) -> tuple[Any, Any]:
@@ -319,12 +339,14 @@ def run_training(
     Returns the bundle path and the evaluation (see :func:`evaluate`).
     """
     from semantify.mapping.bundle import save_bundle, score_ranges
-    from semantify.mapping.mapper import train_mapper
+    from semantify.mapping.mapper import check_training_settings, train_mapper
 
+    check_training_settings(epochs, batch_size, lr, seed)  # before the scorer is built
     check_dataset(dataset)
     words = check_vocabulary(dataset, list(dict.fromkeys(descriptors)))
     if not words:
         raise InputError("no descriptors to train on; give --descriptors")
+    check_network(len(words), hidden, dataset.manifest["sampler"]["dim"])
     out = check_bundle_out(out, overwrite)  # fail before training, not after
     scores = dataset_scores(dataset, words, templates)
     model = dataset.model(model_path)
@@ -457,8 +479,10 @@ def fit_model(
     bundle_dir = check_bundle_out(out / "bundle", overwrite, "; the dataset is reused")  # before hours of generation
     if paper_defaults:
         epochs, batch_size, lr = PAPER_EPOCHS, PAPER_BATCH_SIZE, PAPER_LR
-    check_training_settings(epochs, batch_size, lr)
     seed = settings.seed
+    check_training_settings(epochs, batch_size, lr, seed)  # before hours of generation, as the rest
+    check_hidden(hidden)
+    check_selection_settings(num_descriptors, k_range, seed, method)
     t0 = time.perf_counter()
     dataset = generate(out / "dataset", settings, progress=progress.generating)
     dataset_seconds = time.perf_counter() - t0

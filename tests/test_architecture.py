@@ -23,8 +23,8 @@ PACKAGE = ROOT / "semantify"
 
 #: the stages, first to last; a module belongs to the longest prefix listed
 LAYERS: list[tuple[str, ...]] = [
-    ("semantify.version", "semantify.errors", "semantify.progress", "semantify.registry", "semantify.hookspecs",
-     "semantify.nets"),
+    ("semantify.version", "semantify.errors", "semantify.limits", "semantify.progress", "semantify.registry",
+     "semantify.hookspecs", "semantify.nets"),
     ("semantify.io",),
     ("semantify.interfaces",),
     ("semantify.models", "semantify.render", "semantify.scoring"),

@@ -97,3 +97,92 @@ def test_export_to_an_unwritable_place_is_one_error_from_the_library_too(anny_me
     assert "\n" not in str(info.value)
     result = run_cli("export", anny_measure_bundle.path, "--out", UNWRITABLE / "tall.glb")
     assert "cannot write --out" in one_error_line(result)
+
+
+# ---- sizes and seeds: every numeric option's limits, before anything is read ---------------------
+NOWHERE = "no-such-folder"  # a dataset or bundle that does not exist: its error would come first if the check did not
+#: (command, arguments after the dataset or bundle, the words the one error line must hold)
+OUT_OF_LIMITS = [
+    ("select", ["--seed", "-1"], "--seed must be a whole number from 0 to 4,294,967,295, not -1"),
+    ("select", ["--seed", str(2**32)], "--seed must be a whole number from 0 to 4,294,967,295"),
+    ("select", ["--seed", "ten"], "--seed must be a whole number"),
+    ("select", ["--num-descriptors", "1000000"], "--num-descriptors must be a whole number from 1 to 10,000"),
+    ("select", ["--k-range", "2..1000000"], "--k-range 2..10"),
+    ("select", ["--k-range", "2..99999999999999999999999"], "clusters need 2 <= low <= high <= 1,000"),
+    ("select", ["--threshold", "1e400"], "--threshold"),
+    ("train", ["--epochs", "1000000000"], "--epochs must be a whole number from 1 to 100,000"),
+    ("train", ["--batch-size", "0"], "--batch-size must be a whole number from 1"),
+    ("train", ["--hidden", "100000,100000"], "--hidden width must be a whole number from 1 to 16,384, not 100,000"),
+    ("train", ["--hidden", ",".join(["64"] * 40)], "--hidden gives 40 hidden layers; give 1 to 16"),
+    ("train", ["--hidden", "9" * 5000], "--hidden is 5,000 characters long"),
+    ("train", ["--lr", "nan"], "--lr"),
+    ("train", ["--seed", "-3"], "--seed must be a whole number from 0"),
+    ("discover", ["--seed", "-1"], "--seed must be a whole number from 0"),
+    ("discover", ["--candidates", "10000000"], "--candidates must be a whole number from 2 to 10,000"),
+    ("export", ["--shape-keys", "--samples", "10000000"], "--samples must be a whole number from 1 to 65,536"),
+    ("export", ["--shape-keys", "--seed", "-1"], "--seed must be a whole number from 0"),
+    ("evaluate", ["--targets", "-1"], "--targets must be a whole number from 0 to 1,024"),
+    ("evaluate", ["--targets", "100000000"], "--targets must be a whole number from 0 to 1,024"),
+    ("evaluate", ["--steps", "0"], "--steps must be a whole number from 1 to 100,000"),
+    ("evaluate", ["--fidelity-steps", "100000000"], "--fidelity-steps must be a whole number from 2 to 1,001"),
+    ("evaluate", ["--fidelity-shapes", "100000000"], "--fidelity-shapes must be a whole number from 0 to 1,000"),
+    ("evaluate", ["--fidelity-starts", "100000000"], "--fidelity-starts must be a whole number from 0 to 10,000"),
+    ("evaluate", ["--theta", "nan"], "--theta must be a number from 0 to 1"),
+    ("evaluate", ["--seed", "-1"], "--seed must be a whole number from 0"),
+]
+
+
+@pytest.mark.parametrize("command,args,words", OUT_OF_LIMITS, ids=lambda v: v if isinstance(v, str) else None)
+def test_a_size_or_seed_out_of_limits_is_one_line_before_the_dataset_or_bundle_is_read(command, args, words, tmp_path):
+    from tests.fixtures.cli import run_cli as run_here
+
+    out = tmp_path / "out"
+    where = {"train": ["--out", out, "--descriptors", "tall"], "export": ["--out", tmp_path / "keys.glb"],
+             "evaluate": ["--out", out], "select": ["--out", out], "discover": ["--out", out]}[command]
+    line = one_error_line(run_here(command, tmp_path / NOWHERE, *where, *args))
+    assert words in line, line
+    assert NOWHERE not in line and not out.exists() and not (tmp_path / "keys.glb").exists()
+
+
+@pytest.mark.parametrize("command", ["generate", "fit-model"])
+@pytest.mark.parametrize("args,words", [
+    (["--seed", "-1"], "--seed must be a whole number from 0 to 4,294,967,295, not -1"),
+    (["--batch-size", "1000000"], "--batch-size must be a whole number from 1 to 4,096"),
+    (["--views", ",".join(["front"] * 100)], "--views gives 100 views; at most 64"),
+    (["--gpus-per-scorer", "1e12"], "--gpus-per-scorer must be a number from 0 to 1024"),
+    (["--size", "100000"], "--size must be a whole number from 16 to 2,048"),
+])
+def test_a_generation_size_out_of_limits_is_one_line_before_the_model_is_built(command, args, words, tmp_path):
+    from tests.fixtures.cli import run_cli as run_here
+
+    if command == "fit-model" and args[0] == "--batch-size":
+        args = ["--train-batch-size", "100000000"]
+        words = "--train-batch-size must be a whole number from 1 to 10,000,000"
+    line = one_error_line(run_here(command, *BROKEN_ANNY, "--scorer", "measure", "--out", tmp_path / "run", *args))
+    assert words in line, line
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("args,words", [
+    (["--epochs", "0"], "--epochs must be a whole number from 1"),
+    (["--hidden", "0"], "--hidden '0': give at least one positive width"),
+    (["--k-range", "1..2"], "k range 1..2 is invalid"),
+    (["--num-descriptors", "0"], "--num-descriptors must be a whole number from 1"),
+])
+def test_fit_models_training_and_selection_options_are_checked_before_hours_of_generation(args, words, tmp_path):
+    from tests.fixtures.cli import run_cli as run_here
+
+    line = one_error_line(run_here("fit-model", *BROKEN_ANNY, "--scorer", "measure", "--out", tmp_path / "run", *args))
+    assert words in line and "batch_size" not in line, line
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_model_option_that_would_build_a_huge_mesh_is_refused_by_the_model(tmp_path):
+    from tests.fixtures.cli import run_cli as run_here
+
+    for model, option, words in (("toy", "rings=1000000000", "rings must be from 4 to 512"),
+                                 ("blob", "subdivisions=30", "subdivisions must be from 0 to 7")):
+        line = one_error_line(run_here("generate", "-p", model, "--model-option", option, "--scorer", "measure",
+                                       "--samples", "4", "--out", tmp_path / model))
+        assert words in line, line
+        assert not (tmp_path / model).exists()

@@ -61,7 +61,7 @@ def test_generate_and_fit_model_take_the_same_generation_options():
 def test_a_setting_out_of_range_or_unknown_is_one_line_and_writes_nothing(tmp_path):
     from semantify.data.generate import generate
 
-    for bad, words in (({"size": 8}, "--size must be from 16"), ({"samples": 0}, "--samples must be from 1"),
+    for bad, words in (({"size": 8}, "--size must be a whole number from 16"), ({"samples": 0}, "--samples must be a whole number from 1"),
                        ({"shard": (3, 2)}, "shard 3/2"), ({"engine": "spark"}, "--engine 'spark'"),
                        ({"sampels": 4}, "'sampels' is not a generation setting")):
         with pytest.raises(InputError, match=words):

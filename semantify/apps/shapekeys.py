@@ -38,6 +38,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from semantify.errors import InputError
+from semantify.limits import MAX_MESH_BYTES, MAX_SHAPE_KEY_SAMPLES, check_count, check_seed
 from semantify.progress import Progress
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -200,11 +201,18 @@ def fit_shape_keys(
 
     ``progress(done, total)`` counts meshes computed (fit samples, evaluation samples, sweeps).
     """
+    samples = check_count(samples, "--samples", 1, MAX_SHAPE_KEY_SAMPLES)
+    check_count(eval_samples, "evaluation samples", 1, MAX_SHAPE_KEY_SAMPLES)
+    check_seed(seed)
     keys = plan_keys(bundle, both_directions)
+    mesh_bytes = samples * bundle.model.num_vertices * 3 * 4  # the fit's meshes are held together
+    if mesh_bytes > MAX_MESH_BYTES:
+        most = MAX_MESH_BYTES // (bundle.model.num_vertices * 12)
+        size = f"{mesh_bytes / 1e9:.1f} GB" if mesh_bytes >= 1e9 else f"{mesh_bytes / 1e6:.0f} MB"
+        raise InputError(f"--samples {samples:,} meshes of {bundle.model.num_vertices:,} vertices would take {size}; "
+                         f"use at most {most:,}")
     if samples < len(keys) * 4:
         raise InputError(f"--samples {samples} is too few to fit {len(keys)} shape keys; use at least {len(keys) * 4}")
-    if eval_samples < 1:
-        raise InputError(f"evaluation samples must be at least 1, got {eval_samples}")
     names = list(bundle.descriptors)
     defaults = np.array([bundle.defaults[d] for d in names], np.float32)
     sweeps = [_sweep(key, names, defaults) for key in keys]

@@ -9,6 +9,15 @@ from typing import TYPE_CHECKING, Annotated, Any
 import typer
 
 from semantify.commands._options import ModelPathOpt, progress_bars
+from semantify.limits import (
+    MAX_SEED,
+    MAX_SHAPE_KEY_SAMPLES,
+    MAX_STARTS,
+    MAX_STEPS,
+    MAX_SWEEP_SHAPES,
+    MAX_SWEEP_STEPS,
+    MAX_TARGETS,
+)
 
 if TYPE_CHECKING:  # pragma: no cover
     from semantify.mapping.bundle import Bundle
@@ -120,8 +129,8 @@ def export_command(
                                              "plus one glTF morph target per descriptor (a .glb; errors in the .json).")] = False,
     both_directions: Annotated[bool, typer.Option("--both-directions", help="With --shape-keys: a second target per "
                                                   "descriptor, '<name> (low)', for the bottom half of its slider.")] = False,
-    samples: Annotated[int, typer.Option("--samples", min=1, help="With --shape-keys: slider settings the targets are fitted on.")] = 512,
-    seed: Annotated[int, typer.Option("--seed", help="With --shape-keys: seed of the slider settings.")] = 0,
+    samples: Annotated[int, typer.Option("--samples", min=1, max=MAX_SHAPE_KEY_SAMPLES, help="With --shape-keys: slider settings the targets are fitted on.")] = 512,
+    seed: Annotated[int, typer.Option("--seed", min=0, max=MAX_SEED, help="With --shape-keys: seed of the slider settings.")] = 0,
     force: Annotated[bool, typer.Option("--force", help="Replace existing files.")] = False,
     model_path: ModelPathOpt = None,
     extrapolate: Annotated[bool, typer.Option("--extrapolate", help="Accept --set values outside the slider ranges "
@@ -177,19 +186,19 @@ def _export_shape_keys(b: Bundle, out: Path, both_directions: bool, samples: int
 
 def evaluate_command(
     bundle: BundleArg,
-    theta: Annotated[float, typer.Option(help="Covered-vertex threshold on the normalised displacement.")] = 0.3,
+    theta: Annotated[float, typer.Option(min=0.0, max=1.0, help="Covered-vertex threshold on the normalised displacement.")] = 0.3,
     out: Annotated[Path | None, typer.Option("--out", "-o", help="Folder for evaluation.json and coverage.png "
                                              "[default: BUNDLE/evaluation].")] = None,
-    targets: Annotated[int, typer.Option(help="Held-out target shapes for expressiveness (0 to skip).")] = 16,
-    steps: Annotated[int, typer.Option(help="Most optimisation steps per target.")] = 1000,
+    targets: Annotated[int, typer.Option(min=0, max=MAX_TARGETS, help="Held-out target shapes for expressiveness (0 to skip).")] = 16,
+    steps: Annotated[int, typer.Option(min=1, max=MAX_STEPS, help="Most optimisation steps per target.")] = 1000,
     recover: Annotated[bool | None, typer.Option("--recover/--no-recover",
                                                  help="Render-and-recover [default: CLIP bundles only].")] = None,
-    seed: Annotated[int, typer.Option(min=0, help="Seed of the held-out targets.")] = 0,
+    seed: Annotated[int, typer.Option(min=0, max=MAX_SEED, help="Seed of the held-out targets.")] = 0,
     fidelity: Annotated[bool, typer.Option("--fidelity/--no-fidelity", help="Sweep each slider and score its "
                                            "meshes again with the bundle's scorer.")] = True,
-    fidelity_steps: Annotated[int, typer.Option(min=2, help="Settings per slider sweep.")] = 21,
-    fidelity_shapes: Annotated[int, typer.Option(min=0, help="Held-out shapes the sweeps also start from.")] = 3,
-    fidelity_starts: Annotated[int, typer.Option(min=0, help="Random reachable starting bodies every slider "
+    fidelity_steps: Annotated[int, typer.Option(min=2, max=MAX_SWEEP_STEPS, help="Settings per slider sweep.")] = 21,
+    fidelity_shapes: Annotated[int, typer.Option(min=0, max=MAX_SWEEP_SHAPES, help="Held-out shapes the sweeps also start from.")] = 3,
+    fidelity_starts: Annotated[int, typer.Option(min=0, max=MAX_STARTS, help="Random reachable starting bodies every slider "
                                                  "also steps from (0 to skip).")] = 50,
     as_json: Annotated[bool, typer.Option("--json", help="Print the JSON report instead of tables.")] = False,
     model_path: ModelPathOpt = None,

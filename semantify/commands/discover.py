@@ -8,6 +8,7 @@ from typing import Annotated
 import typer
 
 from semantify.commands.fit import KRangeOpt, NumOpt, WordnetOpt
+from semantify.limits import MAX_CANDIDATES, MAX_SEED
 from semantify.pipeline import SELECTION_DEFAULTS
 from semantify.selection.discover import DEFAULT_CANDIDATES, DEFAULT_MIN_SPREAD, WORDNET_ADJECTIVES
 
@@ -20,7 +21,7 @@ def discover_command(
     = WORDNET_ADJECTIVES,
     out: Annotated[Path | None, typer.Option("--out", "-o", help="Folder for descriptors.json, discovery.json, "
                                              "selection.json and plots. Default: DATASET/discovery.")] = None,
-    candidates: Annotated[int, typer.Option("--candidates", min=2, help="Words with the largest spread that go to selection.")]
+    candidates: Annotated[int, typer.Option("--candidates", min=2, max=MAX_CANDIDATES, help="Words with the largest spread that go to selection.")]
     = DEFAULT_CANDIDATES,
     min_spread: Annotated[float, typer.Option("--min-spread", min=0.0, max=0.99, help="Drop words whose spread over the "
                                               "samples is below this fraction of the largest (near-constant).")]
@@ -28,7 +29,7 @@ def discover_command(
     num_descriptors: NumOpt = None,
     k_range: KRangeOpt = SELECTION_DEFAULTS["k_range"],
     wordnet: WordnetOpt = SELECTION_DEFAULTS["use_wordnet"],
-    seed: Annotated[int, typer.Option("--seed", help="Seed of K-means.")] = 0,
+    seed: Annotated[int, typer.Option("--seed", min=0, max=MAX_SEED, help="Seed of K-means.")] = 0,
     force: Annotated[bool, typer.Option("--force", help="Replace an existing --out folder.")] = False,
 ) -> None:
     """Score thousands of candidate words on the stored sample embeddings and select descriptors among them."""

@@ -16,6 +16,7 @@ from semantify.commands._options import ModelPathOpt, check_generate_inputs, gen
 from semantify.data.settings import GenerationSettings
 from semantify.errors import InputError
 from semantify.io.atomic import check_writable
+from semantify.limits import MAX_CANDIDATES, MAX_EPOCHS, MAX_SEED, MAX_TRAIN_BATCH, check_hidden
 from semantify.mapping.mapper import check_training_settings
 from semantify.pipeline import (
     FIT_BATCH_SIZE,
@@ -44,13 +45,17 @@ PANEL_TRAIN = "Training"
 
 
 def parse_hidden(text: str) -> tuple[int, ...]:
+    """``"800,500"`` -> ``(800, 500)``: 1 to 16 layers, each 1 to 16,384 wide (checked before
+    the dataset is read; the whole network's size when its inputs and outputs are known)."""
+    if len(text) > 1000:
+        raise InputError(f"--hidden is {len(text):,} characters long; write layer widths such as 800,500")
     try:
         sizes = tuple(int(x) for x in text.split(",") if x.strip())
     except ValueError:
         raise InputError(f"--hidden {text!r}: write layer widths separated by commas, e.g. 800,500") from None
     if not sizes or min(sizes) < 1:
         raise InputError(f"--hidden {text!r}: give at least one positive width, e.g. 800,500")
-    return sizes
+    return check_hidden(sizes)
 
 
 def parse_threshold(text: str) -> float | str:
@@ -75,13 +80,13 @@ DescriptorsOpt = Annotated[
                  "a comma-separated list, or a selection.json. Default: the scorer's vocabulary, else the "
                  "model's preset.", rich_help_panel=PANEL_SELECT),
 ]
-NumOpt = Annotated[int | None, typer.Option("--num-descriptors", "-k", min=1, help="How many to keep (cut from the bottom or add back by variance). Default: as many as the algorithm keeps.", rich_help_panel=PANEL_SELECT)]
+NumOpt = Annotated[int | None, typer.Option("--num-descriptors", "-k", min=1, max=MAX_CANDIDATES, help="How many to keep (cut from the bottom or add back by variance). Default: as many as the algorithm keeps.", rich_help_panel=PANEL_SELECT)]
 IncludeOpt = Annotated[list[str] | None, typer.Option("--include", help="A descriptor to force in (repeatable).", rich_help_panel=PANEL_SELECT)]
 ThresholdOpt = Annotated[str, typer.Option("--threshold", help="|r| above which a descriptor is dropped as correlated: 'median' (of all pairs, at least 0.3) or a number.", rich_help_panel=PANEL_SELECT)]
 KRangeOpt = Annotated[str, typer.Option("--k-range", help="Cluster counts tried, LOW..HIGH (K chosen by silhouette).", rich_help_panel=PANEL_SELECT)]
 WordnetOpt = Annotated[bool, typer.Option("--wordnet/--no-wordnet", help="Also drop WordNet synonyms/antonyms (when a WordNet database is found).", rich_help_panel=PANEL_SELECT)]
-EpochsOpt = Annotated[int, typer.Option("--epochs", min=1, help="Training epochs.", rich_help_panel=PANEL_TRAIN)]
-TrainBatchOpt = Annotated[int, typer.Option("--train-batch-size", min=1, help="Training batch size.", rich_help_panel=PANEL_TRAIN)]
+EpochsOpt = Annotated[int, typer.Option("--epochs", min=1, max=MAX_EPOCHS, help="Training epochs.", rich_help_panel=PANEL_TRAIN)]
+TrainBatchOpt = Annotated[int, typer.Option("--train-batch-size", min=1, max=MAX_TRAIN_BATCH, help="Training batch size.", rich_help_panel=PANEL_TRAIN)]
 LrOpt = Annotated[float, typer.Option("--lr", min=0.0, help="Adam learning rate.", rich_help_panel=PANEL_TRAIN)]
 HiddenOpt = Annotated[str, typer.Option("--hidden", help="Hidden layer widths.", rich_help_panel=PANEL_TRAIN)]
 PaperOpt = Annotated[bool, typer.Option("--paper-defaults", help="Train with the paper's 50 epochs, batch 1500, lr 1e-4 (overrides the three).", rich_help_panel=PANEL_TRAIN)]
@@ -159,7 +164,7 @@ def select_command(
     threshold: ThresholdOpt = SELECTION_DEFAULTS["threshold"],
     k_range: KRangeOpt = SELECTION_DEFAULTS["k_range"],
     wordnet: WordnetOpt = SELECTION_DEFAULTS["use_wordnet"],
-    seed: Annotated[int, typer.Option("--seed", min=0, max=2**32 - 1, help="Seed of K-means.")] = 0,
+    seed: Annotated[int, typer.Option("--seed", min=0, max=MAX_SEED, help="Seed of K-means.")] = 0,
     out: Annotated[Path | None, typer.Option("--out", "-o", help="Folder for selection.json and the plots (default: DATASET/selection).")] = None,
     model_path: ModelPathOpt = None,
     method: MethodOpt = "controllable",
@@ -167,14 +172,16 @@ def select_command(
     """Choose a few descriptors that cover the dataset's shapes and that the model can move independently
     (--selection paper: the paper's least-entangled pick)."""
     from semantify.data.dataset import open_dataset
+    from semantify.selection.clusters import parse_k_range
 
     check_method(method)
+    limit, clusters = parse_threshold(threshold), parse_k_range(k_range)  # before the dataset is read
     ds = open_dataset(dataset, model_path=model_path)
     dset = resolve_descriptors(ds, descriptors)
     check_writable(out or Path(dataset) / "selection", "--out", folder=True)
     with _selection_spinner() as status:
         result = run_selection(ds, dset, num_descriptors=num_descriptors, include=include or (),
-                               threshold=parse_threshold(threshold), k_range=k_range, seed=seed,
+                               threshold=limit, k_range=clusters, seed=seed,
                                use_wordnet=wordnet, method=method, progress=lambda m: status.update(m))
         files = result.write(out or Path(dataset) / "selection")
     _print_selection(result, files["selection.json"])
@@ -186,10 +193,10 @@ def train_command(
     out: Annotated[Path, typer.Option("--out", "-o", help="Bundle folder to write.")],
     descriptors: Annotated[str, typer.Option("--descriptors", "-d", help="The mapper's inputs: a comma-separated list, a preset, a text file, or a selection.json.")],
     epochs: EpochsOpt = PAPER_EPOCHS,
-    batch_size: Annotated[int, typer.Option("--batch-size", "--train-batch-size", min=1, help="Training batch size.", rich_help_panel=PANEL_TRAIN)] = PAPER_BATCH_SIZE,
+    batch_size: Annotated[int, typer.Option("--batch-size", "--train-batch-size", min=1, max=MAX_TRAIN_BATCH, help="Training batch size.", rich_help_panel=PANEL_TRAIN)] = PAPER_BATCH_SIZE,
     lr: LrOpt = PAPER_LR,
     hidden: HiddenOpt = "800,500",
-    seed: Annotated[int, typer.Option("--seed", min=0, max=2**32 - 1, help="Seed of the split and the weights.")] = 0,
+    seed: Annotated[int, typer.Option("--seed", min=0, max=MAX_SEED, help="Seed of the split and the weights.")] = 0,
     model_path: ModelPathOpt = None,
     overwrite: OverwriteOpt = False,
     consistency: ConsistencyOpt = True,
@@ -198,6 +205,8 @@ def train_command(
     The paper's epochs, batch size and learning rate by default."""
     from semantify.data.dataset import open_dataset
 
+    check_training_settings(epochs, batch_size, lr)  # before the dataset is read
+    widths = parse_hidden(hidden)
     ds = open_dataset(dataset, model_path=model_path)
     dset = resolve_descriptors(ds, descriptors)
     report_path = Path(descriptors).expanduser()
@@ -205,12 +214,11 @@ def train_command(
     selection = report_path if report is not None else None
     templates = dset.templates if report is None else tuple(report.get("templates", ()))
     check_vocabulary(ds, dset.descriptors)  # a word the scorer cannot score fails before the bar starts
-    check_training_settings(epochs, batch_size, lr)
     check_bundle_out(out, overwrite)  # a refused --out fails before the bar starts
     check_writable(out, "--out", folder=True)
     with progress_bars("training") as progress:
         path, metrics = run_training(ds, dset.descriptors, out, templates=templates, epochs=epochs,
-                                     batch_size=batch_size, lr=lr, hidden=parse_hidden(hidden), seed=seed,
+                                     batch_size=batch_size, lr=lr, hidden=widths, seed=seed,
                                      selection=selection, overwrite=overwrite, model_path=model_path,
                                      consistency=consistency, progress=progress, status=progress.status)
     _print_metrics(path, metrics)
@@ -290,15 +298,19 @@ def fit_model_command(
     dataset without rendering again. Training defaults here converge (150 epochs, batch 256,
     lr 1e-3); --paper-defaults uses the paper's 50 epochs, batch 1500, lr 1e-4.
     """
+    from semantify.selection.clusters import parse_k_range
+
     check_method(method)
+    limit, clusters, widths = parse_threshold(threshold), parse_k_range(k_range), parse_hidden(hidden)
+    check_training_settings(epochs, train_batch_size, lr)
     check_generate_inputs(out, settings.model, settings.scorer, settings.renderer)
     bars = _FitBars()
     bars.starting(f"preparing: building the {settings.model} model and the {settings.scorer} scorer")  # at once, not after them
     try:
         result = fit_model(
             out, settings, descriptors=descriptors, num_descriptors=num_descriptors, include=include or (),
-            threshold=parse_threshold(threshold), k_range=k_range, use_wordnet=wordnet, epochs=epochs,
-            batch_size=train_batch_size, lr=lr, hidden=parse_hidden(hidden), paper_defaults=paper_defaults,
+            threshold=limit, k_range=clusters, use_wordnet=wordnet, epochs=epochs,
+            batch_size=train_batch_size, lr=lr, hidden=widths, paper_defaults=paper_defaults,
             method=method, consistency=consistency, overwrite=overwrite, progress=bars,
         )
     finally:

@@ -21,6 +21,16 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from semantify.errors import InputError
+from semantify.limits import (
+    MAX_GPUS,
+    MAX_IMAGE_SIZE,
+    MAX_RENDER_BATCH,
+    MAX_SAMPLES,
+    MAX_SEED,
+    check_count,
+    check_seed,
+)
+from semantify.render.camera import check_view_count
 from semantify.scoring import DEFAULT_SCORER
 
 DEFAULT_SHARD_SIZE = 250
@@ -90,7 +100,7 @@ class GenerationSettings:
     #: the model's constructor options (the command line: ``--model-option KEY=VALUE``, ``--gender``)
     model_options: Mapping[str, Any] = field(default_factory=dict)
     model_path: str | None = field(default=None, metadata=_flag("--model-path", help="Folder or file with the model's official files.", panel=PANEL_MODEL))
-    samples: int = field(default=3000, metadata=_flag("--samples", "-n", help="How many coefficient samples to draw.", panel=PANEL_DATA, min=1, max=10**9))
+    samples: int = field(default=3000, metadata=_flag("--samples", "-n", help="How many coefficient samples to draw.", panel=PANEL_DATA, min=1, max=MAX_SAMPLES))
     views: str | tuple[Any, ...] = field(default="front,side", metadata=_flag("--views", help="Comma-separated views: front, side, back, three-quarter, left, top, or AZ:EL degrees.", panel=PANEL_DATA, type=str))
     renderer: str | None = field(default=None, metadata=_flag("--renderer", help="soft (pure torch, default) or pyrender (offscreen OpenGL).", panel=PANEL_DATA))
     scorer: str = field(default=DEFAULT_SCORER, metadata=_flag("--scorer", help="clip (CLIP similarity) or measure (mesh measurements in metres, offline).", panel=PANEL_SCORER))
@@ -98,20 +108,18 @@ class GenerationSettings:
     clip_weights: str | None = field(default=None, metadata=_flag("--clip-weights", help="Pretrained tag (default openai; downloaded once by open_clip), a local weights file or a Hugging Face snapshot folder (check it with `semantify clip check`).", panel=PANEL_SCORER))
     quick_gelu: bool | None = field(default=None, metadata=_flag("--quick-gelu/--no-quick-gelu", help="Activation the CLIP weights were trained with (QuickGELU for OpenAI's). Default: read from the weights (tag, open_clip_config.json, cache folder, file name); refused when nothing says.", panel=PANEL_SCORER))
     device: str | None = field(default=None, metadata=_flag("--device", help="Torch device for CLIP (default: cuda if available, else cpu).", panel=PANEL_SCORER))
-    size: int = field(default=224, metadata=_flag("--size", help="Render size in pixels (square).", panel=PANEL_DATA, min=16, max=2048))
-    seed: int = field(default=0, metadata=_flag("--seed", help="Sample i depends only on (seed, i).", panel=PANEL_DATA, min=0))
+    size: int = field(default=224, metadata=_flag("--size", help="Render size in pixels (square).", panel=PANEL_DATA, min=16, max=MAX_IMAGE_SIZE))
+    seed: int = field(default=0, metadata=_flag("--seed", help="Sample i depends only on (seed, i).", panel=PANEL_DATA, min=0, max=MAX_SEED))
     shard: tuple[int, int] | None = field(default=None, metadata=_flag("--shard", help="Make part I of N (0-based, e.g. 0/4); join the parts with `semantify merge`.", panel=PANEL_DATA, type=str | None, parse=parse_shard))
-    batch_size: int = field(default=DEFAULT_BATCH_SIZE, metadata=_flag("--batch-size", help="Samples rendered and encoded together.", panel=PANEL_DATA, min=1))
+    batch_size: int = field(default=DEFAULT_BATCH_SIZE, metadata=_flag("--batch-size", help="Samples rendered and encoded together.", panel=PANEL_DATA, min=1, max=MAX_RENDER_BATCH))
     save_images: bool = field(default=False, metadata=_flag("--save-images", help="Keep every render as a PNG under OUT/images.", panel=PANEL_DATA))
     #: samples per shard file (not an option of the command line)
     shard_size: int = DEFAULT_SHARD_SIZE
     engine: str = field(default="local", metadata=_flag("--engine", help="local (this process) or ray (a Ray cluster; needs pip install 'semantify\\[ray]'). Same files either way.", panel=PANEL_ENGINE))
     address: str | None = field(default=None, metadata=_flag("--address", help="Ray cluster to run on (e.g. auto, HOST:6379, ray://HOST:10001); default: a local Ray instance for this run.", panel=PANEL_ENGINE))
-    gpus_per_scorer: float = field(default=0.0, metadata=_flag("--gpus-per-scorer", help="GPUs each Ray scorer actor asks for (e.g. 1, or 0.5 to share one); 0 scores on the CPU workers.", panel=PANEL_ENGINE, min=0.0))
+    gpus_per_scorer: float = field(default=0.0, metadata=_flag("--gpus-per-scorer", help="GPUs each Ray scorer actor asks for (e.g. 1, or 0.5 to share one); 0 scores on the CPU workers.", panel=PANEL_ENGINE, min=0.0, max=float(MAX_GPUS)))
 
     def __post_init__(self) -> None:
-        from semantify.io.schema import MAX_IMAGE_SIZE, MAX_SAMPLES
-
         fix = object.__setattr__
         fix(self, "model_options", dict(self.model_options or {}))
         fix(self, "views", self.views if isinstance(self.views, str) else tuple(
@@ -120,23 +128,24 @@ class GenerationSettings:
         fix(self, "shard", check_shard(self.shard))
         for name in ("samples", "size", "seed", "batch_size", "shard_size"):
             fix(self, name, _whole(getattr(self, name), name))
-        fix(self, "gpus_per_scorer", float(self.gpus_per_scorer))
+        try:
+            fix(self, "gpus_per_scorer", float(self.gpus_per_scorer))
+        except (TypeError, ValueError):
+            raise InputError(f"--gpus-per-scorer must be a number, not {self.gpus_per_scorer!r}") from None
         if not isinstance(self.model, str) or not self.model:
             raise InputError(f"--plugin {self.model!r}: give a model name (see `semantify plugins`)")
-        if not 1 <= self.samples <= MAX_SAMPLES:
-            raise InputError(f"--samples must be from 1 to {MAX_SAMPLES:,}, not {self.samples:,}")
-        if not 16 <= self.size <= MAX_IMAGE_SIZE:
-            raise InputError(f"--size must be from 16 to {MAX_IMAGE_SIZE} pixels, not {self.size:,}")
-        if self.batch_size < 1 or self.shard_size < 1:
-            raise InputError("--batch-size must be at least 1")
-        if self.seed < 0:
-            raise InputError(f"--seed must be a whole number of at least 0, not {self.seed}")
+        check_count(self.samples, "--samples", 1, MAX_SAMPLES)
+        check_count(self.size, "--size", 16, MAX_IMAGE_SIZE, "it is the render size in pixels")
+        check_count(self.batch_size, "--batch-size", 1, MAX_RENDER_BATCH)
+        check_count(self.shard_size, "shard_size", 1, 1_000_000)
+        check_seed(self.seed)
+        check_view_count(len([v for v in self.views.split(",") if v.strip()] if isinstance(self.views, str) else self.views))
         engine = str(self.engine or "local").strip().lower()
         if engine not in ENGINES:
             raise InputError(f"--engine {self.engine!r}: choose one of {', '.join(ENGINES)}")
         fix(self, "engine", engine)
-        if self.gpus_per_scorer < 0:
-            raise InputError(f"--gpus-per-scorer {self.gpus_per_scorer:g}: give 0 or more GPUs (fractions share a GPU)")
+        if not 0 <= self.gpus_per_scorer <= MAX_GPUS:  # NaN too
+            raise InputError(f"--gpus-per-scorer {self.gpus_per_scorer:g}: give 0 to {MAX_GPUS} GPUs (fractions share a GPU)")
 
     # -- making and changing ---------------------------------------------------------------
     @classmethod

@@ -43,6 +43,16 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from semantify.errors import InputError
+from semantify.limits import (
+    MAX_STARTS,
+    MAX_STEPS,
+    MAX_SWEEP_SHAPES,
+    MAX_SWEEP_STEPS,
+    MAX_TARGETS,
+    check_count,
+    check_number,
+    check_seed,
+)
 from semantify.models.sampling import held_out_coefficients
 from semantify.progress import Progress, in_stage
 
@@ -306,6 +316,20 @@ class EvaluationReport:
         }
 
 
+def check_evaluation_settings(*, theta: float, targets: int, steps: int, seed: int, recover_targets: int,
+                              fidelity_steps: int, fidelity_shapes: int, fidelity_starts: int) -> None:
+    """The counts of an evaluation within :mod:`semantify.limits`, checked before a mesh is made;
+    one :class:`InputError` line naming the option."""
+    check_number(theta, "--theta", 0.0, 1.0)
+    check_count(targets, "--targets", 0, MAX_TARGETS)
+    check_count(steps, "--steps", 1, MAX_STEPS)
+    check_seed(seed)
+    check_count(recover_targets, "recover targets", 0, MAX_TARGETS)
+    check_count(fidelity_steps, "--fidelity-steps", 2, MAX_SWEEP_STEPS)
+    check_count(fidelity_shapes, "--fidelity-shapes", 0, MAX_SWEEP_SHAPES)
+    check_count(fidelity_starts, "--fidelity-starts", 0, MAX_STARTS)
+
+
 def evaluate_bundle(
     bundle: Bundle,
     *,
@@ -333,6 +357,9 @@ def evaluate_bundle(
     :param renderer: a renderer name or instance for render-and-recover (``None``: the dataset's)
     :param progress: ``progress(done, total, stage=...)`` (see :mod:`semantify.progress`)
     """
+    check_evaluation_settings(theta=theta, targets=targets, steps=steps, seed=seed, recover_targets=recover_targets,
+                              fidelity_steps=fidelity_steps, fidelity_shapes=fidelity_shapes,
+                              fidelity_starts=fidelity_starts)
     model = bundle.model
     delta = descriptor_displacements(bundle, pose)
     coverage = coverage_overlap(delta, theta, bundle.descriptors)

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from semantify.errors import SemantifyError
+from semantify.limits import MAX_DIM, MAX_HIDDEN, MAX_IMAGE_SIZE, MAX_LAYERS, MAX_SAMPLES, MAX_SEED, MAX_VIEWS
 
 #: a JSON file semantify reads is at most this large (a 10,000-word selection report is ~30 MB)
 MAX_JSON_BYTES = 256 << 20
@@ -415,10 +416,6 @@ CAPABILITIES = Obj({}, {"scorer": Nullable(Map(Bool())), "renderer": Nullable(Ma
 NAME = Str(nonempty=True, max_len=200)
 REFERENCE = Obj({"name": NAME}, {"options": Map(AnyValue())})
 VIEW = Obj({"name": NAME, "azimuth": Num(-3600, 3600), "elevation": Num(-90, 90)})
-#: most samples a dataset may declare (shards are planned lazily, but indices stay int64-safe)
-MAX_SAMPLES = 10**9
-MAX_IMAGE_SIZE = 2048
-MAX_DIM = 100_000
 
 
 def _dataset_rules(data: dict, at: str) -> None:
@@ -439,7 +436,7 @@ def dataset_manifest(newest: int, source: str, error: type[SemantifyError], upgr
             "space": NAME,
             "sampler": Obj({"dim": Int(1, MAX_DIM)}, {"kind": NAME}),
             "scorer": REFERENCE,
-            "seed": Int(0, 2**63 - 1),
+            "seed": Int(0, MAX_SEED),
             "samples": Int(1, MAX_SAMPLES),
             "shard_size": Int(1, 1_000_000),
             "size": Int(16, MAX_IMAGE_SIZE),
@@ -447,8 +444,8 @@ def dataset_manifest(newest: int, source: str, error: type[SemantifyError], upgr
         {
             "coefficient_names": List(Str(max_len=200), max_len=MAX_DIM),
             "renderer": Nullable(REFERENCE),
-            "views": List(VIEW, max_len=64),
-            "embedding_views": List(NAME, min_len=1, max_len=64),
+            "views": List(VIEW, max_len=MAX_VIEWS),
+            "embedding_views": List(NAME, min_len=1, max_len=MAX_VIEWS),
             "camera": Obj({}, {"margin": Num(0, 100, gt=True)}),
             "vocabulary": Nullable(List(WORD, min_len=1, max_len=100_000)),
             "shard": Nullable(List(Int(0), min_len=2, max_len=2)),
@@ -484,10 +481,8 @@ def _bundle_rules(data: dict, at: str) -> None:
 
 
 #: what a bundle records of its dataset, so apps can render as it did
-DATASET_FACTS = Obj({}, {"views": List(VIEW, max_len=64), "size": Int(16, MAX_IMAGE_SIZE),
+DATASET_FACTS = Obj({}, {"views": List(VIEW, max_len=MAX_VIEWS), "size": Int(16, MAX_IMAGE_SIZE),
                          "renderer": Nullable(REFERENCE), "camera": Nullable(Obj({}, {"margin": Num(0, 100, gt=True)}))})
-#: a mapper's hidden layer is at most this wide (the paper's are 800 and 500)
-MAX_HIDDEN = 16_384
 
 
 def bundle_meta(newest: int, source: str, error: type[SemantifyError], upgrade: str) -> Obj:
@@ -503,7 +498,7 @@ def bundle_meta(newest: int, source: str, error: type[SemantifyError], upgrade: 
             "model": Obj({"name": NAME}, {"options": Map(AnyValue()), "file_hash": Nullable(Str())}),
         },
         {
-            "hidden": List(Int(1, MAX_HIDDEN), max_len=16),
+            "hidden": List(Int(1, MAX_HIDDEN), max_len=MAX_LAYERS),
             "templates": List(Str(max_len=1000), max_len=1000),
             "scorer": Nullable(REFERENCE),
             "standardize_outputs": Bool(),

@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from semantify.errors import InputError
+from semantify.limits import MAX_BOX_BATCH, check_count, check_network, check_number
 from semantify.progress import Progress, Status, Tally
 
 #: weight of the consistency term against the regression term
@@ -51,6 +51,18 @@ def round_size(samples: int) -> int:
     return int(min(ROUND_SETTINGS, max(MIN_ROUND_SETTINGS, int(samples) // 4)))
 
 
+def check_consistency_settings(weight: float, prior: float, box_batch: int, rounds: int = ROUNDS,
+                               round_settings: int | None = None) -> None:
+    """One-line :class:`InputError` for consistency settings that cannot train or would allocate
+    without bound (:mod:`semantify.limits`)."""
+    check_number(weight, "consistency weight", 0.0, 1e6)
+    check_number(prior, "consistency prior", 0.0, 1e6)
+    check_count(box_batch, "consistency box_batch", 1, MAX_BOX_BATCH)
+    check_count(rounds, "consistency rounds", 0, 100)
+    if round_settings is not None:
+        check_count(round_settings, "consistency round_settings", 1, MAX_BOX_BATCH)
+
+
 def consistency_term(
     score_fn: Callable[[Any], Any],
     low: np.ndarray,
@@ -71,8 +83,7 @@ def consistency_term(
     mean = None if coef_mean is None else torch.as_tensor(np.asarray(coef_mean, np.float32))
     std = None if coef_std is None else torch.as_tensor(np.asarray(coef_std, np.float32))
     gen = torch.Generator().manual_seed(int(seed) + 101)
-    if not weight >= 0 or not prior >= 0 or batch < 1:
-        raise InputError(f"consistency weight and prior must be >= 0 and the batch positive (got {weight}, {prior}, {batch})")
+    check_consistency_settings(weight, prior, batch)
 
     def extra_loss(net):
         s = lo + span * torch.rand(int(batch), lo.shape[0], generator=gen)
@@ -120,11 +131,22 @@ def train_consistent(
     """
     import torch
 
-    from semantify.mapping.mapper import fit_network, safe_std, split_indices, train_mapper, validation_errors
+    from semantify.mapping.mapper import (
+        check_training_settings,
+        fit_network,
+        safe_std,
+        split_indices,
+        train_mapper,
+        validation_errors,
+    )
     from semantify.selection.surrogate import fit_surrogate
 
     s = np.asarray(scores, np.float32)
     c = np.asarray(coefficients, np.float32)
+    check_consistency_settings(weight, prior, box_batch, rounds, round_settings)  # before anything is learnt
+    check_training_settings(epochs, train_options.get("batch_size", 1500), train_options.get("lr", 1e-4), seed)
+    if s.ndim == 2 and c.ndim == 2:
+        check_network(s.shape[1], train_options.get("hidden", (800, 500)), c.shape[1])
     if score_fn is None and surrogate is None:
         surrogate = fit_surrogate(c, s, descriptors, seed=seed)
     given = score_fn is not None

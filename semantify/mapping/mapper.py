@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from semantify.errors import InputError
+from semantify.limits import MAX_EPOCHS, MAX_TRAIN_BATCH, check_count, check_network, check_seed
 from semantify.nets import forward_rows, mlp
 from semantify.progress import Progress
 
@@ -203,13 +204,13 @@ def check_training_inputs(scores: np.ndarray, coefficients: np.ndarray) -> tuple
     return s, c
 
 
-def check_training_settings(epochs: int, batch_size: int, lr: float) -> None:
-    """One-line :class:`InputError` for an epoch count, batch size or learning rate that cannot train."""
-    if epochs < 1:
-        raise InputError(f"--epochs must be at least 1, not {epochs}")
-    if batch_size < 1:
-        raise InputError(f"--batch-size must be at least 1, not {batch_size}")
-    if not 0 < lr < math.inf:
+def check_training_settings(epochs: int, batch_size: int, lr: float, seed: int = 0) -> None:
+    """One-line :class:`InputError` for an epoch count, batch size, learning rate or seed that
+    cannot train (or is beyond :mod:`semantify.limits`)."""
+    check_count(epochs, "--epochs", 1, MAX_EPOCHS)
+    check_count(batch_size, "--batch-size", 1, MAX_TRAIN_BATCH)
+    check_seed(seed)
+    if isinstance(lr, bool) or not isinstance(lr, (int, float)) or not 0 < lr < math.inf:
         raise InputError(f"--lr must be a positive finite number, not {lr} (the paper's is 1e-4)")
 
 
@@ -238,7 +239,8 @@ def train_mapper(
     import torch
 
     s, c = check_training_inputs(scores, coefficients)
-    check_training_settings(epochs, batch_size, lr)
+    check_training_settings(epochs, batch_size, lr, seed)
+    hidden = check_network(s.shape[1], hidden, c.shape[1])  # before a weight is allocated
     train_idx, val_idx = split_indices(len(s), val_fraction, seed)
     s_tr, c_tr = s[train_idx], c[train_idx]
     coef_mean = c_tr.mean(0) if standardize_outputs else np.zeros(c.shape[1], np.float32)

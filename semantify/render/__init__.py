@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from semantify.render.camera import DEFAULT_MARGIN, Camera, View, frame_cameras
+from semantify.render.camera import DEFAULT_MARGIN, Camera, View, check_view_count, frame_cameras
 
 if TYPE_CHECKING:  # pragma: no cover
     from semantify.interfaces import MorphableModel
@@ -113,6 +113,8 @@ def parse_views(views: Sequence[View | str] | str) -> list[View]:
     (``{"name", "azimuth", "elevation"}``, as a manifest stores them), as a list of :class:`View`."""
     if isinstance(views, str):
         return View.parse_list(views)
+    views = list(views)
+    check_view_count(len(views))
     out = [_one_view(v) for v in views]
     if not out:
         return View.parse_list([])

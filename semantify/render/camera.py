@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from semantify.errors import InputError
+from semantify.limits import MAX_VIEWS
 
 _NAMED_VIEWS = {
     "front": (0.0, 0.0),
@@ -53,10 +54,19 @@ class View:
     @classmethod
     def parse_list(cls, specs: str | Sequence[str]) -> list[View]:
         items = specs.split(",") if isinstance(specs, str) else list(specs)
-        views = [cls.parse(s) for s in items if str(s).strip()]
+        items = [s for s in items if str(s).strip()]
+        check_view_count(len(items))
+        views = [cls.parse(s) for s in items]
         if not views:
             raise InputError("no views given; use e.g. --views front,side")
         return views
+
+
+def check_view_count(count: int) -> None:
+    """At most :data:`~semantify.limits.MAX_VIEWS` views: checked before a camera (and a render
+    per sample) is made for each."""
+    if count > MAX_VIEWS:
+        raise InputError(f"--views gives {count:,} views; at most {MAX_VIEWS}, e.g. --views front,side")
 
 
 @dataclass(frozen=True)

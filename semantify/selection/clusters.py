@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from semantify.errors import SelectionError
+from semantify.limits import MAX_CLUSTERS
 
 DEFAULT_K_RANGE = (2, 10)
 #: above this many samples K-means runs on a seeded random subsample of this size and every
@@ -23,17 +24,27 @@ CLUSTER_SAMPLES = 10_000
 
 def parse_k_range(text: str | Sequence[int]) -> tuple[int, int]:
     """``"2..10"``, ``"4"`` or ``(2, 10)`` -> ``(2, 10)``; both ends included."""
-    if isinstance(text, str):
-        parts = text.replace("-", "..").split("..") if ".." in text or "-" in text else [text, text]
-        try:
+    try:
+        if isinstance(text, str):
+            if len(text) > 100:
+                raise ValueError(text)
+            parts = text.replace("-", "..").split("..") if ".." in text or "-" in text else [text, text]
             lo, hi = (int(p) for p in parts)
-        except ValueError:
-            raise SelectionError(f"k range {text!r} is not LOW..HIGH, e.g. 2..10") from None
-    else:
-        lo, hi = (int(v) for v in text)
-    if lo < 2 or hi < lo:
-        raise SelectionError(f"k range {lo}..{hi} is invalid; clusters need 2 <= low <= high, e.g. 2..10")
+        else:
+            lo, hi = (_whole(v) for v in text)
+    except (TypeError, ValueError, OverflowError):
+        shown = text if isinstance(text, str) and len(text) <= 100 else f"{str(text)[:40]}..."
+        raise SelectionError(f"k range {shown!r} is not LOW..HIGH, e.g. 2..10") from None
+    if lo < 2 or hi < lo or hi > MAX_CLUSTERS:
+        raise SelectionError(f"k range {lo}..{hi} is invalid; clusters need 2 <= low <= high <= {MAX_CLUSTERS:,}, "
+                             "e.g. --k-range 2..10")
     return lo, hi
+
+
+def _whole(value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer)) or int(value) != value:
+        raise ValueError(value)
+    return int(value)
 
 
 def cluster_features(embeddings: np.ndarray) -> np.ndarray:

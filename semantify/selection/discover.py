@@ -29,8 +29,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from semantify.errors import DatasetError, DescriptorSetError, InputError, UnknownNameError
+from semantify.limits import MAX_CANDIDATES, check_candidates, check_count, check_number, check_seed
 from semantify.progress import Progress, Status
-from semantify.selection.clusters import DEFAULT_K_RANGE
+from semantify.selection.clusters import DEFAULT_K_RANGE, parse_k_range
 
 if TYPE_CHECKING:  # pragma: no cover
     from semantify.data.dataset import Dataset
@@ -188,6 +189,14 @@ def discover(
     from semantify.selection.select import select_descriptors
 
     check_open_vocabulary(dataset)
+    check_count(candidates, "--candidates", 2, MAX_CANDIDATES)  # before the vocabulary is scored
+    check_candidates(candidates, dataset.num_samples)
+    check_number(min_spread, "--min-spread", 0.0, 0.99)
+    check_count(batch_size, "batch_size", 1, 65_536)
+    check_seed(seed)
+    if num_descriptors is not None:
+        check_count(num_descriptors, "--num-descriptors", 1, MAX_CANDIDATES)
+    parse_k_range(k_range)
     words = list(dict.fromkeys(str(w) for w in words))
     if not words:
         raise DescriptorSetError("the vocabulary is empty; give at least one word")

@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from semantify.errors import SelectionError
+from semantify.limits import check_seed
 from semantify.progress import Status
 from semantify.selection.clusters import (
     DEFAULT_K_RANGE,
@@ -301,6 +302,7 @@ def select_descriptors(
     (variance / mean^2, unit-free) instead of the paper's raw score variance.
     """
     names = [str(d) for d in descriptors]
+    check_seed(seed)
     s, forced = _check_inputs(scores, names, embeddings, include, num_descriptors, rank_by)
 
     def step(msg: str) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from semantify.errors import InputError
 from semantify.interfaces import CoefficientSpace, MorphableModel
 from semantify.models.sampling import ClippedNormal
 
@@ -44,6 +45,8 @@ class BlobModel(MorphableModel):
 
     def __init__(self, subdivisions: int = 3):
         self.subdivisions = int(subdivisions)
+        if not 0 <= self.subdivisions <= 7:  # each one makes four times the faces: 7 is 163,842 vertices
+            raise InputError(f"the blob model's subdivisions must be from 0 to 7, not {self.subdivisions}")
         self.v_template, self._faces = icosphere(self.subdivisions)
         x, y, z = self.v_template.T
         stretch = np.stack([np.zeros_like(y), y, np.zeros_like(y)], 1)
