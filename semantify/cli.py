@@ -7,6 +7,7 @@ Commands live one module per concern in :mod:`semantify.commands`; each module h
 
 from __future__ import annotations
 
+import errno
 import importlib
 import pkgutil
 import sys
@@ -98,6 +99,16 @@ def main() -> None:
         code = app(standalone_mode=False)
     except SemantifyError as exc:
         typer.echo(f"error: {exc}", err=True)
+        sys.exit(2)
+    except OSError as exc:
+        if exc.errno != errno.ENAMETOOLONG:
+            raise
+        # a path given on the command line that the file system refuses for its length, met by a
+        # look-up (Path.exists) before any file was opened or written: said in one line
+        from semantify.io.schema import NAME_MAX, PATH_MAX, shown_path
+
+        typer.echo(f"error: the path {shown_path(exc.filename or '')} is too long for the file system (names of at "
+                   f"most {NAME_MAX} bytes, paths of at most {PATH_MAX - 1:,}); give a shorter one", err=True)
         sys.exit(2)
     except typer.TyperException as exc:  # a bad option value, a missing argument, an unknown command
         if type(exc).__name__ == "NoArgsIsHelpError":  # `semantify` alone: the help, as always

@@ -4,6 +4,7 @@ evaluation, and the bundle. No printing; the CLI (``semantify.commands.fit``) sh
 
 from __future__ import annotations
 
+import os
 import tempfile
 import time
 from collections.abc import Sequence
@@ -57,7 +58,7 @@ def read_selection_report(path: Path) -> dict[str, Any] | None:
     from semantify.errors import SelectionError
     from semantify.io.schema import read_json, selection_report, validate
 
-    if path.suffix.lower() != ".json" or not path.is_file():
+    if path.suffix.lower() != ".json" or not os.path.isfile(path):  # a long comma list is no file (no OSError)
         return None
     fix = "run `semantify select` again to rewrite it"
     data = read_json(path, SelectionError, fix, "selection report")

@@ -186,3 +186,21 @@ def test_a_model_option_that_would_build_a_huge_mesh_is_refused_by_the_model(tmp
                                        "--samples", "4", "--out", tmp_path / model))
         assert words in line, line
         assert not (tmp_path / model).exists()
+
+
+LONG_NAME = "n" * 300  # longer than a file name may be (255 bytes): a look-up raises OSError, not False
+
+
+@pytest.mark.parametrize("args", [
+    ["select", LONG_NAME], ["train", LONG_NAME, "--out", "b", "--descriptors", "tall"], ["discover", LONG_NAME],
+    ["export", LONG_NAME, "--out", "x.glb"], ["export", "b", "--out", f"{LONG_NAME}.glb"], ["evaluate", LONG_NAME],
+    ["generate", "-p", "toy", "--scorer", "measure", "--out", LONG_NAME], ["merge", LONG_NAME, "--out", "m"],
+    ["clip", "check", f"/tmp/{LONG_NAME}/w.safetensors"], ["models", "--model-path", f"/tmp/{LONG_NAME}"],
+    ["sliders", "b", "--save-dir", LONG_NAME, "--port", "1"], ["descriptors", f"{LONG_NAME}/words.txt"],
+])
+def test_a_path_too_long_for_the_file_system_is_one_line(args, tmp_path):
+    from tests.fixtures.cli import run_cli as run_here
+
+    line = one_error_line(run_here(*args, cwd=tmp_path))
+    assert "bytes (at most 255)" in line or "too long for the file system" in line, line
+    assert len(line) < 400 and not list(tmp_path.iterdir())

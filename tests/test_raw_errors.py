@@ -231,6 +231,7 @@ def test_shape_keys_whose_meshes_would_not_fit_are_refused_before_they_are_made(
     ({"views": tuple({"name": f"v{i}", "azimuth": i, "elevation": 0} for i in range(65))}, "--views gives 65 views"),
     ({"gpus_per_scorer": float("nan")}, "--gpus-per-scorer nan"),
     ({"gpus_per_scorer": "many"}, "--gpus-per-scorer must be a number"),
+    ({"shard": (0, 10**30)}, "at most 1,000,000,000 samples, so at most as many parts"),
 ])
 def test_generation_settings_out_of_limits_are_one_line(changes, words):
     from semantify.data.settings import GenerationSettings
@@ -238,3 +239,10 @@ def test_generation_settings_out_of_limits_are_one_line(changes, words):
     with pytest.raises(InputError) as info:
         GenerationSettings(model="toy", **changes)
     one_line(info.value, words)
+
+
+def test_a_descriptor_list_longer_than_a_file_name_is_read_as_a_list():
+    from semantify.selection.descriptors import parse_descriptor_list
+
+    words = [f"word{i}" for i in range(60)]  # 340 characters: no file may be named so, nor is it looked up as one
+    assert parse_descriptor_list(",".join(words)).descriptors == tuple(words)

@@ -82,6 +82,8 @@ def check_shard(shard: Any) -> tuple[int, int] | None:
         raise InputError(f"shard {shard!r}: give (I, N), part I of N (from 0)") from None
     if n < 1 or not 0 <= i < n:
         raise InputError(f"shard {i}/{n}: need 0 <= I < N (parts are numbered from 0)")
+    if n > MAX_SAMPLES:
+        raise InputError(f"--shard {i}/{n}: a dataset has at most {MAX_SAMPLES:,} samples, so at most as many parts")
     return i, n
 
 

@@ -80,8 +80,13 @@ def check_writable(path: str | Path, option: str = "", folder: bool = False) -> 
     parent folder must be, or a nearest existing folder this process cannot create files in
     (tried with a nameless temporary file, so root on a read-only or virtual file system is
     refused too). ``option`` names the flag in the message (``--out``)."""
+    from semantify.io.schema import path_too_long, shown_path
+
     p = Path(path).expanduser()
     flag = f"{option} " if option else ""
+    too_long = path_too_long(p)
+    if too_long:
+        raise InputError(f"cannot write {flag}{shown_path(p)}: it {too_long}; give a shorter path")
     if folder and p.exists() and not p.is_dir():
         raise InputError(f"{flag}{str(p)!r} is a file; give a folder")
     if not folder and p.is_dir():

@@ -260,12 +260,37 @@ def _not_regular(path: Path, mode: int, error: type[SemantifyError], what: str, 
     return error(f"{path}{via} is {kind}, not a {what}; semantify reads only regular files{fix}")
 
 
+#: the longest file name and path the file system takes (Linux: 255 and 4,096 bytes)
+NAME_MAX, PATH_MAX = 255, 4096
+
+
+def shown_path(path: str | Path, most: int = 80) -> str:
+    """``path`` for a message: quoted, and cut in the middle when longer than ``most``."""
+    text = str(path)
+    return repr(text if len(text) <= most else f"{text[: most // 2]}...{text[-most // 4:]}")
+
+
+def path_too_long(path: str | Path) -> str | None:
+    """Why the file system would refuse ``path`` for its length (``"has a name of 300 bytes
+    (at most 255)"``), else None: said in one line instead of the OSError a look-up raises."""
+    raw = os.fsencode(os.path.expanduser(str(path)))
+    if len(raw) >= PATH_MAX:
+        return f"is {len(raw):,} bytes long (at most {PATH_MAX - 1:,})"
+    longest = max((len(part) for part in raw.split(b"/")), default=0)
+    if longest > NAME_MAX:
+        return f"has a name of {longest:,} bytes (at most {NAME_MAX})"
+    return None
+
+
 def regular_file(path: str | Path, error: type[SemantifyError], what: str = "file", fix: str = "") -> Path:
     """``path`` when it is, or links to, a regular file: a missing file, a dangling link, a
     folder, a FIFO, a device (``/dev/zero``) or a socket is ``error`` in one line. Nothing is
     opened, so a FIFO cannot block. Every path semantify reads is checked so (or opened with
     :func:`open_regular`)."""
     path = Path(path)
+    too_long = path_too_long(path)
+    if too_long:
+        raise error(f"the {what} {shown_path(path)} {too_long}; give a shorter path{fix}")
     try:
         mode = os.stat(path).st_mode  # follows links: the target is what would be read
     except FileNotFoundError:

@@ -145,7 +145,7 @@ def _short_text(model, tokens, length: int):
 def _absolute_if_file(arg: str) -> str:
     """A relative path to a file (a model config, a weights file) as an absolute one; names and tags as given."""
     path = Path(arg).expanduser()
-    if (arg.endswith(".json") or path.is_file()) and not path.is_absolute():
+    if (arg.endswith(".json") or os.path.isfile(path)) and not path.is_absolute():
         return str(path.absolute())
     return arg
 

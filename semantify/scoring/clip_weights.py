@@ -95,7 +95,7 @@ def locate(weights: str | Path) -> WeightsFile:
 
     given = Path(weights).expanduser()
     fix = "; pass an existing file or snapshot folder with --clip-weights"
-    path = _checkpoint_in(given) if given.is_dir() else given
+    path = _checkpoint_in(given) if os.path.isdir(given) else given
     regular_file(path, ScorerError, "CLIP weights file", fix)  # a dangling link, a FIFO or /dev/zero says so
     return WeightsFile(path=path, given=given, format=file_format(path), hf_config=_read_hf_config(path.parent))
 

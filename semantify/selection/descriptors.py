@@ -8,6 +8,7 @@ Wherever a preset name is accepted, a path to such a file works too.
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 
@@ -67,7 +68,8 @@ def read_descriptor_file(path: str | Path) -> DescriptorSet:
 
 
 def looks_like_path(value: str) -> bool:
-    return any(sep in value for sep in ("/", "\\")) or value.lower().endswith((".txt", ".json")) or Path(value).expanduser().is_file()
+    # os.path.isfile, not Path.is_file: a comma list longer than a file name may be is not an OSError
+    return any(sep in value for sep in ("/", "\\")) or value.lower().endswith((".txt", ".json")) or os.path.isfile(os.path.expanduser(value))
 
 
 def get_descriptor_set(name_or_path: str) -> DescriptorSet:
