@@ -52,6 +52,8 @@ MANIFEST = "manifest.json"
 CONTACT_SHEET = "contact_sheet.png"
 IMAGES = "images"
 SHARD_RE = re.compile(r"^shard-(\d{5})\.npz$")
+#: multiply-adds of scoring below which one BLAS thread is used (the same numbers, and faster)
+SMALL_PRODUCT = 1 << 30
 #: manifest keys that may differ between runs that can be mixed (they are filled in later)
 _UNCHECKED = ("embedding_dim", "units")
 #: manifest keys that follow from others (reported only when nothing they follow from differs)
@@ -326,8 +328,14 @@ class Dataset:
             score = lambda chunk: scorer.similarity(chunk, emb).mean(axis=1)  # noqa: E731
         else:  # a scorer with its own scores(): every shard in turn
             score = lambda chunk: scorer.scores(chunk, words, templates)  # noqa: E731
-        for start, chunk in zip(column.starts, column.chunks(), strict=False):
-            out[start : start + len(chunk)] = score(np.asarray(chunk, np.float32))
+        from threadpoolctl import threadpool_limits
+
+        # a small product (300 samples x 1,500 words: 0.5 G multiply-adds) is fastest on one BLAS
+        # thread; two on a busy 2-core machine wait for each other 20 times longer (3.6 s, not 0.16)
+        small = int(np.prod(column.shape)) * len(words) < SMALL_PRODUCT
+        with threadpool_limits(1 if small else None):
+            for start, chunk in zip(column.starts, column.chunks(), strict=False):
+                out[start : start + len(chunk)] = score(np.asarray(chunk, np.float32))
         return out
 
 

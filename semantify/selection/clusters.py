@@ -181,7 +181,9 @@ def choose_clusters(
             scores[k] = -1.0
             continue
         sample = min(n, silhouette_samples)
-        scores[k] = float(silhouette_score(x, labels, sample_size=sample if sample < n else None, random_state=seed))
+        with threadpool_limits(1 if small else None):  # its distances too (BLAS): the same waiting
+            scores[k] = float(silhouette_score(x, labels, sample_size=sample if sample < n else None,
+                                               random_state=seed))
         if best is None or scores[k] > scores[best.k]:
             best = Clusters(k, labels.astype(np.int64), scores, centres=km.cluster_centers_)
     if best is None:

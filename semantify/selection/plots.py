@@ -80,10 +80,14 @@ def plot_clusters(result: Any, path: str | Path) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from threadpoolctl import threadpool_limits
 
     x = result.features - result.features.mean(0)
     if x.shape[1] >= 2:
-        _, _, vt = np.linalg.svd(x, full_matrices=False)
+        # at most K-means' subsample of rows: one BLAS thread does it in 0.02 s (300 x 512), where
+        # two on a busy 2-core machine wait for each other for 1 to 3 s; the same numbers either way
+        with threadpool_limits(1):
+            _, _, vt = np.linalg.svd(x, full_matrices=False)
         xy = x @ vt[:2].T
     else:
         xy = np.concatenate([x, np.zeros_like(x)], 1)
