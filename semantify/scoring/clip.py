@@ -23,6 +23,7 @@ where open_clip caches it on a connected machine, and how to pass it.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import socket
@@ -37,11 +38,14 @@ import numpy as np
 
 from semantify.errors import ScorerError
 from semantify.interfaces import Scorer
+from semantify.nets import torch_threads
 from semantify.scoring import clip_weights
 from semantify.scoring.clip_weights import Activation, WeightsFile
 from semantify.scoring.torchscript import load_torchscript_into
 
 DEFAULT_MODEL = "ViT-B-32"
+#: texts encoded on one torch thread (a few words: thread start-up and waiting cost more than the work)
+SMALL_TEXT_BATCH = 32
 DEFAULT_WEIGHTS = "openai"
 
 
@@ -353,7 +357,10 @@ class ClipScorer(Scorer):
         lengths = _token_lengths(tokens)
         order = np.argsort(lengths.numpy(), kind="stable")  # short words together: short batches
         out = np.zeros((len(texts), 0), np.float32)
-        with torch.no_grad():
+        # a few words are fastest on one thread: on the busy 2-core machine 3 words took 0.65 s on one
+        # and 6 s on two (the threads wait for each other); the same embeddings, bit for bit
+        threads = torch_threads(1) if len(texts) <= SMALL_TEXT_BATCH else contextlib.nullcontext()
+        with torch.no_grad(), threads:
             for start in range(0, len(texts), 256):
                 rows = torch.from_numpy(order[start : start + 256])
                 e = self._encode_tokens(tokens[rows], int(lengths[rows].max()))
