@@ -235,7 +235,8 @@ def test_selecting_the_same_words_again_needs_no_clip_weights_and_writes_the_sam
     assert "tiny-clip.safetensors" in one_line_error(other)
 
 
-@pytest.mark.parametrize("damage", ["truncated", "not json", "another shape", "nan", "fifo", "another key"])
+@pytest.mark.parametrize("damage", ["truncated", "not json", "another shape", "nan", "not safetensors", "fifo",
+                                    "another key"])
 def test_a_damaged_kept_embedding_is_computed_again_and_scores_the_same(toy_model, clip, tmp_path, monkeypatch,
                                                                        damage):
     import hashlib
@@ -255,9 +256,11 @@ def test_a_damaged_kept_embedding_is_computed_again_and_scores_the_same(toy_mode
         tensors.write_bytes(tensors.read_bytes()[:40])
     elif damage == "not json":
         meta.write_text("{\"key\": [1, 2")
-    elif damage in ("another shape", "nan"):  # whole files that agree with each other, but not with the key
-        values = np.full((3, 32), np.nan, np.float32) if damage == "nan" else np.full((2, 32), 0.5, np.float32)
-        tensors.write_bytes(save({"embeddings": values}))
+    elif damage in ("another shape", "nan", "not safetensors"):  # files that agree with each other, not the key
+        values = np.full((2, 32) if damage == "another shape" else (3, 32), np.nan if damage == "nan" else 0.5,
+                         np.float32)
+        tensors.write_bytes(save({"embeddings": values}) if damage != "not safetensors"
+                            else (16).to_bytes(8, "little") + b'{"embeddings":1}' + bytes(64))
         record = json.loads(meta.read_text())
         record.update(sha256=hashlib.sha256(tensors.read_bytes()).hexdigest(), shape=list(values.shape))
         meta.write_text(json.dumps(record))

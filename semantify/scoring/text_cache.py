@@ -95,6 +95,7 @@ def load(key: Mapping[str, Any] | None) -> tuple[np.ndarray, float] | None:
 
 
 def _read(meta_path: Path, tensor_path: Path, key: Mapping[str, Any]) -> tuple[np.ndarray, float] | None:
+    from safetensors import SafetensorError
     from safetensors.numpy import load as load_tensors
 
     from semantify.io.schema import Int, List, Num, Obj, Str, read_bytes, read_checked
@@ -103,7 +104,7 @@ def _read(meta_path: Path, tensor_path: Path, key: Mapping[str, Any]) -> tuple[n
         return None
     schema = Obj({"key": Obj({}), "scale": Num(-1e6, 1e6), "shape": List(Int(1, 10**8), min_len=2, max_len=2),
                   "sha256": Str(nonempty=True, max_len=64)})
-    meta = read_checked(meta_path, schema, SemantifyError, "it is removed", "text-embedding cache entry")
+    meta = read_checked(meta_path, schema, SemantifyError, "it is computed again", "text-embedding cache entry")
     if meta["key"] != key:  # another key with the same hash, or a changed file
         return None
     rows, width = meta["shape"]
@@ -112,7 +113,10 @@ def _read(meta_path: Path, tensor_path: Path, key: Mapping[str, Any]) -> tuple[n
     raw = read_bytes(tensor_path, SemantifyError, "text-embedding cache entry", rows * width * 4 + (1 << 16) + 1)
     if hashlib.sha256(raw).hexdigest() != meta["sha256"]:
         return None
-    tensors = load_tensors(raw)
+    try:
+        tensors = load_tensors(raw)
+    except SafetensorError:
+        return None
     emb = tensors.get("embeddings")
     if set(tensors) != {"embeddings"} or emb is None or emb.dtype != np.float32 or emb.shape != (rows, width):
         return None
