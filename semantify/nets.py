@@ -40,6 +40,22 @@ def torch_threads(count: int = 1):
         torch.set_num_threads(before)
 
 
+def cores_taken() -> bool:
+    """Whether the machine's cores are taken by other work: the 1-minute load average is at
+    least the cores this process may run on. torch's threads then wait for each other (on the
+    2-core development machine at load 7, CLIP's text tower took 15.5 s for 1,500 words on two
+    threads and 8.4 s on one, the same embeddings bit for bit), so work that would use them all
+    runs on one instead."""
+    import os
+
+    try:
+        load = os.getloadavg()[0]
+    except (AttributeError, OSError):  # no load average here (Windows): keep every thread
+        return False
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return cores > 1 and load >= cores
+
+
 def mlp(inputs: int, hidden: Sequence[int], outputs: int, activation: Any):
     """``nn.Sequential`` of ``Linear`` layers through the ``hidden`` widths, ``activation()``
     after each but the last (state-dict keys ``0.weight``, ``0.bias``, ``2.weight``...)."""

@@ -330,10 +330,13 @@ class Dataset:
             score = lambda chunk: scorer.scores(chunk, words, templates)  # noqa: E731
         from threadpoolctl import threadpool_limits
 
+        from semantify.nets import cores_taken
+
         # a small product (300 samples x 1,500 words: 0.5 G multiply-adds) is fastest on one BLAS
-        # thread; two on a busy 2-core machine wait for each other 20 times longer (3.6 s, not 0.16)
+        # thread, and so is any when other work has the cores: two on a busy 2-core machine wait
+        # for each other 20 times longer (3.6 s, not 0.16); the same scores either way
         small = int(np.prod(column.shape)) * len(words) < SMALL_PRODUCT
-        with threadpool_limits(1 if small else None):
+        with threadpool_limits(1 if small or cores_taken() else None):
             for start, chunk in zip(column.starts, column.chunks(), strict=False):
                 out[start : start + len(chunk)] = score(np.asarray(chunk, np.float32))
         return out

@@ -38,7 +38,7 @@ import numpy as np
 
 from semantify.errors import ScorerError
 from semantify.interfaces import Scorer
-from semantify.nets import torch_threads
+from semantify.nets import cores_taken, torch_threads
 from semantify.scoring import clip_weights
 from semantify.scoring.clip_weights import Activation, WeightsFile
 from semantify.scoring.torchscript import load_torchscript_into
@@ -357,9 +357,11 @@ class ClipScorer(Scorer):
         lengths = _token_lengths(tokens)
         order = np.argsort(lengths.numpy(), kind="stable")  # short words together: short batches
         out = np.zeros((len(texts), 0), np.float32)
-        # a few words are fastest on one thread: on the busy 2-core machine 3 words took 0.65 s on one
-        # and 6 s on two (the threads wait for each other); the same embeddings, bit for bit
-        threads = torch_threads(1) if len(texts) <= SMALL_TEXT_BATCH else contextlib.nullcontext()
+        # a few words are fastest on one thread (on the busy 2-core machine 3 words took 0.65 s on one
+        # and 6 s on two: the threads wait for each other), and so are many when the cores are taken
+        # by other work; the same embeddings, bit for bit, on 1, 2 or 4 threads
+        few = len(texts) <= SMALL_TEXT_BATCH
+        threads = torch_threads(1) if few or cores_taken() else contextlib.nullcontext()
         with torch.no_grad(), threads:
             for start in range(0, len(texts), 256):
                 rows = torch.from_numpy(order[start : start + 256])
