@@ -19,7 +19,8 @@ Work goes out in groups, one group to one worker (``pytest_collection_modifyitem
   long group at the end while the others wait.
 
 Artefacts that several files read (the Anny bundle, the tiny CLIP, the CLIP toy bundle) are
-built once for all workers (``tests/fixtures/_once.py``).
+built once for all workers (``tests/fixtures/_once.py``). Descriptor embeddings are not kept
+between runs (``SEMANTIFY_TEXT_CACHE=off``).
 """
 
 import os
@@ -28,6 +29,9 @@ from pathlib import Path
 import pytest
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+# descriptor embeddings are not kept between runs (a test's scores never come from an earlier
+# test's, nor is the user's cache written); the tests of the cache give it a folder of their own
+os.environ.setdefault("SEMANTIFY_TEXT_CACHE", "off")
 
 pytest_plugins = sorted(
     f"tests.fixtures.{p.stem}"

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from semantify.errors import SemantifyError
+from semantify.limits import MAX_DIM, MAX_HIDDEN, MAX_IMAGE_SIZE, MAX_LAYERS, MAX_SAMPLES, MAX_SEED, MAX_VIEWS
 
 #: a JSON file semantify reads is at most this large (a 10,000-word selection report is ~30 MB)
 MAX_JSON_BYTES = 256 << 20
@@ -259,12 +260,37 @@ def _not_regular(path: Path, mode: int, error: type[SemantifyError], what: str, 
     return error(f"{path}{via} is {kind}, not a {what}; semantify reads only regular files{fix}")
 
 
+#: the longest file name and path the file system takes (Linux: 255 and 4,096 bytes)
+NAME_MAX, PATH_MAX = 255, 4096
+
+
+def shown_path(path: str | Path, most: int = 80) -> str:
+    """``path`` for a message: quoted, and cut in the middle when longer than ``most``."""
+    text = str(path)
+    return repr(text if len(text) <= most else f"{text[: most // 2]}...{text[-most // 4:]}")
+
+
+def path_too_long(path: str | Path) -> str | None:
+    """Why the file system would refuse ``path`` for its length (``"has a name of 300 bytes
+    (at most 255)"``), else None: said in one line instead of the OSError a look-up raises."""
+    raw = os.fsencode(os.path.expanduser(str(path)))
+    if len(raw) >= PATH_MAX:
+        return f"is {len(raw):,} bytes long (at most {PATH_MAX - 1:,})"
+    longest = max((len(part) for part in raw.split(b"/")), default=0)
+    if longest > NAME_MAX:
+        return f"has a name of {longest:,} bytes (at most {NAME_MAX})"
+    return None
+
+
 def regular_file(path: str | Path, error: type[SemantifyError], what: str = "file", fix: str = "") -> Path:
     """``path`` when it is, or links to, a regular file: a missing file, a dangling link, a
     folder, a FIFO, a device (``/dev/zero``) or a socket is ``error`` in one line. Nothing is
     opened, so a FIFO cannot block. Every path semantify reads is checked so (or opened with
     :func:`open_regular`)."""
     path = Path(path)
+    too_long = path_too_long(path)
+    if too_long:
+        raise error(f"the {what} {shown_path(path)} {too_long}; give a shorter path{fix}")
     try:
         mode = os.stat(path).st_mode  # follows links: the target is what would be read
     except FileNotFoundError:
@@ -415,10 +441,6 @@ CAPABILITIES = Obj({}, {"scorer": Nullable(Map(Bool())), "renderer": Nullable(Ma
 NAME = Str(nonempty=True, max_len=200)
 REFERENCE = Obj({"name": NAME}, {"options": Map(AnyValue())})
 VIEW = Obj({"name": NAME, "azimuth": Num(-3600, 3600), "elevation": Num(-90, 90)})
-#: most samples a dataset may declare (shards are planned lazily, but indices stay int64-safe)
-MAX_SAMPLES = 10**9
-MAX_IMAGE_SIZE = 2048
-MAX_DIM = 100_000
 
 
 def _dataset_rules(data: dict, at: str) -> None:
@@ -439,7 +461,7 @@ def dataset_manifest(newest: int, source: str, error: type[SemantifyError], upgr
             "space": NAME,
             "sampler": Obj({"dim": Int(1, MAX_DIM)}, {"kind": NAME}),
             "scorer": REFERENCE,
-            "seed": Int(0, 2**63 - 1),
+            "seed": Int(0, MAX_SEED),
             "samples": Int(1, MAX_SAMPLES),
             "shard_size": Int(1, 1_000_000),
             "size": Int(16, MAX_IMAGE_SIZE),
@@ -447,8 +469,8 @@ def dataset_manifest(newest: int, source: str, error: type[SemantifyError], upgr
         {
             "coefficient_names": List(Str(max_len=200), max_len=MAX_DIM),
             "renderer": Nullable(REFERENCE),
-            "views": List(VIEW, max_len=64),
-            "embedding_views": List(NAME, min_len=1, max_len=64),
+            "views": List(VIEW, max_len=MAX_VIEWS),
+            "embedding_views": List(NAME, min_len=1, max_len=MAX_VIEWS),
             "camera": Obj({}, {"margin": Num(0, 100, gt=True)}),
             "vocabulary": Nullable(List(WORD, min_len=1, max_len=100_000)),
             "shard": Nullable(List(Int(0), min_len=2, max_len=2)),
@@ -484,10 +506,8 @@ def _bundle_rules(data: dict, at: str) -> None:
 
 
 #: what a bundle records of its dataset, so apps can render as it did
-DATASET_FACTS = Obj({}, {"views": List(VIEW, max_len=64), "size": Int(16, MAX_IMAGE_SIZE),
+DATASET_FACTS = Obj({}, {"views": List(VIEW, max_len=MAX_VIEWS), "size": Int(16, MAX_IMAGE_SIZE),
                          "renderer": Nullable(REFERENCE), "camera": Nullable(Obj({}, {"margin": Num(0, 100, gt=True)}))})
-#: a mapper's hidden layer is at most this wide (the paper's are 800 and 500)
-MAX_HIDDEN = 16_384
 
 
 def bundle_meta(newest: int, source: str, error: type[SemantifyError], upgrade: str) -> Obj:
@@ -503,7 +523,7 @@ def bundle_meta(newest: int, source: str, error: type[SemantifyError], upgrade: 
             "model": Obj({"name": NAME}, {"options": Map(AnyValue()), "file_hash": Nullable(Str())}),
         },
         {
-            "hidden": List(Int(1, MAX_HIDDEN), max_len=16),
+            "hidden": List(Int(1, MAX_HIDDEN), max_len=MAX_LAYERS),
             "templates": List(Str(max_len=1000), max_len=1000),
             "scorer": Nullable(REFERENCE),
             "standardize_outputs": Bool(),
