@@ -15,6 +15,9 @@ import pytest
 from semantify.errors import EngineError
 from tests.fixtures.cli import one_line_error, run_cli
 
+#: one Ray instance for the module (pytest-xdist's --dist loadgroup keeps such tests in one worker)
+pytestmark = pytest.mark.xdist_group("ray")
+
 SIZE = 64
 SMALL = {"samples": 20, "shard_size": 6, "batch_size": 4, "size": SIZE}
 
@@ -172,10 +175,12 @@ def test_a_worker_that_cannot_load_the_model_stops_the_run_with_its_error(ray_cl
                          samples=4, size=32, engine=ray_engine())
 
 
-def run_process(*args):
+def run_process(*args, env: dict[str, str] | None = None):
     """``python -m semantify ARGS`` in a process of its own: one that has not connected to Ray
-    (this one has, through ``ray_cluster``, and a run here would use that connection)."""
-    env = {k: v for k, v in os.environ.items() if k != "SEMANTIFY_STRICT_PLUGINS"}
+    (this one has, through ``ray_cluster``, and a run here would use that connection); ``env``
+    is added to this process's environment."""
+    env = {**{k: v for k, v in os.environ.items() if k not in ("SEMANTIFY_STRICT_PLUGINS", "RAY_ADDRESS")},
+           **(env or {})}
     return subprocess.run([sys.executable, "-m", "semantify", *map(str, args)], capture_output=True, text=True,
                           env=env)
 
@@ -187,6 +192,25 @@ def test_anny_on_ray_writes_the_files_of_a_local_run(ray_cluster, anny_model, tm
     settings = {"scorer": "measure", "renderer": None, "samples": 30, "size": 32, "batch_size": 8}
     generate_dataset(tmp_path / "local", anny, **settings)
     generate_dataset(tmp_path / "ray", anny, engine=ray_engine(), **settings)
+    assert folder_files(tmp_path / "ray") == folder_files(tmp_path / "local")
+
+
+#: MKL's AVX2 kernels, the ones it runs on AMD processors and on Intel ones without AVX-512
+AVX2_MKL = {"MKL_ENABLE_INSTRUCTIONS": "AVX2", "MKL_DYNAMIC": "FALSE"}
+
+
+@pytest.mark.slow
+def test_a_local_run_on_two_threads_writes_the_files_of_ray_workers_on_one(tmp_path):
+    """Issue 23's failure: on a processor where MKL runs its AVX2 kernels, a matrix product of
+    Anny's (64 bodies x 136 blend shapes x 41,154 coordinates) has other float bits on two
+    threads than on one; the local run used every core, each Ray worker one, and the shards
+    differed. ``AVX2_MKL`` makes MKL take those kernels on any x86 processor, as there."""
+    common = ["generate", "--plugin", "anny", "--scorer", "measure", "--samples", 64, "--batch-size", 64,
+              "--size", 32]
+    local = run_process(*common, "--out", tmp_path / "local", env={**AVX2_MKL, "OMP_NUM_THREADS": "2"})
+    assert local.returncode == 0, local.stderr
+    on_ray = run_process(*common, "--engine", "ray", "--out", tmp_path / "ray", env=AVX2_MKL)  # its own Ray
+    assert on_ray.returncode == 0, on_ray.stderr
     assert folder_files(tmp_path / "ray") == folder_files(tmp_path / "local")
 
 

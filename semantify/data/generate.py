@@ -213,6 +213,7 @@ def _run(out, model, settings, views, picture_renderer, scorer, manifest, *, pro
     ``engine`` computes the shards' batches (:mod:`semantify.data.engines`); this process writes
     every file, so a run on a cluster leaves the same folder as a local one."""
     from semantify.data.engines.base import Job
+    from semantify.data.engines.work import batch_threads
     from semantify.render import model_cameras, save_png
 
     space, seed, shard_size = manifest["space"], manifest["seed"], manifest["shard_size"]
@@ -225,8 +226,9 @@ def _run(out, model, settings, views, picture_renderer, scorer, manifest, *, pro
     sheet = _ContactSheet(out / CONTACT_SHEET, plan[0] if plan else range(0))
     if sheet.needed and sheet.shard.start // shard_size in present:  # resumed after its shard was done: draw again
         cameras = model_cameras(model, views, margin=manifest["camera"]["margin"])
-        verts = model.vertices_array(**{space: model.spaces[space].sampler.sample(np.asarray(sheet.indices), seed)})
-        sheet.write(picture_renderer.render(verts, model.faces, cameras, manifest["size"], model.vertex_colors))
+        with batch_threads():  # as the engines draw it
+            verts = model.vertices_array(**{space: model.spaces[space].sampler.sample(np.asarray(sheet.indices), seed)})
+            sheet.write(picture_renderer.render(verts, model.faces, cameras, manifest["size"], model.vertex_colors))
     images_dir = out / IMAGES if settings.save_images else None
     if images_dir is not None:
         images_dir.mkdir(exist_ok=True)

@@ -144,7 +144,13 @@ class AnnyModel(MorphableModel):
             import torch
         except ImportError:
             raise InputError("the anny package is not installed; run: pip install anny") from None
-        self._model = anny.Anny().to(torch.float32)
+        from semantify.nets import torch_threads
+
+        # Anny fills its cache (~/.cache/anny) with matrix products whose float bits depend on
+        # torch's thread count (MKL's AVX2 kernels split them by thread): built on one thread,
+        # every machine's cache is the same, and so are the bodies every Ray node computes.
+        with torch_threads(1):
+            self._model = anny.Anny().to(torch.float32)
         self._model.requires_grad_(False)
         if list(self._model.phenotype_labels) != list(LABELS):
             raise InputError(f"this anny version has phenotypes {self._model.phenotype_labels}, expected {list(LABELS)}")

@@ -5,6 +5,11 @@
 rebuilt from a :class:`~semantify.data.engines.Job`'s manifest in a Ray worker) and the fixed
 cameras. A batch can also be done in two halves on two workers: :meth:`BatchWork.render` on a
 CPU worker, then :meth:`BatchWork.score` on a scorer worker (which may hold a GPU).
+
+Every batch is computed on :data:`BATCH_THREADS` torch thread, whatever the process: BLAS
+libraries give other float bits for other thread counts (MKL's AVX2 kernels, which it runs on
+AMD processors and Intel ones without AVX-512, split a matrix product differently), so a local
+run on all of a machine's threads and Ray workers on one thread each wrote different shards.
 """
 
 from __future__ import annotations
@@ -14,6 +19,16 @@ from typing import Any
 import numpy as np
 
 from semantify.data.engines.base import Job
+
+#: torch's intra-op threads for every batch in every engine (a Ray worker has one CPU)
+BATCH_THREADS = 1
+
+
+def batch_threads():
+    """A ``with`` block computed as a batch is, on :data:`BATCH_THREADS` torch thread."""
+    from semantify.nets import torch_threads
+
+    return torch_threads(BATCH_THREADS)
 
 
 class BatchWork:
@@ -49,16 +64,18 @@ class BatchWork:
         """Coefficients, vertices and (when the scorer or the driver needs them) images."""
         indices = np.asarray(indices, np.int64)
         coeffs = self.sampler.sample(indices, self.job.seed).astype(np.float32)
-        verts = self.mesh.vertices(coeffs)
         wants = self.job.wants_images(indices)
         needs_images = self.job.needs_images
-        images = self.mesh.render(verts) if needs_images or wants else None
+        with batch_threads():
+            verts = self.mesh.vertices(coeffs)
+            images = self.mesh.render(verts) if needs_images or wants else None
         return {"indices": indices, "coefficients": coeffs, "vertices": None if needs_images else verts,
                 "images": images, "return_images": wants}
 
     def score(self, rendered: dict[str, Any]) -> dict[str, Any]:
         """The embeddings of a rendered batch; what the driver keeps of it."""
-        emb = self.mesh.embed(vertices=rendered["vertices"], images=rendered["images"])
+        with batch_threads():
+            emb = self.mesh.embed(vertices=rendered["vertices"], images=rendered["images"])
         return {
             "indices": rendered["indices"],
             "coefficients": rendered["coefficients"],
