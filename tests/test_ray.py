@@ -106,19 +106,25 @@ def test_a_ray_run_writes_the_files_of_a_local_run(ray_cluster, toy_model, clip,
 def test_a_killed_worker_is_retried_to_the_same_files(ray_cluster, toy_model, clip, local_run, tmp_path):
     from semantify.data.generate import generate_dataset
 
-    killed = []
+    killed, notes = [], []
 
-    def kill_a_worker(done, total):
+    def kill_a_worker(done, total, **info):
+        notes.append(info.get("note", ""))
         if 0 < done < total and not killed:
             pids = worker_pids()
             assert pids, "the run's Ray workers are found"
             os.kill(pids[0], signal.SIGKILL)
             killed.append(pids[0])
 
-    generate_dataset(tmp_path / "ray", toy_model, scorer=clip, save_images=True, engine=ray_engine(),
+    engine = ray_engine()
+    generate_dataset(tmp_path / "ray", toy_model, scorer=clip, save_images=True, engine=engine,
                      progress=kill_a_worker, **SMALL)
     assert killed and wait_until(lambda: killed[0] not in worker_pids())
     assert folder_files(tmp_path / "ray") == folder_files(local_run)
+    # only the killed worker's batches (at most 2 were waiting on it) were computed again, and the run said so
+    report = engine.report
+    assert report.lost == 1 and 1 <= report.redone <= 2 and report.batches == 7  # 4 shards of 2, 2, 2 and 1 batches
+    assert f"{report.redone} batch" in notes[-1] and "redone (1 Ray worker lost)" in notes[-1]
 
 
 def test_an_interrupted_driver_resumes_to_the_same_files(ray_cluster, toy_model, clip, local_run, tmp_path):

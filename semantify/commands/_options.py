@@ -134,7 +134,8 @@ def progress_bars(description: str, *, unit: str | None = None, transient: bool 
                   preparing: str | None = None):
     """The one way the CLI draws a :data:`semantify.progress.Progress`: yields a callable
     ``progress(done, total, **info)`` that draws a bar per ``info["stage"]`` (else one called
-    ``description``), with ``unit``s per second made by this run and an epoch's ``val_loss``;
+    ``description``), with ``unit``s per second made by this run and an epoch's ``val_loss`` or
+    a run's ``note`` (a Ray run's batches computed again after a lost worker);
     its ``status(message)`` names the step under way. Drawn on stderr: rich bars in a terminal,
     periodic plain lines when stderr is a pipe or a file (see :mod:`semantify.commands._progress`).
     ``preparing`` is shown at once (a spinner in a terminal), until work begins (building a model
@@ -187,7 +188,7 @@ def progress_bars(description: str, *, unit: str | None = None, transient: bool 
         if stage not in tasks and not shown and total and done >= total:
             waiting.close()
             return  # everything is on disk already: nothing to show
-        note = f"val loss {info['val_loss']:.4f}" if "val_loss" in info else ""
+        note = f"val loss {info['val_loss']:.4f}" if "val_loss" in info else str(info.get("note") or "")
         bar.update(task(stage, total, done), completed=done, total=total, note=note,
                    **({"description": stage} if "stage" not in info else {}))
 

@@ -12,9 +12,12 @@ once, then compute batch after batch:
 
 Only the job (its manifest and settings: plain values) and numpy arrays travel (Ray serialises
 them); nothing is written on the workers and no shared file system is needed: the driver writes
-every shard atomically, so the folder resumes exactly as a local run's. A worker process that dies (killed, node lost)
-is restarted by Ray and its batches retried (``max_retries`` times); an error in our code on a
-worker (a missing model file, an unknown plugin, an import error) is not retried: the run stops
+every shard atomically, so the folder resumes exactly as a local run's. A worker that is lost
+(its process killed, its node gone) takes no more batches: the ones it held are computed again by
+the others (each up to ``max_retries`` times) and a new worker is asked for where there is room;
+a node that joins during the run gets workers. The run's progress notes how many batches were
+computed again (``note=``), and :attr:`RayEngine.report` has the counts. An error in our code on
+a worker (a missing model file, an unknown plugin, an import error) is not retried: the run stops
 with one line naming it.
 """
 
@@ -26,6 +29,7 @@ import re
 import time
 from collections import deque
 from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
 from typing import Any
 
 from semantify.data.engines.base import RAY_INSTALL, Engine, Job, Parts, ShardResult
@@ -65,27 +69,37 @@ class _Worker:
     """A Ray actor (wrapped with ``ray.remote`` at run time): one half or both of the batch work.
 
     A failure to build the parts is kept and reported by :meth:`ready`, so the driver can stop
-    with the worker's own message instead of Ray's restart loop.
+    with the worker's own message instead of Ray's restart loop. A scorer actor that Ray gave GPUs
+    to but that sees no CUDA device (a node that declares GPUs it does not have) scores on its CPU
+    and says so in :meth:`ready`'s note.
     """
 
     def __init__(self, job: Job, render: bool = True, score: bool = True):
         import socket
 
         self.where = f"{socket.gethostname()}, pid {os.getpid()}"
+        self.node, self.note = "", None
         self.work = None
         self.error: str | None = None
         try:
+            import ray
             import torch
 
-            torch.set_num_threads(max(1, _assigned_cpus()))
+            self.node = ray.get_runtime_context().get_node_id()
+            torch.set_num_threads(max(1, _assigned_cpus()))  # the model's build (batches: one thread)
+            gpus = ray.get_runtime_context().get_assigned_resources().get("GPU", 0)
+            if score and gpus and not torch.cuda.is_available():
+                self.note = (f"a scorer actor ({self.where}) was given {gpus:g} GPU of its node but sees no CUDA "
+                             "device: it scores on the CPU")
             from semantify.data.engines.work import BatchWork
 
             self.work = BatchWork.from_job(job, render=render, score=score)
         except Exception as exc:  # noqa: BLE001 - reported to the driver, which stops the run
             self.error = describe_error(exc)
 
-    def ready(self) -> tuple[str, str | None]:
-        return self.where, self.error
+    def ready(self) -> tuple[str, str | None, str, str | None]:
+        """Where it runs (host, pid), its start error, its Ray node id and a note for the run."""
+        return self.where, self.error, self.node, self.note
 
     def pid(self) -> int:
         return os.getpid()
@@ -105,6 +119,11 @@ class _Worker:
     def score(self, rendered):
         self._check()
         return self.work.score(rendered)
+
+
+class _Scorer(_Worker):
+    """A scorer actor: a worker under a class name of its own, so Ray's state (its actor table,
+    ``ray list actors``) tells the scorers from the render workers."""
 
 
 def _assigned_cpus() -> int:
@@ -172,7 +191,11 @@ class RayEngine(Engine):
     :param scorer_actors: scorer actors; default one per ``gpus_per_scorer`` GPUs (0 GPUs: none,
         the workers score); give a number to split rendering and scoring on CPUs too
     :param num_cpus: CPUs of a local instance started for the run (default: all)
-    :param max_retries: restarts of a dead worker and retries of its batches
+    :param max_retries: how many times one batch is computed again after its worker was lost
+    :param start_timeout: seconds the first workers may take to start
+
+    After a run, :attr:`report` (a :class:`RunReport`) says what it did: batches per node, those
+    computed again after a worker or node was lost, workers started during the run.
     """
 
     name = "ray"
@@ -195,6 +218,7 @@ class RayEngine(Engine):
         self.num_cpus = num_cpus
         self.max_retries = int(max_retries)
         self.start_timeout = float(start_timeout)
+        self.report = RunReport()
 
     def describe(self) -> str:
         return f"ray ({self.address or 'local instance'})"
@@ -226,8 +250,11 @@ class RayEngine(Engine):
         ray = import_ray()
         started = self._connect(ray)
         pool = None
+        self.report = RunReport()
         try:
-            pool = _Pool(ray, self, job)
+            pool = _Pool(ray, self, job, self.report)
+            if self.report.notes:
+                tally.add(0, note="; ".join(self.report.notes))
             yield from pool.run(shards, tally)
         finally:
             if pool is not None:
@@ -236,14 +263,62 @@ class RayEngine(Engine):
                 ray.shutdown()
 
 
-class _Pool:
-    """The actors of one run and the batches in flight on them."""
+@dataclass
+class RunReport:
+    """What a Ray run did, for its log: batches computed, batches computed again because their
+    worker was lost (a killed process, a node that left), workers lost and started during the
+    run (replacements and the workers of nodes that joined), batches per Ray node id, and the
+    notes the run reported (the same lines go to its progress as ``note=``)."""
 
-    def __init__(self, ray, engine: RayEngine, job: Job):
-        self.ray, self.job = ray, job
-        self.renderers: list[Any] = []
-        self.scorers: list[Any] = []
-        self.inflight: dict[Any, tuple[int, int, int]] = {}
+    batches: int = 0
+    redone: int = 0
+    lost: int = 0
+    started_late: int = 0
+    by_node: dict[str, int] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+    #: the most batches that were in flight (submitted, not yet back) at once
+    peak_in_flight: int = 0
+
+
+@dataclass
+class _Actor:
+    handle: Any
+    kind: str  # "render" (whole batches when nothing is split) or "score"
+    pinned: str | None  # the node it was asked on (None: where Ray puts it)
+    node: str = ""  # the node it runs on, once ready
+    ready: bool = False
+    dead: bool = False
+    load: int = 0
+
+
+#: the errors that mean a worker (its process, or its node) is gone: its batches are computed again
+def _lost_errors(ray) -> tuple[type, ...]:
+    e = ray.exceptions
+    return tuple(getattr(e, n) for n in ("RayActorError", "ObjectLostError", "NodeDiedError", "WorkerCrashedError",
+                                         "OutOfMemoryError") if hasattr(e, n))
+
+
+class _Pool:
+    """The actors of one run and the batches in flight on them.
+
+    Without a fixed ``workers`` count the pool keeps one render (or whole-batch) worker per CPU
+    of each live node, pinned to it; when split (scorer actors), only nodes that declare no GPU
+    get render workers where there are any, and scorer actors go where Ray finds their GPUs. A
+    worker that is lost (its process killed, its node gone) takes no more batches: the batches it
+    held are computed again by the others, first in line, and a new worker is asked for where
+    its node still has the CPU. A node that joins gets workers for its CPUs. At most
+    :data:`IN_FLIGHT` batches wait on each render worker, so the driver and the object store
+    hold a bounded number of batches.
+    """
+
+    def __init__(self, ray, engine: RayEngine, job: Job, report: RunReport):
+        self.ray, self.engine, self.job, self.report = ray, engine, job, report
+        self.actors: list[_Actor] = []
+        self.starting: dict[Any, _Actor] = {}
+        self.inflight: dict[Any, tuple[int, int, Any, _Actor, _Actor | None]] = {}
+        self.tries: dict[tuple[int, int], int] = {}
+        self.lost = _lost_errors(ray)
+        self._remote = {"render": ray.remote(_Worker), "score": ray.remote(_Scorer)}
         res = ray.cluster_resources()
         cpus, gpus = int(res.get("CPU", 0)), float(res.get("GPU", 0))
         g = engine.gpus_per_scorer
@@ -252,34 +327,89 @@ class _Pool:
                 f"--gpus-per-scorer {g:g}: the Ray cluster has {gpus:g} GPUs; add a GPU node, or "
                 "use --gpus-per-scorer 0 to score on CPUs"
             )
-        n_scorers = engine.scorer_actors if engine.scorer_actors is not None else (max(1, int(gpus // g)) if g > 0 else 0)
-        n_workers = engine.workers or max(1, cpus - n_scorers)
-        actor = ray.remote(_Worker)
-        retry = {"max_restarts": engine.max_retries, "max_task_retries": engine.max_retries}
-        split = n_scorers > 0
-        self.renderers = [actor.options(num_cpus=1, **retry).remote(job, True, not split) for _ in range(n_workers)]
-        self.scorers = [actor.options(num_cpus=1, num_gpus=g, **retry).remote(job, False, True) for _ in range(n_scorers)]
+        self.n_scorers = engine.scorer_actors if engine.scorer_actors is not None else (max(1, int(gpus // g)) if g > 0 else 0)
+        self.split = self.n_scorers > 0
+        self.fixed = engine.workers  # a fixed number of render workers, placed by Ray
+        self.gone: set[str] = set()  # nodes where a pinned worker could not be placed (a node that left)
+        self.checked = 0.0
         try:
+            self._grow(initial=True)
             self._wait_ready(engine.start_timeout, cpus, gpus)
         except BaseException:
             self.stop()
             raise
 
+    # -- the actors ------------------------------------------------------------------------
+    def _live(self, kind: str) -> list[_Actor]:
+        return [a for a in self.actors if a.kind == kind and not a.dead]
+
+    def _start(self, kind: str, node: str | None) -> None:
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+        options: dict[str, Any] = {"num_cpus": 1, "max_restarts": 0, "max_task_retries": 0}
+        if kind == "score":
+            options["num_gpus"] = self.engine.gpus_per_scorer
+        if node is not None:
+            options["scheduling_strategy"] = NodeAffinitySchedulingStrategy(node, soft=False)
+        render, score = (False, True) if kind == "score" else (True, not self.split)
+        actor = _Actor(self._remote[kind].options(**options).remote(self.job, render, score), kind, node)
+        self.actors.append(actor)
+        self.starting[actor.handle.ready.remote()] = actor
+
+    def _grow(self, initial: bool = False) -> None:
+        """Ask for the workers the cluster has room for and the pool lacks (all of them at the
+        start; after that, replacements and the workers of nodes that joined)."""
+        before = len(self.actors)
+        for _ in range(self.n_scorers - len(self._live("score"))):
+            self._start("score", None)
+        nodes = [n for n in self.ray.nodes() if n.get("Alive") and n["NodeID"] not in self.gone]
+        cpu_only = [n for n in nodes if not n["Resources"].get("GPU")]
+        fixed = self.fixed
+        if fixed is None and self.split and not cpu_only:  # GPU nodes only: the CPUs the scorers leave
+            fixed = max(1, sum(int(n["Resources"].get("CPU", 0)) for n in nodes) - self.n_scorers)
+        if fixed is not None:
+            for _ in range(fixed - len(self._live("render"))):
+                self._start("render", None)
+        else:
+            for n in cpu_only if self.split else nodes:
+                node = n["NodeID"]
+                have = sum(1 for a in self._live("render") if a.pinned == node)
+                for _ in range(int(n["Resources"].get("CPU", 0)) - have):
+                    self._start("render", node)
+            if initial and not self._live("render"):  # no CPU anywhere: one worker, where Ray finds room
+                self._start("render", None)
+        if not initial and len(self.actors) > before:
+            self.report.started_late += len(self.actors) - before
+
     def _wait_ready(self, timeout: float, cpus: int, gpus: float) -> None:
-        ray = self.ray
-        refs = [a.ready.remote() for a in self.renderers + self.scorers]
         deadline = time.monotonic() + timeout
-        while refs:
-            done, refs = ray.wait(refs, num_returns=1, timeout=max(0.0, deadline - time.monotonic()))
+        while self.starting:
+            done, _ = self.ray.wait(list(self.starting), num_returns=1, timeout=max(0.0, deadline - time.monotonic()))
             if not done:
                 raise EngineError(
-                    f"{len(refs)} Ray workers did not start within {timeout:.0f} s (the cluster has "
-                    f"{cpus} CPUs, {gpus:g} GPUs for {len(self.renderers)} workers and {len(self.scorers)} "
-                    "scorers); free or add resources, or lower --gpus-per-scorer"
+                    f"{len(self.starting)} Ray workers did not start within {timeout:.0f} s (the cluster has "
+                    f"{cpus} CPUs, {gpus:g} GPUs for {len(self._live('render'))} workers and "
+                    f"{len(self._live('score'))} scorers); free or add resources, or lower --gpus-per-scorer"
                 )
-            where, error = self._get(done[0])
-            if error is not None:
-                raise EngineError(f"a Ray worker ({where}) cannot start: {error}; {_WORKER_HINT}")
+            self._started(done[0])
+
+    def _started(self, ref) -> None:
+        """A worker's ``ready`` came back: it takes batches from now on (or its error stops the run)."""
+        actor = self.starting.pop(ref)
+        try:
+            where, error, node, note = self.ray.get(ref)
+        except self.ray.exceptions.RayError as exc:
+            if not self._is_lost(exc):
+                self._get(ref)  # one line: the run stops
+            actor.dead = True  # killed before it started, or its node left: another may be asked for
+            if actor.pinned is not None:
+                self.gone.add(actor.pinned)
+            return
+        if error is not None:
+            raise EngineError(f"a Ray worker ({where}) cannot start: {error}; {_WORKER_HINT}")
+        actor.node, actor.ready = node, True
+        if note and note not in self.report.notes:
+            self.report.notes.append(note)
 
     def _get(self, ref):
         """``ray.get`` with the worker's failure as one line."""
@@ -295,58 +425,124 @@ class _Pool:
             raise EngineError(f"a Ray worker ({where}) failed: {_last_error_line(str(exc))}; {_WORKER_HINT}") from None
         except ray.exceptions.RayError as exc:
             raise EngineError(
-                f"a Ray worker was lost and could not be restarted: {_last_error_line(str(exc))}; "
+                f"a Ray worker was lost and could not be replaced: {_last_error_line(str(exc))}; "
                 "run the same command again to resume"
             ) from None
 
+    def _is_lost(self, exc: BaseException) -> bool:
+        """Whether ``exc`` says a worker is gone (also as the cause of a task whose input was lost)."""
+        return isinstance(exc, self.lost) or isinstance(getattr(exc, "cause", None), self.lost)
+
+    def _lose(self, exc: BaseException, *actors: _Actor | None) -> None:
+        """The worker the error names (else the first given) is gone: no more batches for it."""
+        named = getattr(exc, "actor_id", None)
+        gone = [a for a in actors if a is not None and named and a.handle._actor_id.hex() == named] or \
+            [a for a in actors[:1] if a is not None]
+        for actor in gone:
+            if not actor.dead:
+                actor.dead = True
+                self.report.lost += 1
+                try:
+                    self.ray.kill(actor.handle, no_restart=True)
+                except Exception:  # noqa: BLE001 - gone already
+                    pass
+
+    # -- the batches -----------------------------------------------------------------------
     def run(self, shards: Iterable[range], tally: Tally) -> Iterator[ShardResult]:
         """Batches go to the least busy worker, in shard order, taken from ``shards`` lazily
         (a run of 10^9 samples plans nothing ahead); a shard is yielded once all its batches
-        are back."""
+        are back. Batches of a lost worker go first, to the others."""
         from semantify.data.engines.work import assemble
 
-        job = self.job
+        job, report = self.job, self.report
         upcoming = enumerate(shards)
         queue: deque[tuple[int, int, Any]] = deque()
         results: dict[int, list[Any]] = {}
         ranges: dict[int, range] = {}
-        load = [0] * len(self.renderers)
         inflight = self.inflight
         turn = 0
+        more = True
 
         def submit() -> None:
-            nonlocal turn
-            while min(load) < IN_FLIGHT:
+            nonlocal turn, more
+            while True:
+                workers = [a for a in self._live("render") if a.ready and a.load < IN_FLIGHT]
+                scorers = [a for a in self._live("score") if a.ready]
+                if not workers or (self.split and not scorers):
+                    return
                 if not queue:
-                    nxt = next(upcoming, None)
+                    nxt = next(upcoming, None) if more else None
                     if nxt is None:
+                        more = False
                         return
                     s, shard = nxt
                     batches = job.batches(shard)
                     ranges[s], results[s] = shard, [None] * len(batches)
                     queue.extend((s, b, idx) for b, idx in enumerate(batches))
-                w = load.index(min(load))
+                w = min(workers, key=lambda a: a.load)
                 s, b, idx = queue.popleft()
-                if self.scorers:
-                    rendered = self.renderers[w].render.remote(idx)
-                    ref = self.scorers[turn % len(self.scorers)].score.remote(rendered)
+                scorer = None
+                if self.split:
+                    scorer = scorers[turn % len(scorers)]
                     turn += 1
+                    ref = scorer.handle.score.remote(w.handle.render.remote(idx))
                 else:
-                    ref = self.renderers[w].batch.remote(idx)
-                inflight[ref] = (s, b, w)
-                load[w] += 1
+                    ref = w.handle.batch.remote(idx)
+                inflight[ref] = (s, b, idx, w, scorer)
+                w.load += 1
+                report.peak_in_flight = max(report.peak_in_flight, len(inflight))
+
+        def note() -> dict[str, str]:
+            parts = []
+            if report.redone:
+                parts.append(f"{report.redone} batch{'es' if report.redone != 1 else ''} redone "
+                             f"({report.lost} Ray worker{'s' if report.lost != 1 else ''} lost)")
+            parts += report.notes
+            return {"note": "; ".join(parts)} if parts else {}
 
         submit()
-        while inflight:
-            done: list[Any] = []
-            while not done:  # short waits, so that Ctrl-C reaches the driver at once
-                done, _ = self.ray.wait(list(inflight), num_returns=1, timeout=1.0)
-            s, b, w = inflight.pop(done[0])
-            load[w] -= 1
-            result = self._get(done[0])
+        while inflight or queue or more:
+            if time.monotonic() - self.checked >= 1.0:  # replacements, and nodes that joined
+                self.checked = time.monotonic()
+                self._grow()
+            waiting = list(inflight) + list(self.starting)
+            if not waiting:
+                raise EngineError("every Ray worker of this run was lost and none can be started; the cluster has "
+                                  f"{int(self.ray.cluster_resources().get('CPU', 0))} CPUs; run the same command "
+                                  "again to resume")
+            # short waits, so that Ctrl-C reaches the driver at once and joining nodes are seen
+            done, _ = self.ray.wait(waiting, num_returns=1, timeout=1.0)
+            if not done:
+                continue
+            ref = done[0]
+            if ref in self.starting:
+                self._started(ref)
+                submit()
+                continue
+            s, b, idx, w, scorer = inflight.pop(ref)
+            w.load -= 1
+            try:
+                result = self.ray.get(ref)
+            except self.ray.exceptions.RayError as exc:
+                if not self._is_lost(exc):
+                    self._get(ref)  # our code failed on the worker: one line, the run stops
+                self._lose(getattr(exc, "cause", None) or exc, w, scorer)
+                tries = self.tries[(s, b)] = self.tries.get((s, b), 0) + 1
+                if tries > self.engine.max_retries:
+                    raise EngineError(f"a batch (samples {int(idx[0])}-{int(idx[-1])}) lost its Ray worker "
+                                      f"{tries} times: {_last_error_line(str(exc))}; run the same command again "
+                                      "to resume") from None
+                report.redone += 1
+                queue.appendleft((s, b, idx))
+                self.checked = 0.0  # ask for a replacement at once
+                submit()
+                tally.add(0, **note())
+                continue
             results[s][b] = result
+            report.batches += 1
+            report.by_node[w.node] = report.by_node.get(w.node, 0) + 1
             submit()
-            tally.add(len(result["indices"]))
+            tally.add(len(result["indices"]), **note())
             if all(part is not None for part in results[s]):
                 yield assemble(ranges.pop(s), results.pop(s))
 
@@ -357,9 +553,9 @@ class _Pool:
                 self.ray.cancel(ref)
             except Exception:  # noqa: BLE001 - done already
                 pass
-        for a in self.renderers + self.scorers:
+        for a in self.actors:
             try:
-                self.ray.kill(a, no_restart=True)
+                self.ray.kill(a.handle, no_restart=True)
             except Exception:  # noqa: BLE001 - already gone
                 pass
 

@@ -1,0 +1,250 @@
+"""Generation on a Ray cluster of several nodes on this machine (issue 22): the bytes of a local
+run across nodes, a node lost mid-run, a node that joins mid-run, a driver that dies while the
+cluster stays, scorer actors placed on the nodes that declare GPUs.
+
+The cluster (``nodes``) is :class:`ray.cluster_utils.Cluster`: a head and two worker nodes, one
+CPU each, each with a resource of its own and a temporary folder of its own (no file is shared
+between nodes but what Ray itself sends: the dataset folder is the driver's only). Tests that
+remove or add nodes put the cluster back as they found it.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.test_ray import folder_files, run_process, wait_until
+
+pytestmark = pytest.mark.xdist_group("ray")
+
+#: toy bodies, measured: many small batches, so that a run has batches in flight on every node
+RUN = {"scorer": "measure", "renderer": None, "samples": 96, "shard_size": 12, "batch_size": 2, "size": 32}
+BATCHES = 48
+
+
+class Nodes:
+    """The test cluster: its address, its nodes (``head``, ``a``, ``b`` and those added), and
+    node ids by name."""
+
+    def __init__(self):
+        from ray.cluster_utils import Cluster
+
+        self.root = Path(tempfile.mkdtemp(prefix="sem-ray-", dir="/tmp"))  # short: Ray's socket paths
+        self.cluster = Cluster(enable_token_auth=False)
+        self.nodes: dict[str, object] = {}
+        self.add("head")
+        for name in ("a", "b"):
+            self.add(name)
+
+    def add(self, name: str, **options):
+        """A node of one CPU with the resource ``node-NAME`` and its own temporary folder."""
+        options = {"num_cpus": 1, "resources": {f"node-{name}": 1.0}, "object_store_memory": 80 << 20,
+                   "temp_dir": str(self.root / name), **options}
+        if name == "head":
+            options.update(include_dashboard=False)
+        self.nodes[name] = self.cluster.add_node(**options)
+        self.cluster.wait_for_nodes()
+        return self.nodes[name]
+
+    def remove(self, name: str) -> None:
+        self.cluster.remove_node(self.nodes.pop(name))
+
+    def node_id(self, name: str) -> str:
+        return self.nodes[name].node_id
+
+    @property
+    def address(self) -> str:
+        return self.cluster.address
+
+    def shutdown(self) -> None:
+        self.cluster.shutdown()
+        shutil.rmtree(self.root, ignore_errors=True)
+
+
+@pytest.fixture(scope="module")
+def nodes():
+    ray = pytest.importorskip("ray", reason="Ray is not installed (./scripts/setup installs semantify[ray])")
+    import logging
+
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    if ray.is_initialized():  # another module's instance: this module connects to its own cluster
+        ray.shutdown()
+    cluster = Nodes()
+    ray.init(address=cluster.address, log_to_driver=False, logging_level=logging.ERROR)
+    try:
+        yield cluster
+    finally:
+        ray.shutdown()
+        cluster.shutdown()
+
+
+@pytest.fixture(scope="module")
+def local_run(toy_model, tmp_path_factory):
+    from semantify.data.generate import generate_dataset
+
+    out = tmp_path_factory.mktemp("local") / "ds"
+    generate_dataset(out, toy_model, **RUN)
+    return out
+
+
+def ray_engine(**options):
+    from semantify.data.engines import get_engine
+
+    return get_engine("ray", **options)
+
+
+def alive_actors(kind: str = "_Worker") -> list[dict]:
+    """The run's actors of a class (``_Worker``: render workers; ``_Scorer``) alive now, from
+    Ray's own actor table in its GCS (``ray.util.state`` asks the dashboard's server, which
+    needs ``ray[default]``; the table is what it reads)."""
+    import ray
+
+    return [a for a in ray._private.state.actors().values() if a["ActorClassName"] == kind and a["State"] == "ALIVE"]
+
+
+def alive_workers() -> list[str]:
+    """The node ids of the render (or whole-batch) workers alive now."""
+    return [a["Address"]["NodeID"] for a in alive_actors()]
+
+
+def test_a_run_across_three_nodes_writes_the_files_of_a_local_run(nodes, toy_model, local_run, tmp_path):
+    from semantify.data.engines.ray_engine import IN_FLIGHT
+    from semantify.data.generate import generate_dataset
+
+    engine = ray_engine()
+    placed = []
+    generate_dataset(tmp_path / "ray", toy_model, engine=engine,
+                     progress=lambda d, t, **i: placed.append(set(alive_workers())) if d and not placed else None,
+                     **RUN)
+    assert folder_files(tmp_path / "ray") == folder_files(local_run)
+    report = engine.report
+    every = {nodes.node_id(n) for n in ("head", "a", "b")}
+    assert placed[0] == every, "one worker on each node"
+    assert set(report.by_node) == every and all(n > 0 for n in report.by_node.values()), report.by_node
+    assert report.batches == BATCHES and report.redone == 0
+    assert report.peak_in_flight <= IN_FLIGHT * 3, "a bounded number of batches in flight"
+
+
+def test_a_node_removed_mid_run_costs_only_its_batches(nodes, toy_model, local_run, tmp_path):
+    from semantify.data.generate import generate_dataset
+
+    engine = ray_engine()
+    notes, removed = [], []
+
+    def remove_node_b(done, total, **info):
+        notes.append(info.get("note", ""))
+        if done and not removed and nodes.node_id("b") in engine.report.by_node:
+            removed.append(nodes.node_id("b"))
+            nodes.remove("b")  # its raylet, object store and workers are killed
+
+    try:
+        generate_dataset(tmp_path / "ray", toy_model, engine=engine, progress=remove_node_b, **RUN)
+    finally:
+        if "b" not in nodes.nodes:
+            nodes.add("b")
+    assert removed, "node b was removed during the run"
+    assert folder_files(tmp_path / "ray") == folder_files(local_run)
+    report = engine.report
+    assert report.lost == 1, "node b's worker, and no other"
+    assert 1 <= report.redone <= 2, "only the batches that were on node b (2 at most) were computed again"
+    assert report.batches == BATCHES
+    assert f"{report.redone} batch" in notes[-1] and "redone (1 Ray worker lost)" in notes[-1]
+
+
+def test_a_node_that_joins_mid_run_gets_work(nodes, toy_model, local_run, tmp_path):
+    from semantify.data.generate import generate_dataset
+
+    engine = ray_engine()
+    joined: list[str] = []
+
+    def add_node_d(done, total, **info):
+        if done and not joined:
+            joined.append(nodes.add("d").node_id)
+        elif joined and joined[0] not in engine.report.by_node:
+            time.sleep(0.2)  # the run waits a little for the new node's worker to start (imports, the model)
+
+    try:
+        generate_dataset(tmp_path / "ray", toy_model, engine=engine, progress=add_node_d, **RUN)
+    finally:
+        if "d" in nodes.nodes:
+            nodes.remove("d")
+    assert folder_files(tmp_path / "ray") == folder_files(local_run)
+    assert engine.report.by_node.get(joined[0], 0) > 0, "the node that joined computed batches"
+    assert engine.report.started_late >= 1 and engine.report.redone == 0
+
+
+@pytest.mark.slow
+def test_the_driver_dies_the_cluster_stays_and_a_rerun_resumes(nodes, toy_model, tmp_path):
+    """The command line on the cluster by address, killed (SIGKILL) after its first shard:
+    the nodes stay, the dead driver's workers are stopped, and the same command finishes the
+    folder from the shards it wrote, with the bytes of a local run."""
+    import ray
+
+    from semantify.data.generate import generate_dataset
+
+    args = ["generate", "--plugin", "toy", "--scorer", "measure", "--samples", 2000, "--batch-size", 4,
+            "--size", 32, "--engine", "ray", "--address", nodes.address, "--out", tmp_path / "ray"]
+    out = tmp_path / "ray"
+    env = {k: v for k, v in os.environ.items() if k not in ("SEMANTIFY_STRICT_PLUGINS", "RAY_ADDRESS")}
+    driver = subprocess.Popen([sys.executable, "-m", "semantify", *map(str, args)], env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        assert wait_until(lambda: any(out.glob("shard-*.npz")) or driver.poll() is not None, 300)
+        driver.send_signal(signal.SIGKILL)
+        driver.wait()
+    finally:
+        if driver.poll() is None:
+            driver.kill()
+    written = {p.name: (p.stat().st_ino, p.stat().st_mtime_ns) for p in out.glob("shard-*.npz")}
+    assert 0 < len(written) < 8, "killed after its first shard, before its last"
+    assert all(n["Alive"] for n in ray.nodes() if n["NodeID"] in {nodes.node_id(x) for x in nodes.nodes}), \
+        "every node of the cluster is still up"
+    assert wait_until(lambda: not alive_workers(), 60), "the dead driver's workers are stopped"
+
+    rerun = run_process(*args)
+    assert rerun.returncode == 0, rerun.stderr
+    for name, stat in written.items():
+        p = out / name
+        assert (p.stat().st_ino, p.stat().st_mtime_ns) == stat, f"{name} was kept, not computed again"
+    generate_dataset(tmp_path / "local", toy_model, scorer="measure", renderer=None, samples=2000, batch_size=4,
+                     size=32)
+    assert folder_files(out) == folder_files(tmp_path / "local")
+
+
+def test_scorer_actors_go_to_the_nodes_that_declare_gpus(nodes, toy_model, tiny_clip, tmp_path):
+    """A node that declares a GPU (Ray takes the count; there is no device) gets the scorer
+    actor of ``--gpus-per-scorer 1``; the CPU-only nodes get the render actors. Its actor sees no
+    CUDA device, says so in the run's progress note, and scores on the CPU: the files are a local
+    run's."""
+    import semantify
+    from semantify.data.generate import generate_dataset
+
+    clip = semantify.get_scorer("clip", model=tiny_clip.model, weights=tiny_clip.weights, device="cpu")
+    settings = {"samples": 24, "shard_size": 12, "batch_size": 4, "size": 64}
+    generate_dataset(tmp_path / "local", toy_model, scorer=clip, **settings)
+    gpu = nodes.add("gpu", num_gpus=1).node_id
+    engine = ray_engine(gpus_per_scorer=1)
+    seen, notes = {}, []
+
+    def look(done, total, **info):
+        notes.append(info.get("note", ""))
+        if done and not seen:
+            seen.update(scorers=[a["Address"]["NodeID"] for a in alive_actors("_Scorer")], renderers=alive_workers())
+
+    try:
+        generate_dataset(tmp_path / "ray", toy_model, scorer=clip, engine=engine, progress=look, **settings)
+    finally:
+        nodes.remove("gpu")
+    assert seen["scorers"] == [gpu], "the scorer actor is on the node that declares a GPU"
+    assert sorted(seen["renderers"]) == sorted(nodes.node_id(n) for n in ("head", "a", "b")), \
+        "one render actor on each CPU-only node, none on the GPU node"
+    assert "was given 1 GPU of its node but sees no CUDA device: it scores on the CPU" in notes[-1]
+    assert folder_files(tmp_path / "ray") == folder_files(tmp_path / "local")
