@@ -248,3 +248,49 @@ def test_scorer_actors_go_to_the_nodes_that_declare_gpus(nodes, toy_model, tiny_
         "one render actor on each CPU-only node, none on the GPU node"
     assert "was given 1 GPU of its node but sees no CUDA device: it scores on the CPU" in notes[-1]
     assert folder_files(tmp_path / "ray") == folder_files(tmp_path / "local")
+
+
+def ray_start(log: Path, *args) -> subprocess.Popen:
+    """``ray start ARGS --block``: the node runs until this process is sent SIGTERM, which stops
+    every process of that node (and only of that node: ``ray stop`` would stop every Ray of the
+    machine); waits for ``Ray runtime started``."""
+    proc = subprocess.Popen([str(Path(sys.executable).with_name("ray")), "start", *map(str, args), "--block"],
+                            stdout=log.open("w"), stderr=subprocess.STDOUT,
+                            env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"})
+    if not wait_until(lambda: "Ray runtime started" in log.read_text() or proc.poll() is not None, 120):
+        proc.terminate()
+    assert "Ray runtime started" in log.read_text(), log.read_text()[-2000:]
+    return proc
+
+
+@pytest.mark.slow
+def test_the_ray_start_recipe_of_the_docs_writes_the_files_of_a_local_run(tmp_path):
+    """docs/scale.md's recipe for a real cluster, on this machine: ``ray start --head`` and ``ray
+    start --address`` (each node with its own --temp-dir: nothing shared), then ``semantify
+    generate --engine ray --address HEAD:PORT`` from a process that is no node."""
+    import socket
+
+    from tests.fixtures.cli import run_cli
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    root = Path(tempfile.mkdtemp(prefix="sem-rs-", dir="/tmp"))
+    common = ["generate", "--plugin", "toy", "--scorer", "measure", "--samples", 60, "--batch-size", 4, "--size", 32]
+    started = []
+    try:
+        started.append(ray_start(tmp_path / "head.log", "--head", f"--port={port}", "--node-ip-address=127.0.0.1",
+                                 "--num-cpus=1", "--include-dashboard=false", f"--temp-dir={root / 'head'}"))
+        started.append(ray_start(tmp_path / "node.log", f"--address=127.0.0.1:{port}", "--node-ip-address=127.0.0.1",
+                                 "--num-cpus=1", f"--temp-dir={root / 'node'}"))
+        on_ray = run_process(*common, "--engine", "ray", "--address", f"127.0.0.1:{port}", "--out", tmp_path / "ray")
+        assert on_ray.returncode == 0, on_ray.stderr
+    finally:
+        for proc in started:
+            proc.terminate()
+        for proc in started:
+            proc.wait(60)
+        shutil.rmtree(root, ignore_errors=True)
+    local = run_cli(*common, "--out", tmp_path / "local")
+    assert local.returncode == 0, local.stderr
+    assert folder_files(tmp_path / "ray") == folder_files(tmp_path / "local")
