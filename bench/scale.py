@@ -1,10 +1,10 @@
 """Scale: Ray's overhead on one machine, and the memory of select + train at 100K and 1M samples.
 
 Part ``ray``: the same generation (2,000 toy samples, soft renderer, two views, a tiny random
-open_clip config at the render size; no CLIP weights are needed) run locally and then on a local
-Ray instance started for the run (its start, the workers' imports and model builds included),
-in one process. Prints both wall times, the ratio (target: Ray within 1.3x of local) and
-whether the two folders are byte-identical.
+open_clip config at the render size; no CLIP weights are needed) run locally (every batch on one
+torch thread, as in every engine) and then on a local Ray instance started for the run (its
+start, the workers' imports and model builds included), in one process. Prints both wall times,
+the ratio (target: Ray within 1.3x of local) and whether the two folders are byte-identical.
 
 Part ``memory``: for 100,000 and 1,000,000 samples, a synthetic dataset written straight as
 shards (toy coefficients; two views of 512-d unit embeddings, the size of ViT-B-32's; see
@@ -53,6 +53,8 @@ def folder_files(path: Path) -> dict[str, bytes]:
 
 
 def part_ray(args, tmp: Path) -> None:
+    import os
+
     import semantify
     from semantify.data.engines import get_engine
     from semantify.data.generate import generate_dataset
@@ -65,30 +67,21 @@ def part_ray(args, tmp: Path) -> None:
     def scorer():
         return semantify.get_scorer("clip", model=tiny.model, weights=tiny.weights, device="cpu")
 
-    import torch
-
-    default_threads = torch.get_num_threads()
-    local: dict[int, float] = {}
-    for threads in dict.fromkeys((default_threads, 1)):  # torch's default, and one thread as each Ray worker
-        torch.set_num_threads(threads)
-        t0 = time.perf_counter()
-        generate_dataset(tmp / f"local-{threads}", model, scorer=scorer(), **settings)
-        local[threads] = time.perf_counter() - t0
-        print(f"  (local run, {threads} torch thread(s): {local[threads]:.1f} s)", flush=True)
-    torch.set_num_threads(default_threads)
+    t0 = time.perf_counter()
+    generate_dataset(tmp / "local", model, scorer=scorer(), **settings)
+    local = time.perf_counter() - t0
+    print(f"  (local run: {local:.1f} s)", flush=True)
     t0 = time.perf_counter()
     generate_dataset(tmp / "ray", model, scorer=scorer(), engine=get_engine("ray"), **settings)
     on_ray = time.perf_counter() - t0
-    same = all(folder_files(tmp / f"local-{t}") == folder_files(tmp / "ray") for t in local)
-    best = min(local.values())
+    cpus = os.cpu_count()
     print(f"generation of {args.samples} toy samples ({args.size} px, 2 views, soft renderer, tiny CLIP):")
-    for threads, seconds in local.items():
-        print(f"  local engine, {threads} torch thread(s) {seconds:7.1f} s  ({args.samples / seconds:.1f} samples/s)")
-    print(f"  ray engine (local Ray, {default_threads} CPUs) {on_ray:7.1f} s  ({args.samples / on_ray:.1f} samples/s), "
+    print(f"  local engine (every batch on one torch thread) {local:7.1f} s ({args.samples / local:.1f} samples/s)")
+    print(f"  ray engine (local Ray, {cpus} CPUs)             {on_ray:7.1f} s ({args.samples / on_ray:.1f} samples/s), "
           "its start and the workers' set-up included")
-    print(f"  overhead ratio ray / faster local: {on_ray / best:.2f}x (target <= 1.30x); "
-          f"ray / local with torch's default threads: {on_ray / local[default_threads]:.2f}x")
-    print(f"  files byte-identical (every run): {same}")
+    print(f"  ratio ray / local: {on_ray / local:.2f}x (target <= 1.30x)")
+    print(f"  files byte-identical: {folder_files(tmp / 'local') == folder_files(tmp / 'ray')}")
+
 
 def child(dataset: str, bundle: str) -> None:
     """In a fresh process: select then train on ``dataset``; print JSON with the peaks."""
