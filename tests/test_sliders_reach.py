@@ -35,7 +35,8 @@ def measured_height(bundle, vertices: np.ndarray) -> float:
 
 
 def short_and_tall(bundle):
-    lo, hi = bundle.ranges["height"]
+    """A short and a tall height the bundle reaches with the other sliders at their defaults."""
+    lo, hi = bundle.reachable()["height"]
     return lo + 0.05 * (hi - lo), hi - 0.15 * (hi - lo)
 
 
@@ -98,6 +99,8 @@ def test_a_value_out_of_reach_is_reported_and_the_body_is_the_nearest_one(anny, 
     s = SliderSession(anny, exact=False)
     short, _ = short_and_tall(anny)
     s.set_value("height", short)
+    assert s.notice is None
+    before = s.values["volume"]
     top = anny.ranges["volume"][1]
     nearest = anny.reachable(s.values | {"volume": top})["volume"][1]
     s.set_value("volume", top)
@@ -109,7 +112,7 @@ def test_a_value_out_of_reach_is_reported_and_the_body_is_the_nearest_one(anny, 
     np.testing.assert_allclose(s.vertices, anny.vertices(s.body_values), atol=1e-5)  # the body at the nearest
     doc = json.loads(next(p for p in s.save(tmp_path, formats=("obj",)) if p.suffix == ".json").read_text())
     assert doc["descriptors"]["volume"] == pytest.approx(nearest) and doc["requested"]["volume"] == top
-    s.set_value("volume", float(np.mean(anny.reachable(s.values)["volume"])))  # back in reach
+    s.set_value("volume", before)  # back where the body could be made
     assert s.notice is None and s.body_values == s.values
 
 
