@@ -42,9 +42,9 @@ def test_region_points_keep_the_bodies_inside_the_slider_ranges():
     assert region_points(points[1:], np.zeros(2), np.ones(2)) is None
 
 
-def test_training_over_the_region_asks_its_real_rounds_there_and_says_so():
-    """The settings scored for real come from the region (a body the model makes), and the
-    bundle's training settings record how the settings were drawn."""
+def test_training_over_the_region_scores_its_rounds_and_records_how_settings_were_drawn():
+    """Each round scores its settings' meshes for real, and the training settings record that
+    the settings came from the region (a box-trained mapper records the box)."""
     c, scores, score = corner_case()
     asked = []
 
