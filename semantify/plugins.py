@@ -22,6 +22,7 @@ import pluggy
 import semantify.hookspecs as hookspecs
 from semantify.errors import DuplicateNameError, InputError, PluginLoadError
 from semantify.registry import Registry
+from semantify.version import DISTRIBUTION, __version__
 
 ENTRY_POINT_GROUP = "semantify"
 KINDS = {
@@ -63,12 +64,6 @@ def strict() -> bool:
     return os.environ.get("SEMANTIFY_STRICT_PLUGINS", "").strip().lower() in {"1", "true", "yes"}
 
 
-def _semantify_version() -> str:
-    from semantify.version import __version__
-
-    return __version__
-
-
 class Plugins:
     """A pluggy manager plus the registries its plugins fill, built on first use."""
 
@@ -79,7 +74,7 @@ class Plugins:
         self._registries: dict[str, Registry] | None = None
         if load_builtins:
             for module_name in builtin_plugin_modules():
-                self._load_module(module_name, module_name, "semantify", _semantify_version(), True)
+                self._load_module(module_name, module_name, DISTRIBUTION, __version__, True)
         if load_entry_points:
             self._load_entry_points()
 

@@ -59,7 +59,7 @@ def test_plugins_json_lists_builtins_and_a_broken_plugin_with_its_error(broken_s
     assert result.returncode == 0, result.stderr
     rows = json.loads(result.stdout)["plugins"]
     toy = [r for r in rows if r["kind"] == "model" and r["name"] == "toy"]
-    assert toy and toy[0]["distribution"] == "semantify" and toy[0]["status"] == "ok"
+    assert toy and toy[0]["distribution"] == "semantify-3dmm" and toy[0]["status"] == "ok"
     broken = [r for r in rows if r["name"] == "broken"]
     assert broken and broken[0]["status"] == "error"
     assert "needs a library that is not installed" in broken[0]["error"]

@@ -245,7 +245,7 @@ def test_without_ray_every_other_command_works_and_ray_says_how_to_install(tmp_p
     monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` now fails, as where it is not installed
     common = ["generate", "--plugin", "toy", "--scorer", "measure", "--samples", "20", "--size", "32"]
     r = run_cli(*common, "--engine", "ray", "--out", tmp_path / "ray")
-    assert one_line_error(r, "pip install 'semantify[ray]'").startswith(
+    assert one_line_error(r, "pip install 'semantify-3dmm[ray]'").startswith(
         "error: --engine ray needs Ray, which is not installed here")
     assert not (tmp_path / "ray").exists()
     ok = run_cli(*common, "--out", tmp_path / "local")

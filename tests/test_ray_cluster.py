@@ -71,7 +71,7 @@ class Nodes:
 
 @pytest.fixture(scope="module")
 def nodes():
-    ray = pytest.importorskip("ray", reason="Ray is not installed (./scripts/setup installs semantify[ray])")
+    ray = pytest.importorskip("ray", reason="Ray is not installed (./scripts/setup installs semantify-3dmm[ray])")
     import logging
 
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")

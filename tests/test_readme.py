@@ -45,3 +45,23 @@ def test_each_using_it_command_parses_with_this_versions_options(line):
         assert command is not None, f"{line!r}: no command {name!r}"
         path.append(name)
     command.make_context(" ".join(path), args)  # an unknown option or a missing argument raises here
+
+
+def test_the_distribution_name_is_one_the_readme_installs_and_the_plugins_depend_on():
+    """The PyPI name ``semantify`` is another project's: ours is ``DISTRIBUTION`` everywhere (the
+    project, each plugin's dependency, the README's install line), and the command stays ``semantify``."""
+    import tomllib
+
+    from semantify.version import DISTRIBUTION
+
+    root = README.parent
+    project = tomllib.loads((root / "pyproject.toml").read_text(encoding="utf-8"))["project"]
+    assert DISTRIBUTION != "semantify" and project["name"] == DISTRIBUTION
+    assert project["scripts"] == {"semantify": "semantify.cli:main"}
+    assert all(extra.startswith(f"{DISTRIBUTION}[") for extra in project["optional-dependencies"]["all"])
+    plugins = sorted([*root.glob("plugins/*/pyproject.toml"), *root.glob("examples/*/pyproject.toml")])
+    assert len(plugins) >= 5
+    for path in plugins:
+        needs = tomllib.loads(path.read_text(encoding="utf-8"))["project"]["dependencies"]
+        assert DISTRIBUTION in needs and "semantify" not in needs, path
+    assert f"pip install '{DISTRIBUTION}[all]'" in README.read_text(encoding="utf-8").split("## Using it", 1)[0]

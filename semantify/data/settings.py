@@ -117,7 +117,7 @@ class GenerationSettings:
     save_images: bool = field(default=False, metadata=_flag("--save-images", help="Keep every render as a PNG under OUT/images.", panel=PANEL_DATA))
     #: samples per shard file (not an option of the command line)
     shard_size: int = DEFAULT_SHARD_SIZE
-    engine: str = field(default="local", metadata=_flag("--engine", help="local (this process) or ray (a Ray cluster; needs pip install 'semantify\\[ray]'). Same files either way.", panel=PANEL_ENGINE))
+    engine: str = field(default="local", metadata=_flag("--engine", help="local (this process) or ray (a Ray cluster; needs pip install 'semantify-3dmm\\[ray]'). Same files either way.", panel=PANEL_ENGINE))
     address: str | None = field(default=None, metadata=_flag("--address", help="Ray cluster to run on (e.g. auto, HOST:6379, ray://HOST:10001); default: a local Ray instance for this run.", panel=PANEL_ENGINE))
     gpus_per_scorer: float = field(default=0.0, metadata=_flag("--gpus-per-scorer", help="GPUs each Ray scorer actor asks for (e.g. 1, or 0.5 to share one); 0 scores on the CPU workers.", panel=PANEL_ENGINE, min=0.0, max=float(MAX_GPUS)))
 

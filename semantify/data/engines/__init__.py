@@ -5,7 +5,7 @@ coefficients, embeddings and (when asked) images.
 - ``local`` (:mod:`semantify.data.engines.local`): in this process, with the given model, renderer
   and scorer objects.
 - ``ray`` (:mod:`semantify.data.engines.ray_engine`): on a Ray cluster (the optional extra
-  ``semantify[ray]``); workers rebuild the model, renderer and scorer from their references.
+  ``semantify-3dmm[ray]``); workers rebuild the model, renderer and scorer from their references.
 
 Both run the same code per batch (:class:`semantify.data.engines.work.BatchWork`), so a dataset is
 byte for byte the same whichever engine made it.

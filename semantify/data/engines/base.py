@@ -14,10 +14,11 @@ import numpy as np
 
 from semantify.data.settings import GenerationSettings
 from semantify.progress import Tally
+from semantify.version import DISTRIBUTION
 
 #: the driver's ``(model, renderer, scorer)`` objects, or None
 Parts = tuple[Any, Any, Any] | None
-RAY_INSTALL = "pip install 'semantify[ray]'"
+RAY_INSTALL = f"pip install '{DISTRIBUTION}[ray]'"
 
 
 @dataclass(frozen=True)
