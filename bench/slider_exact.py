@@ -60,7 +60,7 @@ def main() -> None:
         with socket.socket() as s:
             s.bind(("127.0.0.1", 0))
             port = s.getsockname()[1]
-        app = SlidersApp([bundle], port=port, exact=exact).start()
+        app = SlidersApp([bundle], port=port, exact=exact, shared=True).start()  # one page, no browser
         try:
             app.wait_until_settled()
             c = app._controls[app.names[0]]

@@ -67,7 +67,7 @@ def main() -> None:
         path = save_bundle(Path(tmp) / "bench-bundle", mapper=result, descriptors=descriptors, scores=scores,
                            model_reference=model.reference(), space="shape", scorer_reference={"name": "measure"})
         bundle = load_bundle(path)
-        app = SlidersApp([bundle], port=free_port()).start()
+        app = SlidersApp([bundle], port=free_port(), shared=True).start()  # one page, no browser
         try:
             session = app.sessions[app.names[0]]
             lo, hi = bundle.ranges["tall"]

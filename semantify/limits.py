@@ -67,6 +67,15 @@ MAX_SWEEP_STEPS = 1001
 MAX_SWEEP_SHAPES = 1000
 #: random starting bodies every slider steps from (default 50)
 MAX_STARTS = 10_000
+#: browser tabs the sliders server gives sessions of their own at once (``--max-clients``; each
+#: holds its bodies and its page: docs/apps.md has the memory per session) ...
+DEFAULT_MAX_CLIENTS = 16
+MAX_SLIDER_CLIENTS = 1000
+#: ... and the seconds a session may sit untouched (no slider, button or camera move) before it
+#: is closed (``--idle-timeout``): a tenth of a second to a day
+DEFAULT_IDLE_TIMEOUT_S = 600.0
+MIN_IDLE_TIMEOUT_S = 0.1
+MAX_IDLE_TIMEOUT_S = 86_400.0
 
 
 def _number(value: float) -> str:

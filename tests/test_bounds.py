@@ -121,7 +121,7 @@ def free_port() -> int:
 def test_slider_labels_carry_units_and_number_boxes_fit_their_digits(bounded_toy_bundle):
     from semantify.apps.sliders import NUMBER_BOX_CHARS, SlidersApp
 
-    app = SlidersApp([load_bundle(bounded_toy_bundle)], port=free_port()).start()
+    app = SlidersApp([load_bundle(bounded_toy_bundle)], port=free_port(), shared=True).start()
     try:
         c = app._controls[app.names[0]]
         assert c.folder.label == "toy + measure"

@@ -141,7 +141,7 @@ def test_unreadable_upload_in_the_sliders_page_is_shown_and_the_app_keeps_runnin
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    app = SlidersApp([clip_bundle], port=port).start()
+    app = SlidersApp([clip_bundle], port=port, shared=True).start()
     try:
         name = app.names[0]
         app._photo(name, UploadedFile("holiday.png", b"not a picture"))
@@ -155,7 +155,8 @@ def test_unreadable_upload_in_the_sliders_page_is_shown_and_the_app_keeps_runnin
         app.stop()
 
 
-def test_sliders_command_can_start_from_a_photo(clip_app_bundle, clip_bundle, photo):
+@pytest.mark.parametrize("shared", [True, False], ids=["shared", "per-tab"])
+def test_sliders_command_can_start_from_a_photo(clip_app_bundle, clip_bundle, photo, shared, viser_tabs):
     import socket
 
     from semantify.apps.sliders import serve
@@ -163,9 +164,13 @@ def test_sliders_command_can_start_from_a_photo(clip_app_bundle, clip_bundle, ph
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    app = serve([clip_app_bundle.path], port=port, image=photo, torch_threads=None)
+    app = serve([clip_app_bundle.path], port=port, image=photo, torch_threads=None, shared=shared)
     try:
+        tab, = viser_tabs(app.url, 1)  # per tab: a page made after the photo was fitted starts from it too
+        assert shared or app.wait_for_clients(1)
         fit = fit_images(clip_bundle, [load_image(photo)])[0]
+        tab.wait(lambda: all(tab.has_slider(d) for d in fit.values), "the sliders")
+        assert {d: tab.slider(d)["value"] for d in fit.values} == pytest.approx(fit.values, abs=1e-6)
         assert app.sessions[app.names[0]].values == pytest.approx(fit.values)
         shown = {d: h.value for d, h in app._controls[app.names[0]].sliders.items()}
         assert shown == pytest.approx(fit.values, abs=1e-6)

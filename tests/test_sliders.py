@@ -32,6 +32,15 @@ def bundle(toy_app_bundle):
 
 @pytest.fixture
 def app(bundle):
+    """The shared page (``--shared``): a script drives it without a browser."""
+    app = SlidersApp([bundle], port=free_port(), shared=True).start()
+    yield app
+    app.stop()
+
+
+@pytest.fixture
+def tab_app(bundle):
+    """The default: each browser tab has its own page."""
     app = SlidersApp([bundle], port=free_port()).start()
     yield app
     app.stop()
@@ -117,7 +126,7 @@ def test_app_raw_slider_updates_mesh_and_descriptor_sliders(app):
 
 
 def test_bundles_side_by_side_have_their_own_meshes(bundle):
-    app = SlidersApp([bundle, bundle], port=free_port()).start()
+    app = SlidersApp([bundle, bundle], port=free_port(), shared=True).start()
     try:
         assert app.names == ["toy-bundle", "toy-bundle-2"]
         second = app.mesh_vertices("toy-bundle-2")
@@ -152,17 +161,19 @@ def test_cli_port_in_use_is_one_line_and_exit_2(toy_app_bundle):
 # -- a real browser --------------------------------------------------------------------------
 @pytest.mark.browser
 @pytest.mark.slow
-def test_browser_moves_a_slider_and_the_server_mesh_changes(app, chromium):
+def test_browser_moves_a_slider_and_the_server_mesh_changes(tab_app, chromium):
     from selenium.webdriver.common.by import By
     from selenium.webdriver.common.keys import Keys
     from selenium.webdriver.support.ui import WebDriverWait
 
+    app = tab_app
     driver = chromium
     driver.get(app.url)
     wait = WebDriverWait(driver, 60)
     wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, '[role="slider"]')) >= 4)
     wait.until(lambda d: d.find_elements(By.TAG_NAME, "canvas"))
     assert "tall" in driver.find_element(By.TAG_NAME, "body").text
+    assert app.clients(), "the browser's tab has a page of its own"
     name = app.names[0]
     before = app.mesh_vertices()
     thumb = driver.find_elements(By.CSS_SELECTOR, '[role="slider"]')[0]  # "tall", the first descriptor
@@ -220,7 +231,7 @@ def test_pose_dropdown_poses_every_bundle_and_keeps_the_shape(fresh_plugins, tmp
     fresh_plugins.register(Plugin(), "posed-toy-plugin")
     made = make_toy_bundle(tmp_path / "posed", {"tall": 0, "wide hips": 2}, samples=300, epochs=10,
                            model=PosedToy())
-    app = SlidersApp([load_bundle(made.path)], port=free_port()).start()
+    app = SlidersApp([load_bundle(made.path)], port=free_port(), shared=True).start()
     try:
         name = app.names[0]
         app.set_value("wide hips", 35.0)

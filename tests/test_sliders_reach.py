@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from semantify.apps.slider_session import SliderSession
+from semantify.apps.slider_session import SliderSession, value_decimals
 from semantify.apps.sliders import REACH_COLOR, REACH_MARK_SPACING, SlidersApp, reach_marks, reach_notice
 from semantify.mapping.bundle import load_bundle
 from tests.test_sliders import free_port
@@ -152,7 +152,7 @@ def test_a_scorer_that_cannot_measure_the_descriptors_leaves_the_mappers_body(to
 
 # -- the app, without a browser ---------------------------------------------------------------
 def test_the_app_marks_the_tracks_and_shows_exact_bodies(anny):
-    app = SlidersApp([anny], port=free_port()).start()
+    app = SlidersApp([anny], port=free_port(), shared=True).start()
     try:
         name = app.names[0]
         c = app._controls[name]
@@ -162,7 +162,8 @@ def test_the_app_marks_the_tracks_and_shows_exact_bodies(anny):
 
         def expected_marks(d):
             h = c.sliders[d]
-            return reach_marks(h.min, h.max, anny.reachable(app.sessions[name].values)[d], h.precision)
+            decimals = value_decimals(anny.units.get(d), h.max - h.min)  # the ends in the unit's precision
+            return reach_marks(h.min, h.max, anny.reachable(app.sessions[name].values)[d], decimals)
 
         short, tall = short_and_tall(anny)
         app.set_value("height", tall)
@@ -209,12 +210,13 @@ def test_browser_marks_what_anny_cannot_reach_and_reports_a_request_outside_it(a
     app = SlidersApp([anny], port=free_port()).start()
     try:
         name = app.names[0]
-        session, c = app.sessions[name], app._controls[name]
-        labels = {c.sliders[d].label: d for d in anny.descriptors}
         driver = chromium
         driver.get(app.url)
         wait = WebDriverWait(driver, 60)
         wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, '[role="slider"]')) >= 3)
+        assert app.wait_for_clients(1)
+        session, c = app.sessions[name], app._controls[name]  # the browser tab's own page
+        labels = {c.sliders[d].label: d for d in anny.descriptors}
 
         def page_marks() -> dict[str, list[float]]:
             """The unreachable marks each descriptor's track shows, as values of the slider."""
@@ -231,7 +233,7 @@ def test_browser_marks_what_anny_cannot_reach_and_reports_a_request_outside_it(a
 
         def expected() -> dict[str, list[float]]:
             reach = anny.reachable(session.values)
-            return {d: sorted(unlabelled(reach_marks(*session.ranges[d], reach[d], c.sliders[d].precision)))
+            return {d: sorted(unlabelled(reach_marks(*session.ranges[d], reach[d], c.decimals[d])))
                     for d in anny.descriptors}
 
         def shows(marks: dict[str, list[float]]) -> bool:

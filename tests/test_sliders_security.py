@@ -1,5 +1,6 @@
 """What the sliders server accepts: only its own page's websocket, saves inside the save folder,
-finite values; and it starts again on its port right after it stopped."""
+finite values (in both session modes: one page for all tabs, one per tab); and it starts again
+on its port right after it stopped."""
 
 from __future__ import annotations
 
@@ -21,9 +22,15 @@ from tests.test_sliders import free_port
 bundle = test_sliders.bundle  # the same module-scoped bundle fixture
 
 
-@pytest.fixture
-def app(bundle, tmp_path):
-    app = SlidersApp([bundle], port=free_port(), save_dir=tmp_path / "exports").start()
+@pytest.fixture(params=["shared", "per-tab"])
+def app(request, bundle, tmp_path, viser_tabs):
+    """The app in both session modes: ``--shared`` (one page), and one page per tab with one tab
+    connected (the page the test drives is that tab's, with its own subfolder box)."""
+    shared = request.param == "shared"
+    app = SlidersApp([bundle], port=free_port(), save_dir=tmp_path / "exports", shared=shared).start()
+    if not shared:
+        viser_tabs(app.url, 1)
+        assert app.wait_for_clients(1)
     yield app
     app.stop()
 

@@ -55,6 +55,77 @@ class ExactBody:
     measured: dict[str, float]  # what its mesh measures
 
 
+# --------------------------------------------------------------------------------------------
+# What the page writes (plain functions: the sliders app and the static page both use them)
+# --------------------------------------------------------------------------------------------
+#: decimals for values of these units, whatever the range: lengths to the centimetre
+UNIT_DECIMALS = {"m": 2}
+#: significant digits of a slider range's span that its values are written with (units not
+#: in ``UNIT_DECIMALS``: ratios, indices, areas, volumes, unitless scores)
+SPAN_DIGITS = 3
+
+
+def pretty_unit(unit: str) -> str:
+    """``"m^3"`` -> ``"m³"``."""
+    return unit.replace("^2", "\u00b2").replace("^3", "\u00b3")
+
+
+def value_decimals(unit: str | None, span: float) -> int:
+    """How many decimals a value of ``unit`` on a range ``span`` wide is written with: metres to
+    the centimetre (``UNIT_DECIMALS``); anything else to :data:`SPAN_DIGITS` significant digits of
+    the span (a build index on 0.005 .. 0.018: four decimals; a score on 15 .. 30: one)."""
+    if unit in UNIT_DECIMALS:
+        return UNIT_DECIMALS[unit]
+    span = abs(float(span))
+    if not math.isfinite(span) or span <= 0:
+        return SPAN_DIGITS
+    return max(0, SPAN_DIGITS - 1 - math.floor(math.log10(span)))
+
+
+def format_value(value: float, unit: str | None = None, span: float | None = None) -> str:
+    """``0.73 m``: a value with the unit's precision (:func:`value_decimals`; ``span``: the width of
+    its slider's range, else the value's own size) and the unit as the labels write it."""
+    decimals = value_decimals(unit, abs(float(value)) if span is None else span)
+    text = f"{float(value):.{decimals}f}"
+    if text.lstrip("-").strip("0.") == "":  # no "-0.00"
+        text = text.lstrip("-")
+    return f"{text} {pretty_unit(unit)}" if unit else text
+
+
+def range_text(lo: float, hi: float, unit: str | None = None, span: float | None = None) -> str:
+    """``0.73 m .. 2.09 m``: a range's ends, to the precision of its unit and span (``span``: of
+    the slider's whole range, for a part of it)."""
+    span = float(hi) - float(lo) if span is None else span
+    return f"{format_value(lo, unit, span)} .. {format_value(hi, unit, span)}"
+
+
+def intro_text(bundle: Bundle) -> str:
+    """What the bundle's sliders are, in one sentence, from what its scores are (never its
+    scorer's name): descriptors with units are measurements of the body (the ``measure`` scorer's
+    metres, m³, ratios), unitless ones are words (CLIP's, scored on pictures of the shape when the
+    scorer reads images)."""
+    units = dict(getattr(bundle, "units", {}) or {})
+    measured = [d for d in bundle.descriptors if units.get(d)]
+    if measured:
+        listed = ", ".join(f"{d} in {pretty_unit(units[d])}" for d in measured[:3])
+        more = ", ..." if len(measured) > 3 else ""
+        words = len(measured) < len(bundle.descriptors)
+        return (f"{'the sliders with a unit are' if words else 'each slider is'} a measurement of the body, "
+                f"in its unit ({listed}{more}): set it and the body is made to measure that"
+                + ("; the others are words" if words else ""))
+    seen = " as they are scored on pictures of it" if getattr(bundle, "needs_images", False) else ""
+    return f"each slider is a word: move it to make the shape more or less so{seen}"
+
+
+def ground_offset(vertices: np.ndarray, up_axis: Sequence[float]) -> np.ndarray:
+    """``(3,)``: the translation that stands a mesh on the ground plane (height 0 along
+    ``up_axis``): its lowest vertex along the model's up axis goes to 0, nothing else moves."""
+    up = np.asarray(up_axis, np.float64)
+    up = up / np.linalg.norm(up)
+    v = np.asarray(vertices, np.float64).reshape(-1, 3)
+    return -float((v @ up).min()) * up if len(v) else np.zeros(3)
+
+
 def bundle_title(bundle: Bundle) -> str:
     """What a bundle's panel is called: its model and scorer (``anny + measure``)."""
     model = (getattr(bundle, "model_reference", None) or {}).get("name") or "model"
@@ -164,6 +235,15 @@ class SliderSession:
             raise InputError(
                 f"the bundle has no descriptor {name!r}; its descriptors: " + ", ".join(repr(d) for d in self.descriptors)
             )
+
+    def value_text(self, name: str, value: float) -> str:
+        """``1.51 m``: a value of the descriptor with its unit's precision over its slider range."""
+        lo, hi = self.ranges[name]
+        return format_value(value, self.units.get(name), hi - lo)
+
+    def reach_text(self, name: str, lo: float, hi: float) -> str:
+        """``0.73 m .. 2.09 m``: a part of the descriptor's range, to the precision of the whole."""
+        return range_text(lo, hi, self.units.get(name), self.ranges[name][1] - self.ranges[name][0])
 
     def clamp(self, name: str, value: float) -> float:
         lo, hi = self.ranges[name]

@@ -30,10 +30,19 @@ mapper's body by the one that measures the values (``Bundle.solve``, as ``export
 once the sliders have rested for ``SETTLE_S``. It holds the bundle's lock while it solves and
 stops between corrections as soon as a move or a button waits, so a move waits at most one
 scoring; the move's own update then runs as before.
+
+Sessions: by default each browser tab (a viser client) gets a :class:`Page` of its own: its
+sessions (values, bodies, reach, exact solves), its sliders and its meshes, in that client's
+GUI and scene, so one visitor's move moves no one else's body. At most ``max_clients`` pages
+are open; a tab past them is told the server is full and gets none; a page untouched for
+``idle_timeout`` seconds is closed (its tab is told so), and a tab that goes closes its page.
+``shared=True`` is the presenter's mode: one page in the server's own GUI and scene, which every
+tab shows and moves. The bundles, their models and scorers are loaded once and shared by all.
 """
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import math
 import socket
@@ -46,9 +55,27 @@ from typing import Any
 
 import numpy as np
 
-from semantify.apps.origins import OriginPolicy, origin_checked
-from semantify.apps.slider_session import SliderSession
+from semantify.apps.origins import LOG, OriginPolicy, origin_checked
+from semantify.apps.slider_session import (
+    ExactBody,
+    SliderSession,
+    bundle_title,
+    ground_offset,
+    intro_text,
+    pretty_unit,
+    range_text,
+    value_decimals,
+)
 from semantify.errors import InputError
+from semantify.limits import (
+    DEFAULT_IDLE_TIMEOUT_S,
+    DEFAULT_MAX_CLIENTS,
+    MAX_IDLE_TIMEOUT_S,
+    MAX_SLIDER_CLIENTS,
+    MIN_IDLE_TIMEOUT_S,
+    check_count,
+    check_number,
+)
 
 MESH_COLOR = (205, 170, 150)
 #: after a move, the exact body is solved once the sliders have rested this long (seconds): a
@@ -57,6 +84,13 @@ SETTLE_S = 0.1
 #: the out-of-reach part of a track is drawn with marks this far apart (share of the range),
 #: close enough for the page's style to join them into one bar
 REACH_MARK_SPACING = 0.015
+#: what a tab past ``max_clients`` reads instead of sliders
+FULL_TITLE = "The sliders server is full"
+FULL_TEXT = ("{count} visitors are using the sliders, as many as this server serves at once. "
+             "Try again later: reload this page in a few minutes.")
+#: what a tab whose session was closed for being idle reads
+IDLE_TEXT = ("**This session was closed** after {minutes} without a move, to make room for other visitors. "
+             "Reload the page to start a new one.")
 #: colour of the out-of-reach part of a track
 REACH_COLOR = "#e8590c"
 #: the page's style for the marks: viser draws a slider's marks as dots; unlabelled ones (only
@@ -139,11 +173,6 @@ def page_text(text: Any) -> str:
     return "".join(out)
 
 
-def pretty_unit(unit: str) -> str:
-    """``"m^3"`` -> ``"m³"``."""
-    return unit.replace("^2", "\u00b2").replace("^3", "\u00b3")
-
-
 def slider_label(name: str, unit: str | None) -> str:
     """``volume (m³)``; a descriptor without a unit is its own label."""
     return f"{name} ({pretty_unit(unit)})" if unit else name
@@ -215,13 +244,15 @@ def unique_names(bundles: Sequence[Any]) -> list[str]:
 
 
 class _Controls:
-    """The viser handles of one bundle."""
+    """The viser handles of one bundle on one page."""
 
     def __init__(self):
         self.folder = None
         self.mesh = None
+        self.position: tuple[float, ...] | None = None  # where the mesh was last placed
         self.sliders: dict[str, Any] = {}
         self.hints: dict[str, str] = {}  # each descriptor slider's hint without its reach
+        self.decimals: dict[str, int] = {}  # the unit's precision of each descriptor slider's values
         self.marks: dict[str, tuple] = {}  # the marks each descriptor slider was last sent
         self.raw: list[Any] = []
         self.status = None
@@ -253,17 +284,50 @@ class _Controls:
             self.lock.release()
 
 
+class Page:
+    """What one page shows and holds: a session per bundle, their controls, the save box.
+
+    In per-tab mode there is one per connected browser tab (``key`` and ``client``: its viser
+    client id and handle; its GUI and scene are that client's); in shared mode one for everyone
+    (``key`` None, the server's GUI and scene).
+    """
+
+    def __init__(self, key: int | None, client: Any, sessions: dict[str, SliderSession], layout: str):
+        self.key, self.client = key, client
+        self.sessions = sessions
+        self.controls: dict[str, _Controls] = {n: _Controls() for n in sessions}
+        self.layout = layout
+        self.shown = next(iter(sessions), None)
+        self.errors: collections.deque[str] = collections.deque(maxlen=100)  # messages shown in the page
+        self.save_box = None  # the subfolder text box
+        self.save_format = None
+        self.built = False  # its GUI and meshes are in place
+        self.closed = False
+        self.last_active = time.monotonic()
+
+    def touch(self) -> None:
+        """Someone used the page (a slider, a button, the camera): it is not idle."""
+        self.last_active = time.monotonic()
+
+
 class SlidersApp:
     """One viser server with sliders for one or more bundles.
 
-    ``app = SlidersApp([bundle]).start()`` serves ``app.url``; ``app.set_value("fat", 30)``
-    moves a slider exactly as a user would; ``app.sessions[name]`` holds each bundle's state and
-    ``app.mesh_vertices()`` the vertices the server sends to browsers. ``app.stop()`` ends it.
+    ``app = SlidersApp([bundle]).start()`` serves ``app.url``. By default each browser tab has a
+    page of its own (:class:`Page`: its values, bodies and sliders); ``shared=True`` gives every
+    tab the one page (the presenter's mode). ``app.set_value("fat", 30, client=id)`` moves a
+    slider of that tab's page exactly as its user would (``client`` left out: the shared page, or
+    the one tab connected); ``app.clients()`` lists the tabs with a page, ``app.page(id)`` is one,
+    ``app.sessions`` its sessions and ``app.mesh_vertices()`` the vertices its browser is sent.
+    ``app.stop()`` ends it.
 
     :param layout: ``"side by side"`` or ``"one at a time"`` (with a dropdown to switch)
-    :param save_dir: the folder the save button writes to (changeable in the page)
+    :param save_dir: the folder the save button writes to (a subfolder of it can be typed in the page)
     :param exact: show the bodies that measure the values (``None``: for bundles whose scorer
         measures meshes; see :meth:`SliderSession.make_exact`)
+    :param shared: one page for every tab (``--shared``) instead of one per tab
+    :param max_clients: tabs with a page of their own at once; the next is told the server is full
+    :param idle_timeout: seconds after which an untouched page is closed (per-tab mode)
     """
 
     def __init__(
@@ -277,31 +341,45 @@ class SlidersApp:
         seed: int = 0,
         allow_origins: Sequence[str] = (),
         exact: bool | None = None,
+        shared: bool = False,
+        max_clients: int = DEFAULT_MAX_CLIENTS,
+        idle_timeout: float = DEFAULT_IDLE_TIMEOUT_S,
     ):
         if not bundles:
             raise InputError("no bundle given; pass one or more bundle folders")
         if layout not in ("side by side", "one at a time"):
             raise InputError(f"layout must be 'side by side' or 'one at a time', not {layout!r}")
+        self.max_clients = check_count(max_clients, "--max-clients", 1, MAX_SLIDER_CLIENTS)
+        self.idle_timeout = check_number(idle_timeout, "--idle-timeout", MIN_IDLE_TIMEOUT_S, MAX_IDLE_TIMEOUT_S)
         self.host, self.port = host, int(port)
         self.names = unique_names(bundles)
-        self.sessions: dict[str, SliderSession] = {
-            name: SliderSession(b, pose=pose, seed=seed + i, name=name, exact=exact)
-            for i, (name, b) in enumerate(zip(self.names, bundles, strict=True))
-        }
+        self.bundles = dict(zip(self.names, bundles, strict=True))
+        self.shared = bool(shared)
+        self.pose, self.seed, self.exact = pose, int(seed), exact
         self.save_dir = Path(save_dir).expanduser().absolute()
         self.origins = OriginPolicy(port, allow_origins)
         self.layout = layout
         self.server = None
-        self._controls: dict[str, _Controls] = {n: _Controls() for n in self.names}
+        self.refused = 0  # tabs turned away because the server was full
         self._local = threading.local()
-        self.errors: list[str] = []  # messages shown in the page (e.g. an unreadable photo)
+        self._start_values: dict[str, dict[str, float]] = {}  # what new pages start from (a photo's fit)
+        self._exact_off: dict[str, str] = {}  # bundles whose scorer cannot measure them: why
+        self._first_bodies: dict[str, ExactBody] = {}  # the exact body a new page starts with, solved once
+        self._image_scorers: dict[str, Any] = {}  # one photo scorer per bundle, for every page
+        self._photo_lock = threading.Lock()
+        self._save_lock = threading.Lock()  # two pages saving in the same second pick different names
+        self._pages: dict[int | None, Page] = {}
+        self._pages_changed = threading.Condition()  # guards _pages
+        if self.shared:
+            self._pages[None] = Page(None, None, self._new_sessions(0), layout)
         self._offsets = self._placements()
-        # the exact bodies' thread: bundle name -> when its solve was last asked for
-        self._wanted: dict[str, float] = {}
-        self._solving: str | None = None
+        # the exact bodies' thread: (page key, bundle name) -> when its solve was last asked for
+        self._wanted: dict[tuple[int | None, str], float] = {}
+        self._solving: tuple[int | None, str] | None = None
         self._wake = threading.Condition()
         self._stopping = False
         self._solver: threading.Thread | None = None
+        self._reaper: threading.Thread | None = None
 
     # -- lifecycle -----------------------------------------------------------------------
     @property
@@ -328,27 +406,41 @@ class SlidersApp:
                 f"port {self.port} on {self.host} is already in use; stop the other app or pick another with --port"
             )
         self.server = server
-        self._build_scene()
-        self._build_gui()
         self._stopping = False
-        if any(s.exact for s in self.sessions.values()):
-            self._solver = threading.Thread(target=self._solve_loop, name="semantify-exact-bodies", daemon=True)
-            self._solver.start()
+        self._build_world()
+        self._solver = threading.Thread(target=self._solve_loop, name="semantify-exact-bodies", daemon=True)
+        self._solver.start()
+        if self.shared:
+            page = self._pages[None]
+            self._build_page(page, server.gui, server.scene)
             for name in self.names:
-                self._want_exact(name)
+                self._want_exact(page, name)
+        else:
+            server.on_client_connect(self._connected)
+            server.on_client_disconnect(self._disconnected)
+            self._reaper = threading.Thread(target=self._reap_loop, name="semantify-idle-sessions", daemon=True)
+            self._reaper.start()
         return self
 
     def stop(self) -> None:
         with self._wake:
             self._stopping = True
             self._wake.notify_all()
-        if self._solver is not None:
-            self._solver.join()
-            self._solver = None
+        with self._pages_changed:
+            self._pages_changed.notify_all()
+        for thread in (self._solver, self._reaper):
+            if thread is not None:
+                thread.join()
+        self._solver = self._reaper = None
         if self.server is not None:
             with _quiet_stdout():
                 self.server.stop()
             self.server = None
+        if not self.shared:
+            with self._pages_changed:
+                pages, self._pages = list(self._pages.values()), {}
+            for page in pages:
+                page.closed = True
 
     def __enter__(self) -> SlidersApp:
         return self.start() if self.server is None else self
@@ -364,18 +456,179 @@ class SlidersApp:
         finally:
             self.stop()
 
+    # -- pages: one per tab, or one for everyone ---------------------------------------------
+    def _new_sessions(self, number: int) -> dict[str, SliderSession]:
+        """A session per bundle for a new page (``number`` varies the random button's seed)."""
+        sessions = {}
+        for i, (name, b) in enumerate(self.bundles.items()):
+            off = self._exact_off.get(name)
+            s = SliderSession(b, pose=self.pose, seed=self.seed + i + len(self.names) * number, name=name,
+                              exact=False if off else self.exact)
+            s.exact_error = off
+            if name in self._start_values:
+                s.set_values(self._start_values[name])
+            first = self._first_bodies.get(name)
+            if first is not None and first.values == s.body_values:  # every visitor starts there: solved once
+                s.show_exact(ExactBody(s.generation, first.values, first.coefficients, first.measured))
+            sessions[name] = s
+        return sessions
+
+    def _connected(self, client: Any) -> None:
+        """A tab connected: its own page, if there is room (else it is told the server is full)."""
+        with self._pages_changed:
+            if self._stopping:
+                return
+            full = len(self._pages) >= self.max_clients
+            if full:
+                self.refused += 1
+            else:
+                page = self._pages[client.client_id] = Page(client.client_id, client, {}, self.layout)
+        if full:
+            self._refuse(client)
+            return
+        page.sessions = self._new_sessions(client.client_id)
+        page.controls = {n: _Controls() for n in page.sessions}
+        page.shown = self.names[0]
+        try:
+            self._build_page(page, client.gui, client.scene)
+            client.camera.on_update(lambda _camera, p=page: p.touch())
+        except Exception as exc:  # noqa: BLE001 - a tab that left while its page was built
+            if not page.closed:
+                LOG.warning("sliders: could not build a tab's page (%s)", exc)
+            self._close(page)
+            return
+        with self._pages_changed:
+            page.built = True
+            self._pages_changed.notify_all()
+        for name in self.names:
+            self._want_exact(page, name)
+
+    def _refuse(self, client: Any) -> None:
+        LOG.info("sliders: a tab was turned away: %d sessions are open (--max-clients %d)",
+                 self.max_clients, self.max_clients)
+        text = FULL_TEXT.format(count=self.max_clients)
+        client.gui.add_markdown(f"**{FULL_TITLE}**: {text}")
+        client.add_notification(FULL_TITLE, text, with_close_button=True, color="red")
+
+    def _disconnected(self, client: Any) -> None:
+        """A tab went: its page is closed and its memory freed."""
+        with self._pages_changed:
+            page = self._pages.pop(client.client_id, None)
+            self._pages_changed.notify_all()
+        if page is not None:
+            self._close(page)
+
+    def _close(self, page: Page, why: str | None = None) -> None:
+        """Close a page: no callback or solve uses it after this returns; ``why``: a line its
+        tab reads instead of the sliders (for a tab still connected)."""
+        page.closed = True
+        with self._wake:
+            for key in [k for k in self._wanted if k[0] == page.key]:
+                del self._wanted[key]
+        for c in page.controls.values():
+            with c.held():  # an update or solve running for it finishes (a solve stops soon)
+                pass
+        if why is not None and page.client is not None:
+            with contextlib.suppress(Exception):  # the tab may be gone already
+                page.client.gui.reset()
+                page.client.scene.reset()
+                page.client.gui.add_markdown(why)
+        page.sessions, page.controls, page.client = {}, {}, None
+
+    def close_idle(self, now: float | None = None) -> list[int]:
+        """Close the pages untouched for ``idle_timeout`` seconds at ``now`` (monotonic time;
+        default: now); returns their client ids. The app's own thread does this every few seconds."""
+        now = time.monotonic() if now is None else now
+        with self._pages_changed:
+            idle = [p for k, p in self._pages.items() if k is not None and p.built
+                    and now - p.last_active >= self.idle_timeout]
+            for page in idle:
+                del self._pages[page.key]
+            self._pages_changed.notify_all()
+        minutes = self.idle_timeout / 60
+        shown = f"{minutes:g} minute{'s' if minutes != 1 else ''}" if minutes >= 1 else f"{self.idle_timeout:g} s"
+        for page in idle:
+            self._close(page, why=IDLE_TEXT.format(minutes=shown))
+        return [page.key for page in idle]
+
+    def _reap_loop(self) -> None:
+        period = min(max(self.idle_timeout / 4, 0.05), 5.0)
+        while True:
+            with self._pages_changed:
+                if not self._stopping:
+                    self._pages_changed.wait(period)
+                if self._stopping:
+                    return
+            try:
+                self.close_idle()
+            except Exception as exc:  # noqa: BLE001 - one line, the thread serves on
+                LOG.warning("sliders: closing idle sessions failed (%s)", exc)
+
+    def clients(self) -> list[int]:
+        """The client ids of the tabs that have a page (per-tab mode; empty in shared mode)."""
+        with self._pages_changed:
+            return sorted(k for k, p in self._pages.items() if k is not None and p.built)
+
+    def wait_for_clients(self, count: int, timeout: float = 60.0) -> bool:
+        """Block until exactly ``count`` tabs have a page (False if ``timeout`` passed first)."""
+        with self._pages_changed:
+            return self._pages_changed.wait_for(
+                lambda: sum(1 for k, p in self._pages.items() if k is not None and p.built) == count, timeout=timeout)
+
+    def page(self, client: int | None = None) -> Page:
+        """The page of tab ``client`` (a client id); left out: the shared page, or the page of
+        the one tab connected."""
+        with self._pages_changed:
+            if self.shared:
+                if client is not None:
+                    raise InputError("the sliders are shared (--shared): every tab shows the one page; "
+                                     "leave the client out")
+                return self._pages[None]
+            if client is not None:
+                page = self._pages.get(int(client))
+                if page is None or not page.built:
+                    raise InputError(f"no tab {client} has a page; tabs with one: {self._client_list()}")
+                return page
+            built = [p for k, p in self._pages.items() if k is not None and p.built]
+        if len(built) != 1:
+            raise InputError("no browser tab is connected: each tab has its own sliders" if not built else
+                             f"{len(built)} tabs are connected; name one with client= ({self._client_list()})")
+        return built[0]
+
+    def _client_list(self) -> str:
+        ids = sorted(k for k, p in self._pages.items() if k is not None and p.built)
+        return ", ".join(map(str, ids)) or "none"
+
+    # the page a script addresses without naming a tab (the shared page, or the one tab's)
+    @property
+    def sessions(self) -> dict[str, SliderSession]:
+        return self.page().sessions
+
+    @property
+    def errors(self) -> collections.deque[str]:
+        return self.page().errors
+
+    @property
+    def _controls(self) -> dict[str, _Controls]:
+        return self.page().controls
+
+    @property
+    def _save_dir(self) -> Any:
+        return self.page().save_box
+
     # -- state for tests and scripts -----------------------------------------------------
     def _name(self, bundle: str | None) -> str:
         if bundle is None:
             return self.names[0]
-        if bundle not in self.sessions:
+        if bundle not in self.bundles:
             raise InputError(f"no bundle {bundle!r} in this app; open: {', '.join(self.names)}")
         return bundle
 
-    def state(self) -> dict[str, dict[str, Any]]:
-        """Per bundle: the descriptor values (as the sliders show them), the values the body is
-        made from, coefficients, pose, vertices, what the body measures (once exact, else None)
-        and the page's line about a value out of reach (None when all are in reach)."""
+    def state(self, client: int | None = None) -> dict[str, dict[str, Any]]:
+        """Per bundle of the page (see :meth:`page`): the descriptor values (as the sliders show
+        them), the values the body is made from, coefficients, pose, vertices, what the body
+        measures (once exact, else None) and the page's line about a value out of reach (None
+        when all are in reach)."""
         return {
             name: {
                 "values": dict(s.values),
@@ -386,7 +639,7 @@ class SlidersApp:
                 "measured": None if s.measured is None else dict(s.measured),
                 "notice": s.notice,
             }
-            for name, s in self.sessions.items()
+            for name, s in self.page(client).sessions.items()
         }
 
     def wait_until_settled(self, timeout: float = 120.0) -> bool:
@@ -395,82 +648,94 @@ class SlidersApp:
             return self._wake.wait_for(lambda: self._solving is None and (not self._wanted or self._solver is None),
                                        timeout=timeout)
 
-    def mesh_vertices(self, bundle: str | None = None) -> np.ndarray:
-        """The vertices the server holds for the bundle's mesh (what browsers are sent)."""
-        c = self._controls[self._name(bundle)]
+    def mesh_vertices(self, bundle: str | None = None, client: int | None = None) -> np.ndarray:
+        """The vertices the server holds for the bundle's mesh on the page (what its browser is sent)."""
+        page, name = self.page(client), self._name(bundle)
+        c = page.controls[name]
         if c.mesh is None:
-            return self.sessions[self._name(bundle)].vertices.copy()
+            return page.sessions[name].vertices.copy()
         return np.asarray(c.mesh.vertices).copy()
 
-    def set_value(self, descriptor: str, value: float, bundle: str | None = None) -> None:
-        """Move a descriptor slider as a user would (its callbacks run; the mesh updates)."""
-        name = self._name(bundle)
-        session = self.sessions[name]
+    def set_value(self, descriptor: str, value: float, bundle: str | None = None, client: int | None = None) -> None:
+        """Move a descriptor slider of the page as a user would (its callbacks run; the mesh updates)."""
+        page, name = self.page(client), self._name(bundle)
+        session = page.sessions[name]
         session.check_name(descriptor)
         value = session.clamp(descriptor, value)
-        c = self._controls[name]
-        handle = c.sliders.get(descriptor)
+        handle = page.controls[name].sliders.get(descriptor)
         if handle is None:  # not started: update the state only
             session.set_value(descriptor, value)
             return
         handle.value = value
-        self._settle(name)
+        self._settle(page, name)
 
-    def set_raw(self, coefficient: str | int, value: float, bundle: str | None = None) -> None:
-        """Move a raw-coefficient slider as a user would."""
-        name = self._name(bundle)
-        session = self.sessions[name]
+    def set_raw(self, coefficient: str | int, value: float, bundle: str | None = None,
+                client: int | None = None) -> None:
+        """Move a raw-coefficient slider of the page as a user would."""
+        page, name = self.page(client), self._name(bundle)
+        session = page.sessions[name]
         index = session.coefficient_index(coefficient)
-        c = self._controls[name]
+        c = page.controls[name]
         if not c.raw:
             session.set_raw(index, value)
             return
         lo, hi = c.raw[index].min, c.raw[index].max
         c.raw[index].value = float(min(max(value, lo), hi))
-        self._settle(name)
+        self._settle(page, name)
+
+    def start_from_photo(self, photo: Any) -> None:
+        """Every page, and every page opened later, starts from the photo's zero-shot fit (CLIP bundles)."""
+        self._first_bodies.clear()
+        for name, b in self.bundles.items():
+            fit = SliderSession(b, exact=False)
+            fit.load_photo(photo, scorer=self._image_scorer(name))
+            self._start_values[name] = dict(fit.values)
+            for page in list(self._pages.values()):
+                page.sessions[name].set_values(fit.values)
+
+    def _image_scorer(self, name: str) -> Any:
+        """The bundle's photo scorer, built once for every page (CLIP weights take seconds and memory)."""
+        from semantify.mapping.zero_shot import image_scorer
+
+        with self._photo_lock:
+            if name not in self._image_scorers:
+                self._image_scorers[name] = image_scorer(self.bundles[name])
+            return self._image_scorers[name]
 
     # -- scene ---------------------------------------------------------------------------
+    @property
+    def _up(self) -> np.ndarray:
+        return np.asarray(self.bundles[self.names[0]].model.up, np.float64)
+
     def _placements(self) -> dict[str, np.ndarray]:
-        first = self.sessions[self.names[0]].model
+        first = self.bundles[self.names[0]].model
         up = np.asarray(first.up, np.float64)
         front = np.asarray(first.front, np.float64)
         right = np.cross(up, front)
         offsets, cursor = {}, 0.0
         for name in self.names:
-            v = self.sessions[name].model.neutral_vertices()
+            v = self.bundles[name].model.neutral_vertices()
             width = float(np.ptp(v @ right)) * 1.6 + 0.05
             offsets[name] = right * cursor
             cursor += width
         shift = right * (cursor - width) / 2  # centre the row on the origin
         return {n: o - shift for n, o in offsets.items()}
 
-    def _visible(self, name: str) -> bool:
-        if self.layout == "side by side":
-            return True
-        return name == getattr(self, "_shown", self.names[0])
+    def _visible(self, page: Page, name: str) -> bool:
+        return page.layout == "side by side" or name == page.shown
 
-    def _build_scene(self) -> None:
+    def _build_world(self) -> None:
+        """What every tab shares: the up direction, the ground grid (height 0), the first camera."""
         from semantify.render.camera import View, frame_cameras
 
-        scene = self.server.scene
-        first = self.sessions[self.names[0]].model
-        scene.set_up_direction(tuple(float(x) for x in first.up))
+        first = self.bundles[self.names[0]].model
+        up = self._up
+        self.server.gui.configure_theme(control_width="large")
+        self.server.scene.set_up_direction(tuple(float(x) for x in up))
         placed = []
         for name in self.names:
-            s = self.sessions[name]
-            c = self._controls[name]
-            position = self._offsets[name] if self.layout == "side by side" else np.zeros(3)
-            c.mesh = scene.add_mesh_simple(
-                f"/bundles/{name}",
-                s.vertices,
-                s.faces,
-                color=MESH_COLOR,
-                material="standard",
-                side="double",
-                position=tuple(float(x) for x in position),
-                visible=self._visible(name),
-            )
-            placed.append(s.model.neutral_vertices() + position)
+            v = self.bundles[name].model.neutral_vertices()
+            placed.append(v + self._offsets[name] + ground_offset(v, up))
         allv = np.concatenate(placed)
         yfov = math.radians(40.0)
         cam = frame_cameras(allv, [View("three-quarter", 20.0, 8.0)], up=first.up, front=first.front, yfov=yfov,
@@ -478,199 +743,235 @@ class SlidersApp:
         self.server.initial_camera.fov = yfov
         self.server.initial_camera.position = cam.eye
         self.server.initial_camera.look_at = cam.target
-        floor = float((allv @ np.asarray(first.up)).min())
-        plane = {(0, 1, 0): "xz", (0, 0, 1): "xy", (1, 0, 0): "yz"}.get(tuple(int(round(a)) for a in first.up))
-        if plane is not None:
-            scene.add_grid("/floor", width=6.0, height=6.0, plane=plane, cell_size=0.25, section_size=1.0,
-                           position=tuple(float(x) for x in np.asarray(first.up) * floor))
+        plane = {(0, 1, 0): "xz", (0, 0, 1): "xy", (1, 0, 0): "yz"}.get(tuple(int(round(a)) for a in up))
+        if plane is not None:  # the ground: every body stands on it (ground_offset), whatever its sliders
+            self.server.scene.add_grid("/floor", width=6.0, height=6.0, plane=plane, cell_size=0.25,
+                                       section_size=1.0, position=(0.0, 0.0, 0.0))
+
+    def _place(self, page: Page, name: str) -> None:
+        """Put the bundle's mesh where the layout says, its lowest point on the ground."""
+        c, s = page.controls[name], page.sessions[name]
+        if c.mesh is None:
+            return
+        base = self._offsets[name] if page.layout == "side by side" else np.zeros(3)
+        position = tuple(float(x) for x in base + ground_offset(s.vertices, self._up))
+        if position != c.position:
+            c.mesh.position = position
+            c.position = position
+
+    def _build_page(self, page: Page, gui: Any, scene: Any) -> None:
+        for name in self.names:
+            s, c = page.sessions[name], page.controls[name]
+            c.mesh = scene.add_mesh_simple(f"/bundles/{name}", s.vertices, s.faces, color=MESH_COLOR,
+                                           material="standard", side="double", visible=self._visible(page, name))
+            self._place(page, name)
+        self._build_gui(page, gui)
+        page.built = True
 
     # -- GUI -----------------------------------------------------------------------------
-    def _build_gui(self) -> None:
+    def intro(self) -> str:
+        """The page's first lines (markdown): what the sliders are (:func:`intro_text`, which
+        follows each bundle's scorer), the orange marks and the raw coefficients."""
+        intros = {n: intro_text(self.bundles[n]) for n in self.names}
+        if len(set(intros.values())) == 1:
+            what = page_text(intros[self.names[0]]) + "."
+        else:
+            titles = self._titles()
+            what = " ".join(f"*{page_text(titles[n])}*: {page_text(text)}." for n, text in intros.items())
+        return (f"**Semantify**: {what} <span style=\"color: {REACH_COLOR}\">Orange</span> on a track: values "
+                "the model cannot make with the other sliders where they are. "
+                "*Raw coefficients* shows the model's own axes (the baseline).")
 
-        gui = self.server.gui
-        gui.configure_theme(control_width="large")
+    def _titles(self) -> dict[str, str]:
+        """Each bundle's panel title: its model and scorer, with the folder where two share them."""
+        titles = {n: bundle_title(self.bundles[n]) for n in self.names}
+        return {n: t if list(titles.values()).count(t) == 1 else f"{t} ({n})" for n, t in titles.items()}
+
+    def _build_gui(self, page: Page, gui: Any) -> None:
         gui.add_html(REACH_STYLE)
-        gui.add_markdown(
-            "**Semantify**: each slider is a word; move it to make the shape more or less so. "
-            f"<span style=\"color: {REACH_COLOR}\">Orange</span> on a track: values the model cannot make "
-            "with the other sliders where they are. "
-            "*Raw coefficients* shows the model's own axes (the baseline)."
-        )
-        self._shown = self.names[0]
+        gui.add_markdown(self.intro())
         if len(self.names) > 1:
             options = ["side by side", *self.names]
-            show = gui.add_dropdown("show", options, initial_value="side by side" if self.layout == "side by side"
+            show = gui.add_dropdown("show", options, initial_value="side by side" if page.layout == "side by side"
                                     else self.names[0], hint="several bundles side by side, or one at a time")
-            show.on_update(lambda _e: self._show(show.value))
-        poses = self.sessions[self.names[0]].model.poses
+            show.on_update(lambda _e: self._on_show(page, show.value))
+        poses = self.bundles[self.names[0]].model.poses
         if poses:
-            pose = gui.add_dropdown("pose", ["rest", *poses],
-                                    initial_value=self.sessions[self.names[0]].pose or "rest")
-            pose.on_update(lambda _e: self._set_pose(None if pose.value == "rest" else pose.value))
+            pose = gui.add_dropdown("pose", ["rest", *poses], initial_value=self.pose or "rest")
+            pose.on_update(lambda _e: self._on_pose(page, None if pose.value == "rest" else pose.value))
         with gui.add_folder("save", expand_by_default=False):
             gui.add_markdown(f"Saves go to {page_text(self.save_dir)}.")
-            self._save_dir = gui.add_text("subfolder", "", hint=f"a folder inside {self.save_dir} (empty: that folder)")
-            self._save_format = gui.add_dropdown("mesh format", ["glb", "obj", "ply"], initial_value="glb")
+            page.save_box = gui.add_text("subfolder", "", hint=f"a folder inside {self.save_dir} (empty: that folder)")
+            page.save_format = gui.add_dropdown("mesh format", ["glb", "obj", "ply"], initial_value="glb")
+        titles = self._titles()
         for name in self.names:
-            s = self.sessions[name]
-            c = self._controls[name]
-            titles = [self.sessions[n].title for n in self.names]
-            title = s.title if titles.count(s.title) == 1 else f"{s.title} ({name})"
-            c.folder = gui.add_folder(title, visible=self._visible(name))
+            s, c = page.sessions[name], page.controls[name]
+            c.folder = gui.add_folder(titles[name], visible=self._visible(page, name))
             with c.folder:
                 tabs = gui.add_tab_group()
                 with tabs.add_tab("descriptors"):
                     for d in s.descriptors:
                         lo, hi = s.ranges[d]
                         unit = s.units.get(d)
-                        shown = f" {pretty_unit(unit)}" if unit else ""
                         step = _nice_step(lo, hi)
-                        marks = reach_marks(lo, hi, s.reach[d], box_precision(lo, hi, step))
-                        c.hints[d] = f"{d}{' in ' + pretty_unit(unit) if unit else ''}: {lo:.4g} .. {hi:.4g}{shown}"
+                        c.decimals[d] = value_decimals(unit, hi - lo)
+                        marks = reach_marks(lo, hi, s.reach[d], c.decimals[d])
+                        c.hints[d] = f"{d}{' in ' + pretty_unit(unit) if unit else ''}: {range_text(lo, hi, unit)}"
                         handle = gui.add_slider(slider_label(d, unit), min=lo, max=hi, step=step,
                                                 initial_value=s.values[d], marks=marks,
-                                                hint=self._reach_hint(name, d))
+                                                hint=self._reach_hint(page, name, d))
                         handle.precision = box_precision(lo, hi, handle.step)
-                        handle.on_update(lambda _e, n=name, d=d: self._changed(n, "values", moved=d))
+                        handle.on_update(lambda _e, n=name, d=d: self._changed(page, n, "values", moved=d))
                         c.sliders[d] = handle
                         c.marks[d] = marks
                     c.reach_note = gui.add_markdown(reach_notice(s.notice))
                     buttons = gui.add_button_group("", ["reset", "random"])
-                    buttons.on_click(lambda e, n=name: self._button(n, e.target.value))
+                    buttons.on_click(lambda e, n=name: self._on_button(page, n, e.target.value))
                 with tabs.add_tab("raw coefficients"):
                     for i, label in enumerate(s.coefficient_names):
                         lo, hi = s.raw_ranges[i]  # the model's bounds: the mapper never leaves them
                         value = float(min(max(s.coefficients[i], lo), hi))
                         handle = gui.add_slider(label, min=lo, max=hi, step=_nice_step(lo, hi), initial_value=value,
-                                                hint=f"{label}: the model's valid range {lo:.4g} .. {hi:.4g}")
+                                                hint=f"{label}: the model's valid range {range_text(lo, hi)}")
                         handle.precision = box_precision(lo, hi, handle.step)
-                        handle.on_update(lambda _e, n=name: self._changed(n, "raw"))
+                        handle.on_update(lambda _e, n=name: self._changed(page, n, "raw"))
                         c.raw.append(handle)
                     raw_buttons = gui.add_button_group("", ["reset", "random"])
-                    raw_buttons.on_click(lambda e, n=name: self._button(n, "raw " + e.target.value))
+                    raw_buttons.on_click(lambda e, n=name: self._on_button(page, n, "raw " + e.target.value))
                 save = gui.add_button("save mesh + parameters", icon="device-floppy")
-                save.on_click(lambda _e, n=name: self._save(n))
+                save.on_click(lambda _e, n=name: self._on_save(page, n))
                 upload = gui.add_upload_button(
                     "start from a photo", icon="photo", mime_type="image/*",
                     disabled=not s.bundle.needs_images,
                     hint="zero-shot fit of a photo (CLIP bundles)" if s.bundle.needs_images
                     else "needs a bundle trained on CLIP scores",
                 )
-                upload.on_upload(lambda _e, n=name, u=upload: self._photo(n, u.value))
-                c.status = gui.add_markdown("")
+                upload.on_upload(lambda _e, n=name, u=upload: self._on_photo(page, n, u.value))
+                c.status = gui.add_markdown(page_text(self._status_line(s)))
 
     # -- callbacks -----------------------------------------------------------------------
     @property
     def _quiet(self) -> bool:
         return getattr(self._local, "quiet", False)
 
-    def _changed(self, name: str, source: str, moved: str | None = None) -> None:
+    def _changed(self, page: Page, name: str, source: str, moved: str | None = None) -> None:
         """A slider moved. Coalesce: whoever holds the lock processes the latest values."""
-        if self._quiet:
+        if self._quiet or page.closed:
             return
-        c = self._controls[name]
+        page.touch()
+        c = page.controls[name]
         if moved is not None:
             c.moved = moved
         c.pending = source
-        self._drain(name)
+        self._drain(page, name)
 
-    def _drain(self, name: str) -> None:
+    def _drain(self, page: Page, name: str) -> None:
         """Process the pending move unless another thread holds the lock (it processes it then:
         each holder looks again after it lets go)."""
-        c = self._controls[name]
-        while c.pending is not None:
+        c = page.controls.get(name)
+        while c is not None and c.pending is not None and not page.closed:
             if not c.lock.acquire(blocking=False):
                 return  # the running update (or solve, which stops for it) picks up the latest values
             try:
-                self._apply_pending(name)
+                self._apply_pending(page, name)
             finally:
                 c.lock.release()
 
-    def _settle(self, name: str) -> None:
+    def _settle(self, page: Page, name: str) -> None:
         """Wait until the moves sent so far are shown (for scripted moves: they return after it)."""
-        c = self._controls[name]
+        c = page.controls[name]
         with c.held():
-            self._apply_pending(name)
-        self._drain(name)  # a move that came while it held the lock
+            self._apply_pending(page, name)
+        self._drain(page, name)  # a move that came while it held the lock
 
-    def _apply_pending(self, name: str) -> None:
+    def _apply_pending(self, page: Page, name: str) -> None:
         """Under the lock: apply the latest move, again while more arrive meanwhile."""
-        c = self._controls[name]
-        while c.pending is not None:
+        c = page.controls[name]
+        while c.pending is not None and not page.closed:
             source, c.pending = c.pending, None
             try:
-                self._apply(name, source)
+                self._apply(page, name, source)
             except Exception as exc:  # noqa: BLE001 - shown in the page, the app keeps running
-                self._report(name, exc)
+                self._report(page, name, exc)
 
-    def _apply(self, name: str, source: str) -> None:
-        s, c = self.sessions[name], self._controls[name]
+    def _apply(self, page: Page, name: str, source: str) -> None:
+        s, c = page.sessions[name], page.controls[name]
         t0 = time.perf_counter()
         if source == "values":
             s.set_values({d: float(h.value) for d, h in c.sliders.items()}, moved=c.moved)
         else:
             s.set_coefficients([float(h.value) for h in c.raw], fit=True)
-        self._push(name, sync="raw" if source == "values" else "values")
+        self._push(page, name, sync="raw" if source == "values" else "values")
         c.last_update_ms = (time.perf_counter() - t0) * 1000
-        self._want_exact(name)
+        self._want_exact(page, name)
 
-    # -- exact bodies (a background thread) ----------------------------------------------
-    def _want_exact(self, name: str) -> None:
-        """Ask for the exact body of the bundle's current values (solved once the sliders rest)."""
-        if self._solver is None or not self.sessions[name].exact:
+    # -- exact bodies (a background thread for every page) -----------------------------------
+    def _want_exact(self, page: Page, name: str) -> None:
+        """Ask for the exact body of the page's current values (solved once the sliders rest)."""
+        session = page.sessions.get(name)
+        if self._solver is None or page.closed or session is None or not session.exact:
             return
         with self._wake:
-            self._wanted[name] = time.monotonic()
+            self._wanted[(page.key, name)] = time.monotonic()
             self._wake.notify_all()
 
     def _solve_loop(self) -> None:
         while True:
             with self._wake:
                 while not self._stopping:
-                    due = {n: t + SETTLE_S - time.monotonic() for n, t in self._wanted.items()}
-                    ready = [n for n, left in due.items() if left <= 0]
+                    due = {k: t + SETTLE_S - time.monotonic() for k, t in self._wanted.items()}
+                    ready = [k for k, left in due.items() if left <= 0]
                     if ready:
                         break
                     self._wake.wait(min(due.values()) if due else None)
                 if self._stopping:
                     return
-                name = ready[0]
-                del self._wanted[name]
-                self._solving = name
+                key = min(ready, key=lambda k: self._wanted[k])  # the longest waiting first
+                del self._wanted[key]
+                self._solving = key
+            page = self._pages.get(key[0])
             try:
-                self._solve(name)
+                if page is not None and not page.closed:
+                    self._solve(page, key[1])
             except Exception as exc:  # noqa: BLE001 - shown in the page, the thread serves on
-                self._report(name, exc)
+                self._report(page, key[1], exc)
             finally:
                 with self._wake:
                     self._solving = None
                     self._wake.notify_all()
 
-    def _solve(self, name: str) -> None:
+    def _solve(self, page: Page, name: str) -> None:
         """Solve the bundle's exact body under its lock, stopping for any move or button."""
-        s, c = self.sessions[name], self._controls[name]
+        s, c = page.sessions[name], page.controls[name]
         s.prepare_exact()  # the scorer is built outside the lock: seconds, the first time
+        if s.exact_error is not None:  # the bundle's scorer cannot measure it: new pages need not try
+            self._exact_off.setdefault(name, s.exact_error)
         with c.lock:
+            if page.closed:
+                return
             request = s.exact_request()
             found = None
             if request is not None and not c.must_yield():  # else a move or a button came first
-                found = s.solve_exact(request, stop=lambda: c.must_yield() or self._stopping)
-            if c.must_yield() or self._stopping:
+                found = s.solve_exact(request, stop=lambda: c.must_yield() or self._stopping or page.closed)
+            if c.must_yield() or self._stopping or page.closed:
                 found = None  # stopped early: asked again once the sliders rest
             if s.show_exact(found):
-                self._push(name, sync="raw")
+                if s.generation == 1:  # the page's first body: the next page starts with it too
+                    self._first_bodies.setdefault(name, found)
+                self._push(page, name, sync="raw")
             elif s.exact_error is not None:
-                self._push(name, sync="none")  # the status says why the mapper's body stays
-        self._drain(name)
+                self._push(page, name, sync="none")  # the status says why the mapper's body stays
+        self._drain(page, name)
         if s.exact_request() is not None:  # stopped early (or a newer state came): solve it once at rest
-            self._want_exact(name)
+            self._want_exact(page, name)
 
-    def _push(self, name: str, sync: str = "both") -> None:
-        """Send the session's vertices to the mesh, show its values on the other sliders, what
-        each track can reach, and the lines under the sliders."""
-        s, c = self.sessions[name], self._controls[name]
+    def _push(self, page: Page, name: str, sync: str = "both") -> None:
+        """Send the session's vertices to the mesh (stood on the ground), show its values on the
+        other sliders, what each track can reach, and the lines under the sliders."""
+        s, c = page.sessions[name], page.controls[name]
         if c.mesh is not None:
             c.mesh.vertices = s.vertices
+            self._place(page, name)
         self._local.quiet = True
         try:
             if sync in ("values", "both"):
@@ -681,7 +982,7 @@ class SlidersApp:
                     h.value = float(min(max(s.coefficients[i], h.min), h.max))
         finally:
             self._local.quiet = False
-        self._show_reach(name)
+        self._show_reach(page, name)
         if c.status is not None:
             c.status.content = page_text(self._status_line(s))
 
@@ -689,79 +990,85 @@ class SlidersApp:
         if s.fit_error_mm is not None:
             return f"fit to the raw mesh: {s.fit_error_mm:.1f} mm"
         if s.measured is not None:
-            return "the body measures " + ", ".join(
-                f"{d} {v:.4g}{' ' + pretty_unit(s.units[d]) if s.units.get(d) else ''}" for d, v in s.measured.items())
+            return "the body measures " + ", ".join(f"{d} {s.value_text(d, v)}" for d, v in s.measured.items())
         if s.exact_error is not None:
             return f"the mapper's body is shown (exact bodies are off: {s.exact_error})"
         return ""
 
-    def _reach_hint(self, name: str, descriptor: str) -> str:
-        s, c = self.sessions[name], self._controls[name]
+    def _reach_hint(self, page: Page, name: str, descriptor: str) -> str:
+        s, c = page.sessions[name], page.controls[name]
         lo, hi = s.reach[descriptor]
         if (lo, hi) == tuple(s.ranges[descriptor]):
             return c.hints[descriptor]
-        unit = s.units.get(descriptor)
-        return f"{c.hints[descriptor]}; reachable with the others where they are: {lo:.4g} .. {hi:.4g}" + (
-            f" {pretty_unit(unit)}" if unit else "")
+        return f"{c.hints[descriptor]}; reachable with the others where they are: {s.reach_text(descriptor, lo, hi)}"
 
-    def _show_reach(self, name: str) -> None:
+    def _show_reach(self, page: Page, name: str) -> None:
         """Each descriptor slider's marks and hint for the part it can reach now; the line for a
         value out of reach. Only what changed is sent."""
-        s, c = self.sessions[name], self._controls[name]
+        s, c = page.sessions[name], page.controls[name]
         for d, h in c.sliders.items():
-            marks = reach_marks(h.min, h.max, s.reach[d], h.precision)
+            marks = reach_marks(h.min, h.max, s.reach[d], c.decimals[d])
             if marks != c.marks.get(d):
                 set_slider_marks(h, marks)
                 c.marks[d] = marks
-                h.hint = self._reach_hint(name, d)
+                h.hint = self._reach_hint(page, name, d)
         if c.reach_note is not None:
             note = reach_notice(s.notice)
             if c.reach_note.content != note:
                 c.reach_note.content = note
 
-    def _locked(self, name: str, action: Callable[[], Any]) -> bool:
+    def _locked(self, page: Page, name: str, action: Callable[[], Any]) -> bool:
         """Run a button's action under the bundle's lock; an error is shown in the page."""
-        c = self._controls[name]
+        if page.closed:
+            return False
+        page.touch()
+        c = page.controls[name]
         with c.held():
             try:
                 action()
             except Exception as exc:  # noqa: BLE001 - shown in the page, the app keeps running
-                self._report(name, exc)
+                self._report(page, name, exc)
                 return False
-            self._push(name)
-        self._drain(name)  # a move that came while the action held the lock
-        self._want_exact(name)
+            self._push(page, name)
+        self._drain(page, name)  # a move that came while the action held the lock
+        self._want_exact(page, name)
         return True
 
-    def _report(self, name: str, exc: Exception) -> None:
+    def _report(self, page: Page | None, name: str, exc: Exception) -> None:
         from semantify.errors import SemantifyError
 
         message = str(exc) if isinstance(exc, SemantifyError) else f"{type(exc).__name__}: {exc}"
-        self.errors.append(message)
-        c = self._controls[name]
-        if c.status is not None:
+        if page is None or page.closed:
+            return
+        page.errors.append(message)
+        c = page.controls.get(name)
+        if c is not None and c.status is not None:
             c.status.content = f"**error:** {page_text(message)}"
 
-    def _button(self, name: str, which: str) -> None:
-        s = self.sessions[name]
+    def _on_button(self, page: Page, name: str, which: str) -> None:
+        s = page.sessions.get(name)
+        if s is None:  # the page was closed
+            return
         actions = {"reset": s.reset, "random": s.randomize, "raw random": s.randomize_raw, "raw reset": s.reset_raw}
-        self._locked(name, actions[which])
+        self._locked(page, name, actions[which])
 
-    def _set_pose(self, pose: Any) -> None:
-        for name in self.names:
-            self._locked(name, lambda s=self.sessions[name]: s.set_pose(pose))
+    def _on_pose(self, page: Page, pose: Any) -> None:
+        for name, s in list(page.sessions.items()):
+            self._locked(page, name, lambda s=s: s.set_pose(pose))
 
-    def _show(self, choice: str) -> None:
+    def _on_show(self, page: Page, choice: str) -> None:
+        if page.closed:
+            return
+        page.touch()
         if choice == "side by side":
-            self.layout = "side by side"
+            page.layout = "side by side"
         else:
-            self.layout, self._shown = "one at a time", choice
+            page.layout, page.shown = "one at a time", choice
         for name in self.names:
-            c = self._controls[name]
-            position = self._offsets[name] if self.layout == "side by side" else np.zeros(3)
-            c.mesh.position = tuple(float(x) for x in position)
-            c.mesh.visible = self._visible(name)
-            c.folder.visible = self._visible(name)
+            c = page.controls[name]
+            self._place(page, name)
+            c.mesh.visible = self._visible(page, name)
+            c.folder.visible = self._visible(page, name)
 
     def save_folder(self, subfolder: str | None) -> Path:
         """The folder a save from the page writes to: ``subfolder`` inside the save directory;
@@ -773,23 +1080,54 @@ class SlidersApp:
             raise InputError(f"saves stay inside {base}; {text!r} leads outside it")
         return target
 
-    def _save(self, name: str) -> list[Path]:
-        s, c = self.sessions[name], self._controls[name]
+    def _on_save(self, page: Page, name: str) -> list[Path]:
+        s = page.sessions.get(name)
         paths: list[Path] = []
+        if s is None:  # the page was closed
+            return paths
 
         def save() -> None:
-            folder = self.save_folder(self._save_dir.value)
-            fmt = str(self._save_format.value)
-            paths.extend(s.save(folder, formats=(fmt,)))
+            folder = self.save_folder(page.save_box.value)
+            fmt = str(page.save_format.value)
+            with self._save_lock:
+                paths.extend(s.save(folder, formats=(fmt,)))
 
-        if self._locked(name, save):
-            c.status.content = page_text("saved " + ", ".join(p.name for p in paths) + f" in {paths[0].parent}")
+        if self._locked(page, name, save) and name in page.controls:
+            page.controls[name].status.content = page_text(
+                "saved " + ", ".join(p.name for p in paths) + f" in {paths[0].parent}")
         return paths
 
-    def _photo(self, name: str, uploaded: Any) -> None:
-        s, c = self.sessions[name], self._controls[name]
-        if self._locked(name, lambda: s.load_photo(bytes(uploaded.content), name=uploaded.name)):
-            c.status.content = page_text(f"started from the photo {uploaded.name}")
+    def _on_photo(self, page: Page, name: str, uploaded: Any) -> None:
+        s = page.sessions.get(name)
+        if s is None:  # the page was closed
+            return
+
+        def fit() -> None:
+            from semantify.apps.image_to_shape import load_image
+
+            photo = load_image(bytes(uploaded.content), name=uploaded.name)  # an unreadable file: its name
+            scorer = self._image_scorer(name)
+            with self._photo_lock:  # one photo scored at a time: the scorer is every page's
+                s.load_photo(photo, scorer=scorer)
+
+        if self._locked(page, name, fit) and name in page.controls:
+            page.controls[name].status.content = page_text(f"started from the photo {uploaded.name}")
+
+    # the page's buttons, for scripts and tests (``client``: as in :meth:`page`)
+    def _button(self, name: str, which: str, client: int | None = None) -> None:
+        self._on_button(self.page(client), self._name(name), which)
+
+    def _set_pose(self, pose: Any, client: int | None = None) -> None:
+        self._on_pose(self.page(client), pose)
+
+    def _show(self, choice: str, client: int | None = None) -> None:
+        self._on_show(self.page(client), choice)
+
+    def _save(self, name: str, client: int | None = None) -> list[Path]:
+        return self._on_save(self.page(client), self._name(name))
+
+    def _photo(self, name: str, uploaded: Any, client: int | None = None) -> None:
+        self._on_photo(self.page(client), self._name(name), uploaded)
 
 
 def serve(
@@ -804,14 +1142,20 @@ def serve(
     image: str | Path | None = None,
     allow_origins: Sequence[str] = (),
     exact: bool | None = None,
+    shared: bool = False,
+    max_clients: int = DEFAULT_MAX_CLIENTS,
+    idle_timeout: float = DEFAULT_IDLE_TIMEOUT_S,
 ) -> SlidersApp:
     """Load bundles and start the app (returns it running; call ``serve_forever()`` to block).
 
-    :param image: start every bundle from this photo's zero-shot fit (CLIP bundles)
+    :param image: start every page from this photo's zero-shot fit (CLIP bundles)
     :param allow_origins: pages of other origins that may use the sliders (``"*"``: any); by
         default only the server's own page may
     :param exact: show the bodies that measure the values (``None``: where the bundle's scorer
         measures meshes, e.g. ``measure``; ``False``: the mapper's bodies)
+    :param shared: one page that every tab shows and moves (the presenter's mode); by default
+        each tab has its own, at most ``max_clients`` at once, closed after ``idle_timeout``
+        seconds untouched
     :param torch_threads: torch's intra-op threads for this process; 1 is fastest for one
         slider's ``(1, K)`` forward pass (with 2+ threads on a busy machine an update can take
         20 ms instead of 1 ms). ``None`` leaves torch's setting alone.
@@ -824,11 +1168,10 @@ def serve(
         torch.set_num_threads(int(torch_threads))
     bundles = [load_bundle(p, model_path=model_path) for p in bundle_paths]
     app = SlidersApp(bundles, host=host, port=port, pose=pose, save_dir=save_dir, layout=layout,
-                     allow_origins=allow_origins, exact=exact)
+                     allow_origins=allow_origins, exact=exact, shared=shared, max_clients=max_clients,
+                     idle_timeout=idle_timeout)
     if image is not None:  # before the server starts, so an unreadable photo leaves no server behind
         from semantify.apps.image_to_shape import load_image
 
-        photo = load_image(image)
-        for session in app.sessions.values():
-            session.load_photo(photo)
+        app.start_from_photo(load_image(image))
     return app.start()

@@ -10,13 +10,18 @@ import typer
 
 from semantify.commands._options import ModelPathOpt, progress_bars
 from semantify.limits import (
+    DEFAULT_IDLE_TIMEOUT_S,
+    DEFAULT_MAX_CLIENTS,
+    MAX_IDLE_TIMEOUT_S,
     MAX_SEED,
     MAX_SHAPE_KEY_SAMPLES,
+    MAX_SLIDER_CLIENTS,
     MAX_STARTS,
     MAX_STEPS,
     MAX_SWEEP_SHAPES,
     MAX_SWEEP_STEPS,
     MAX_TARGETS,
+    MIN_IDLE_TIMEOUT_S,
 )
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -65,6 +70,18 @@ def sliders_command(
                                   help="After each move, show the body that measures the values (as export --exact), "
                                        "not the mapper's. Default: for bundles whose scorer measures meshes (measure).")
     ] = None,
+    shared: Annotated[
+        bool, typer.Option("--shared", help="One page for every browser tab (a presenter's): a move in one tab "
+                           "moves the body in all. Default: each tab has its own sliders and body.")
+    ] = False,
+    max_clients: Annotated[
+        int, typer.Option("--max-clients", min=1, max=MAX_SLIDER_CLIENTS,
+                          help="Browser tabs with sliders of their own at once; the next is told the server is full.")
+    ] = DEFAULT_MAX_CLIENTS,
+    idle_timeout: Annotated[
+        float, typer.Option("--idle-timeout", min=MIN_IDLE_TIMEOUT_S, max=MAX_IDLE_TIMEOUT_S,
+                            help="Seconds after which a tab's sliders, untouched, are closed and their memory freed.")
+    ] = DEFAULT_IDLE_TIMEOUT_S,
 ) -> None:
     """Open the web sliders: one slider per descriptor, the mesh updates as you move them."""
     from semantify.apps.sliders import check_port_free, serve
@@ -81,8 +98,10 @@ def sliders_command(
     with status(f"starting the sliders for {', '.join(map(str, bundles))} (building the model)", logged=False):
         app = serve(bundles, host=host, port=port, model_path=model_path, pose=pose, save_dir=save_dir,
                     layout="one at a time" if one_at_a_time else "side by side", image=image,
-                    allow_origins=allow_origin or (), exact=exact)
-    typer.echo(f"sliders for {', '.join(app.names)} at {app.url}  (Ctrl-C to stop)")
+                    allow_origins=allow_origin or (), exact=exact, shared=shared, max_clients=max_clients,
+                    idle_timeout=idle_timeout)
+    sessions = "one page for every tab" if shared else f"each tab its own sliders, up to {max_clients} at once"
+    typer.echo(f"sliders for {', '.join(app.names)} at {app.url}, {sessions}  (Ctrl-C to stop)")
     app.serve_forever()
 
 

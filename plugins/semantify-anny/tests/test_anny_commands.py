@@ -166,7 +166,7 @@ def test_sliders_both_tabs_on_anny(anny_bundle):
     from semantify.mapping.bundle import load_bundle
 
     bundle = load_bundle(anny_bundle)
-    app = SlidersApp([bundle], port=free_port()).start()
+    app = SlidersApp([bundle], port=free_port(), shared=True).start()
     try:
         name = app.names[0]
         session = app.sessions[name]
