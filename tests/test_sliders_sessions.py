@@ -281,7 +281,7 @@ def test_the_page_shows_range_ends_and_measures_in_the_units_precision(anny):
 
 def test_the_introduction_says_what_the_scorers_sliders_are(anny, toy, toy_app_bundle, tmp_path, viser_tabs):
     measures = intro_text(anny)  # the measure scorer's sliders have units
-    assert measures.startswith("each slider is a measurement of the body, in its unit (height in m, volume in m\u00b3")
+    assert measures.startswith("each slider is a measurement of the body in its unit (height in m, volume in m\u00b3")
     assert "word" not in measures
     words = intro_text(toy)  # no units: words
     assert words.startswith("each slider is a word") and "measurement" not in words

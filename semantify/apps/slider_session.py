@@ -107,11 +107,12 @@ def intro_text(bundle: Bundle) -> str:
     units = dict(getattr(bundle, "units", {}) or {})
     measured = [d for d in bundle.descriptors if units.get(d)]
     if measured:
-        listed = ", ".join(f"{d} in {pretty_unit(units[d])}" for d in measured[:3])
+        listed = ", ".join(f"{d} as a ratio" if units[d] == "ratio" else f"{d} in {pretty_unit(units[d])}"
+                           for d in measured[:3])
         more = ", ..." if len(measured) > 3 else ""
         words = len(measured) < len(bundle.descriptors)
-        return (f"{'the sliders with a unit are' if words else 'each slider is'} a measurement of the body, "
-                f"in its unit ({listed}{more}): set it and the body is made to measure that"
+        return (f"{'the sliders with a unit are' if words else 'each slider is'} a measurement of the body in "
+                f"its unit ({listed}{more}): set it and the body is made to measure that"
                 + ("; the others are words" if words else ""))
     seen = " as they are scored on pictures of it" if getattr(bundle, "needs_images", False) else ""
     return f"each slider is a word: move it to make the shape more or less so{seen}"

@@ -243,10 +243,37 @@ def unique_names(bundles: Sequence[Any]) -> list[str]:
     return names
 
 
-class _Controls:
-    """The viser handles of one bundle on one page."""
+class WaitedLock:
+    """A lock that counts the threads waiting for it, so that long work holding it (an exact
+    solve) can stop for them."""
 
     def __init__(self):
+        self.lock = threading.Lock()
+        self.waiting = 0  # threads waiting for the lock (a solve holding it stops for them)
+        self.waiting_lock = threading.Lock()
+
+    @contextlib.contextmanager
+    def held(self):
+        """The lock, for a caller that waits for it (a solve holding it stops soon)."""
+        with self.waiting_lock:
+            self.waiting += 1
+        try:
+            self.lock.acquire()
+        finally:
+            with self.waiting_lock:
+                self.waiting -= 1
+        try:
+            yield
+        finally:
+            self.lock.release()
+
+
+class _Controls(WaitedLock):
+    """The viser handles of one bundle on one page; its lock is held while the page's session
+    of that bundle changes (a move, a button, its exact solve)."""
+
+    def __init__(self):
+        super().__init__()
         self.folder = None
         self.mesh = None
         self.position: tuple[float, ...] | None = None  # where the mesh was last placed
@@ -259,29 +286,11 @@ class _Controls:
         self.reach_note = None  # the line that reports a value out of reach
         self.pending: str | None = None  # "values" or "raw": which sliders changed last
         self.moved: str | None = None  # the descriptor slider moved last
-        self.lock = threading.Lock()
-        self.waiting = 0  # threads waiting for the lock (a solve holding it stops for them)
-        self.waiting_lock = threading.Lock()
         self.last_update_ms: float | None = None
 
     def must_yield(self) -> bool:
         """Whether a solve holding the lock should stop: a move is pending or someone waits."""
         return self.pending is not None or self.waiting > 0
-
-    @contextlib.contextmanager
-    def held(self):
-        """The bundle's lock, for a caller that waits for it (a solve holding it stops soon)."""
-        with self.waiting_lock:
-            self.waiting += 1
-        try:
-            self.lock.acquire()
-        finally:
-            with self.waiting_lock:
-                self.waiting -= 1
-        try:
-            yield
-        finally:
-            self.lock.release()
 
 
 class Page:
@@ -370,6 +379,10 @@ class SlidersApp:
         self._save_lock = threading.Lock()  # two pages saving in the same second pick different names
         self._pages: dict[int | None, Page] = {}
         self._pages_changed = threading.Condition()  # guards _pages
+        #: held while a model computes (a page's body, a solve's scoring): one at a time in the
+        #: process, as with one page (Anny's skinning kernels are not safe to launch from two
+        #: threads at once); taken after a page's own lock, and a solve stops for whoever waits
+        self._compute = WaitedLock()
         if self.shared:
             self._pages[None] = Page(None, None, self._new_sessions(0), layout)
         self._offsets = self._placements()
@@ -380,6 +393,7 @@ class SlidersApp:
         self._stopping = False
         self._solver: threading.Thread | None = None
         self._reaper: threading.Thread | None = None
+        self._gone = 0  # tabs gone or pages closed since the last garbage collection
 
     # -- lifecycle -----------------------------------------------------------------------
     @property
@@ -417,9 +431,9 @@ class SlidersApp:
                 self._want_exact(page, name)
         else:
             server.on_client_connect(self._connected)
-            server.on_client_disconnect(self._disconnected)
-            self._reaper = threading.Thread(target=self._reap_loop, name="semantify-idle-sessions", daemon=True)
-            self._reaper.start()
+        server.on_client_disconnect(self._disconnected)
+        self._reaper = threading.Thread(target=self._reap_loop, name="semantify-idle-sessions", daemon=True)
+        self._reaper.start()
         return self
 
     def stop(self) -> None:
@@ -486,7 +500,8 @@ class SlidersApp:
         if full:
             self._refuse(client)
             return
-        page.sessions = self._new_sessions(client.client_id)
+        with self._compute.held():
+            page.sessions = self._new_sessions(client.client_id)
         page.controls = {n: _Controls() for n in page.sessions}
         page.shown = self.names[0]
         try:
@@ -514,6 +529,7 @@ class SlidersApp:
         """A tab went: its page is closed and its memory freed."""
         with self._pages_changed:
             page = self._pages.pop(client.client_id, None)
+            self._gone += 1
             self._pages_changed.notify_all()
         if page is not None:
             self._close(page)
@@ -544,6 +560,7 @@ class SlidersApp:
                     and now - p.last_active >= self.idle_timeout]
             for page in idle:
                 del self._pages[page.key]
+            self._gone += len(idle)
             self._pages_changed.notify_all()
         minutes = self.idle_timeout / 60
         shown = f"{minutes:g} minute{'s' if minutes != 1 else ''}" if minutes >= 1 else f"{self.idle_timeout:g} s"
@@ -552,15 +569,31 @@ class SlidersApp:
         return [page.key for page in idle]
 
     def _reap_loop(self) -> None:
+        """Every few seconds: close idle pages, and free what the tabs gone since left behind.
+
+        A page and a viser client are rings of references (handles and the callbacks that name
+        them), which only Python's full garbage collection frees; left to its own schedule, a
+        server that many tabs come and go from grows by about a megabyte a tab (Anny). One full
+        collection (about 0.1 s) runs when tabs have gone, at most once a period."""
+        import gc
+
         period = min(max(self.idle_timeout / 4, 0.05), 5.0)
+        collected = time.monotonic()
         while True:
             with self._pages_changed:
                 if not self._stopping:
-                    self._pages_changed.wait(period)
+                    self._pages_changed.wait(period)  # woken early by every tab that comes or goes
                 if self._stopping:
                     return
             try:
-                self.close_idle()
+                if not self.shared:
+                    self.close_idle()
+                if time.monotonic() - collected >= period:
+                    with self._pages_changed:
+                        gone, self._gone = self._gone, 0
+                    if gone:
+                        gc.collect()
+                        collected = time.monotonic()
             except Exception as exc:  # noqa: BLE001 - one line, the thread serves on
                 LOG.warning("sliders: closing idle sessions failed (%s)", exc)
 
@@ -897,10 +930,11 @@ class SlidersApp:
     def _apply(self, page: Page, name: str, source: str) -> None:
         s, c = page.sessions[name], page.controls[name]
         t0 = time.perf_counter()
-        if source == "values":
-            s.set_values({d: float(h.value) for d, h in c.sliders.items()}, moved=c.moved)
-        else:
-            s.set_coefficients([float(h.value) for h in c.raw], fit=True)
+        with self._compute.held():
+            if source == "values":
+                s.set_values({d: float(h.value) for d, h in c.sliders.items()}, moved=c.moved)
+            else:
+                s.set_coefficients([float(h.value) for h in c.raw], fit=True)
         self._push(page, name, sync="raw" if source == "values" else "values")
         c.last_update_ms = (time.perf_counter() - t0) * 1000
         self._want_exact(page, name)
@@ -943,19 +977,30 @@ class SlidersApp:
     def _solve(self, page: Page, name: str) -> None:
         """Solve the bundle's exact body under its lock, stopping for any move or button."""
         s, c = page.sessions[name], page.controls[name]
-        s.prepare_exact()  # the scorer is built outside the lock: seconds, the first time
+        with self._compute.held():
+            s.prepare_exact()  # the scorer is built outside the page's lock: seconds, the first time
         if s.exact_error is not None:  # the bundle's scorer cannot measure it: new pages need not try
             self._exact_off.setdefault(name, s.exact_error)
+
+        stopped: list[bool] = []
+
+        def must_stop() -> bool:  # a move or a button of this page, any page's model work, the app's end
+            if c.must_yield() or self._compute.waiting > 0 or self._stopping or page.closed:
+                stopped.append(True)
+            return bool(stopped)
+
         with c.lock:
             if page.closed:
                 return
             request = s.exact_request()
             found = None
-            if request is not None and not c.must_yield():  # else a move or a button came first
-                found = s.solve_exact(request, stop=lambda: c.must_yield() or self._stopping or page.closed)
-            if c.must_yield() or self._stopping or page.closed:
-                found = None  # stopped early: asked again once the sliders rest
-            if s.show_exact(found):
+            with self._compute.held():
+                if request is not None and not must_stop():  # else a move or a button came first
+                    found = s.solve_exact(request, stop=must_stop)
+                if stopped or c.must_yield() or self._stopping or page.closed:
+                    found = None  # stopped early, or this page moved on: asked again once the sliders rest
+                shown = s.show_exact(found)
+            if shown:
                 if s.generation == 1:  # the page's first body: the next page starts with it too
                     self._first_bodies.setdefault(name, found)
                 self._push(page, name, sync="raw")
@@ -1025,7 +1070,8 @@ class SlidersApp:
         c = page.controls[name]
         with c.held():
             try:
-                action()
+                with self._compute.held():
+                    action()
             except Exception as exc:  # noqa: BLE001 - shown in the page, the app keeps running
                 self._report(page, name, exc)
                 return False
