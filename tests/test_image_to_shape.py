@@ -131,6 +131,14 @@ def test_sliders_start_from_a_photo(clip_bundle, photo):
     np.testing.assert_allclose(session.vertices, fit.vertices, atol=1e-5)
 
 
+def test_the_sliders_page_says_a_clip_bundles_sliders_are_words_scored_on_pictures(clip_bundle):
+    from semantify.apps.slider_session import intro_text
+
+    assert clip_bundle.needs_images and not clip_bundle.units
+    assert intro_text(clip_bundle) == ("each slider is a word: move it to make the shape more or less so, "
+                                       "as the scorer sees it in pictures of the shape")
+
+
 def test_unreadable_upload_in_the_sliders_page_is_shown_and_the_app_keeps_running(clip_bundle, photo):
     import socket
 

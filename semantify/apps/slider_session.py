@@ -114,7 +114,7 @@ def intro_text(bundle: Bundle) -> str:
         return (f"{'the sliders with a unit are' if words else 'each slider is'} a measurement of the body in "
                 f"its unit ({listed}{more}): set it and the body is made to measure that"
                 + ("; the others are words" if words else ""))
-    seen = " as they are scored on pictures of it" if getattr(bundle, "needs_images", False) else ""
+    seen = ", as the scorer sees it in pictures of the shape" if getattr(bundle, "needs_images", False) else ""
     return f"each slider is a word: move it to make the shape more or less so{seen}"
 
 
