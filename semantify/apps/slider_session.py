@@ -15,6 +15,11 @@ Two more things follow every change of the values:
 - the exact body: the mapper's body comes at once; :meth:`SliderSession.make_exact` (the app
   runs it in the background) replaces it by the body :meth:`~semantify.mapping.bundle.Bundle.solve`
   finds, which *measures* the values, where the bundle's scorer measures meshes (``measure``).
+
+What the page writes is plain functions too, for the sliders app and the static page alike:
+values and ranges in the unit's precision (:func:`format_value`, :func:`range_text`), the
+introduction that says what the bundle's sliders are (:func:`intro_text`), and the translation
+that stands the body on the ground plane (:func:`ground_offset`).
 """
 
 from __future__ import annotations

@@ -515,6 +515,9 @@ class SlidersApp:
         with self._pages_changed:
             page.built = True
             self._pages_changed.notify_all()
+        if self.server is not None and client.client_id not in self.server.get_clients():
+            self._disconnected(client)  # it left while its page was built (its goodbye came first)
+            return
         for name in self.names:
             self._want_exact(page, name)
 
