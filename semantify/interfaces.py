@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -196,6 +197,13 @@ class MorphableModel(ABC):
                 t = torch.from_numpy(space.neutral_array())[None]
             tensors[name] = t.expand(batch, -1).contiguous()
         return self._vertices(tensors, pose)
+
+    def traceable(self) -> AbstractContextManager[None]:
+        """A context in which :meth:`_vertices` is plain torch operations that ``torch.export``
+        can trace (no custom kernels, no numpy), giving the same vertices: the static sliders page
+        (``semantify export --web``) is one ONNX graph traced inside it. Override it where the model
+        calls a kernel torch cannot trace; the default changes nothing."""
+        return nullcontext()
 
     def vertices_array(self, pose: Any = None, **spaces: Any) -> np.ndarray:
         """:meth:`vertices` as a ``(B, V, 3)`` float32 numpy array, computed without gradients.

@@ -125,8 +125,11 @@ def image_to_shape_command(
 
 def export_command(
     bundle: BundleArg,
-    out: Annotated[Path, typer.Option("--out", "-o", help="Mesh file: .obj, .ply or .glb (parameters go beside it as .json).",
-                                      show_default=False)],
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Mesh file: .obj, .ply or .glb (parameters go beside it as .json).",
+                                             show_default=False)] = None,
+    web: Annotated[Path | None, typer.Option("--web", help="Write the static sliders page into this folder instead: "
+                                             "open its index.html, or put the folder on any web host.",
+                                             show_default=False)] = None,
     set_: Annotated[list[str] | None, typer.Option("--set", help='Descriptor value, e.g. --set fat=30 --set "long legs"=25.')] = None,
     raw: Annotated[list[str] | None, typer.Option("--raw", help="Override one coefficient after the mapper, e.g. --raw shape0=1.2.")] = None,
     pose: Annotated[str | None, typer.Option(help="A named pose of the model (e.g. a-pose).")] = None,
@@ -144,11 +147,23 @@ def export_command(
                                         "(a few meshes scored by the bundle's scorer).")] = False,
 ) -> None:
     """Write the mesh the sliders show for some descriptor values, with its parameters JSON;
-    or, with --shape-keys, a GLB whose morph targets are the sliders."""
+    with --shape-keys, a GLB whose morph targets are the sliders; with --web, the static sliders
+    page (the bundle's exact bodies in the browser; approximate with --shape-keys)."""
     from semantify.apps.export import export_mesh, parse_assignments
     from semantify.errors import InputError
     from semantify.io.atomic import check_writable
 
+    if web is not None:
+        given = [name for name, value in (("--out", out), ("--set", set_), ("--raw", raw), ("--pose", pose),
+                                          ("--both-directions", both_directions), ("--exact", exact),
+                                          ("--extrapolate", extrapolate)) if value]
+        if given:
+            raise InputError(f"--web writes the whole sliders page; drop {', '.join(given)}")
+        check_writable(web, "--web", folder=True)
+        _export_web(_load(bundle, model_path), web, shape_keys, samples, seed, force)
+        return
+    if out is None:
+        raise InputError("say where to write: --out FILE (a mesh, or with --shape-keys a .glb) or --web FOLDER (the sliders page)")
     check_writable(out, "--out")  # before the model is built and the mesh computed
 
     if shape_keys:
@@ -165,6 +180,24 @@ def export_command(
     result = export_mesh(b, out, values=values, raw=raw_values, pose=pose, overwrite=force, extrapolate=extrapolate,
                          exact=exact)
     typer.echo(f"wrote {result.mesh_path} ({len(result.vertices)} vertices) and {result.parameters_path}")
+
+
+def _export_web(b: Bundle, folder: Path, shape_keys: bool, samples: int, seed: int, force: bool) -> None:
+    from semantify.apps.web_export import write_web_page
+
+    with progress_bars("fitting shape keys" if shape_keys else "making the page", transient=True) as progress:
+        page = write_web_page(b, folder, overwrite=force, shape_keys=shape_keys, samples=samples, seed=seed,
+                              progress=progress)
+    if shape_keys:
+        body = (f"approximate bodies: the shape keys are at most {page.check.max_error_m * 1000:.2f} mm from the "
+                "bundle's (the page says so)")
+    else:
+        body = (f"exact bodies: the page's graph is within {page.check.max_error_m * 1000:.4f} mm of the bundle's "
+                f"at {page.check.settings} slider settings")
+    parts = ", ".join(f"{name} {size / 1e6:.1f} MB" for name, size in sorted(page.files.items(), key=lambda kv: -kv[1])
+                      if size >= 100_000)
+    typer.echo(f"wrote {page.path}/ ({page.size / 1e6:.1f} MB: {parts}); {body}")
+    typer.echo(f"open {page.path / 'index.html'} in a browser, or serve the folder: python -m http.server -d {page.path}")
 
 
 def _export_shape_keys(b: Bundle, out: Path, both_directions: bool, samples: int, seed: int, force: bool) -> None:

@@ -33,6 +33,8 @@ KINDS: dict[str, tuple[str, str, tuple[str, ...], tuple[str, ...]]] = {
     "bundle": ("mapper.json", "semantify-bundle", ("mapper.safetensors",),
                ("selection.json", "training.png", "correlation.png", "clusters.png", "evaluation")),
     "evaluation": ("evaluation.json", "semantify-evaluation", (), ("coverage.png", "fidelity.png")),
+    "page": ("semantify-page.json", "semantify-web-page", ("index.html", "page.js", "data.js"),
+             ("model.js", "runtime.js", "THIRD-PARTY-NOTICES.txt")),
 }
 #: an entry of a semantify folder that is itself a semantify folder of this kind
 SUBFOLDERS = {"evaluation": "evaluation"}

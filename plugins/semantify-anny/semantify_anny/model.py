@@ -181,12 +181,43 @@ class AnnyModel(MorphableModel):
     def file_hash(self) -> str:
         return "anny-" + importlib.metadata.version("anny")
 
+    @contextlib.contextmanager
+    def traceable(self):
+        """Anny skins with NVIDIA Warp's kernel, which ``torch.export`` cannot trace: inside this
+        context :meth:`_vertices` computes the same bodies with Anny's own blend shapes, bones and
+        weights in plain torch (:meth:`_traced_vertices`)."""
+        self._tracing = True
+        try:
+            yield
+        finally:
+            self._tracing = False
+
+    def _traced_vertices(self, x):
+        """Anny's forward pass in its default pose, as matrix products: the blend shapes as one
+        ``(B, N) @ (N, V*3)`` product, the bones as Anny computes them, and linear blend skinning
+        with the weights made dense ``(V, J) @ (B, J, 12)`` (what Warp's kernel computes)."""
+        import torch
+
+        a = self._model
+        pose, phenotype, local, face = a.get_tensor_inputs(None, x, None, None)
+        coeffs = a._get_phenotype_blendshape_coefficients(phenotype, local, face)
+        n = a.blendshapes.shape[0]
+        rest = a.template_vertices + (coeffs @ a.blendshapes.reshape(n, -1)).reshape(-1, *a.template_vertices.shape)
+        bones, _ = a.get_bone_transforms(pose, a.get_rest_model(coeffs)["rest_bone_poses"])
+        count = bones.shape[1]
+        weights = torch.zeros(a.vertex_bone_weights.shape[0], count, dtype=rest.dtype)
+        weights.scatter_add_(1, a.vertex_bone_indices, a.vertex_bone_weights.to(rest.dtype))
+        blend = (weights @ bones[..., :3, :].reshape(bones.shape[0], count, 12)).reshape(bones.shape[0], -1, 3, 4)
+        return (blend[..., :3] * rest[..., None, :]).sum(-1) + blend[..., 3]
+
     def _vertices(self, coefficients, pose=None):
         import torch
 
         if pose is not None:
             raise InputError("model 'anny' takes no pose here; it is shown in Anny's default pose")
         x = coefficients["phenotype"]
+        if getattr(self, "_tracing", False):
+            return self._traced_vertices(x.to(torch.float32))
         outs = []
         grad = torch.is_grad_enabled() and x.requires_grad
         # Anny (through roma) caches tensors on its first call; made under inference_mode they
