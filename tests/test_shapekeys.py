@@ -4,12 +4,9 @@ independent glTF reader (pygltflib) and by three.js in a real browser."""
 from __future__ import annotations
 
 import base64
-import functools
-import http.server
 import io
 import json
 import shutil
-import threading
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +15,7 @@ import pytest
 from semantify.apps.shapekeys import LOW_SUFFIX, glb_bytes, up_rotation, write_shape_keys
 from semantify.errors import InputError
 from semantify.mapping.bundle import load_bundle
+from tests.fixtures.browser import serve_folder
 from tests.fixtures.cli import one_line_error, run_cli
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -293,18 +291,6 @@ window.pageReady = true;
 """
 
 
-def _serve(folder: Path):
-    """A local web server for ``folder`` (in a thread), as a user would serve a three.js page."""
-
-    class Quiet(http.server.SimpleHTTPRequestHandler):
-        def log_message(self, *args):
-            pass
-
-    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(Quiet, directory=str(folder)))
-    threading.Thread(target=server.serve_forever, daemon=True).start()
-    return server
-
-
 def _figure(data_url: str) -> tuple[np.ndarray, np.ndarray]:
     from PIL import Image
 
@@ -334,7 +320,7 @@ def test_threejs_loads_the_keys_and_a_weight_changes_the_picture(toy, toy_keys, 
     # the same meshes written without targets: the default, and the slider's top end
     (site / "default.glb").write_bytes(glb_bytes(toy.vertices(), faces, []))
     (site / "tall.glb").write_bytes(glb_bytes(toy.vertices({"tall": top}), faces, []))
-    server = _serve(site)
+    server = serve_folder(site)
     driver = chromium
     try:
         driver.set_script_timeout(60)
@@ -388,7 +374,7 @@ def test_threejs_shows_exported_anny_standing_on_the_ground_in_the_shape_keys_co
     tall = export_mesh(anny, site / "tall.glb", values={"height": tallest})
     height = float(np.ptp(tall.vertices @ np.array(anny.model.up)))
     shutil.copyfile(anny_keys.mesh_path, site / "keys.glb")
-    server = _serve(site)
+    server = serve_folder(site)
     try:
         chromium.set_script_timeout(60)
         chromium.get(f"http://127.0.0.1:{server.server_address[1]}/index.html")

@@ -174,10 +174,20 @@ def trace(bundle: Bundle) -> Any:
     except InputError:
         raise
     except Exception as exc:  # torch.export's many failure types: one line naming the model
-        reason = next((line.strip() for line in str(exc).splitlines() if line.strip()), type(exc).__name__)
-        raise InputError(f"model {name!r} cannot be traced into one ONNX graph ({reason[:200]}); "
+        raise InputError(f"model {name!r} cannot be traced into one ONNX graph ({_reason(exc)}); "
                          "`semantify export BUNDLE --web OUT --shape-keys` writes the approximate page") from None
     return program.model_proto
+
+
+def _reason(exc: Exception) -> str:
+    """torch.onnx's failure in one line: its exception summary's cause (``<class 'X'>: why``), else
+    its first line, without terminal colours."""
+    import re
+
+    lines = [re.sub(r"\x1b\[[0-9;]*m", "", line).strip() for line in str(exc).splitlines()]
+    causes = [line.split(">: ", 1)[1] for line in lines if line.startswith("<class '") and ">: " in line]
+    reason = (causes[0] if causes else next((line for line in lines if line), type(exc).__name__))
+    return reason[:200].rstrip(".")
 
 
 # --------------------------------------------------------------------------------------------
@@ -313,6 +323,10 @@ def graph_error(graph: bytes, settings: np.ndarray, reference: np.ndarray) -> tu
         start = time.perf_counter()
         got = session.run([OUTPUT], {INPUT: row[None]})[0][0]
         spent += time.perf_counter() - start
+        if got.shape != want.shape:  # a model whose vertex count changed with the values: traced wrong
+            raise InputError(f"the traced graph gives {got.shape[0]} vertices where the bundle's model gives "
+                             f"{want.shape[0]}; `semantify export BUNDLE --web OUT --shape-keys` writes the "
+                             "approximate page")
         worst = max(worst, float(np.abs(got.astype(np.float64) - want).max()))
     return worst, 1000.0 * spent / max(len(settings), 1)
 

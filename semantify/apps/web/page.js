@@ -355,7 +355,9 @@
   api.lowest = () => { let m = Infinity; for (let i = 1; i < shownPos.length; i += 3) m = Math.min(m, shownPos[i]); return m; };
   api.texts = () => ({
     title: panel.querySelector("h1").textContent, intro: panel.querySelector(".intro").textContent,
-    values: sliders.map((s) => s.shown.textContent), ends: Array.from(panel.querySelectorAll(".ends")).map((e) => e.textContent),
+    values: sliders.map((s) => s.shown.textContent),
+    ends: Array.from(panel.querySelectorAll(".ends")).map((e) => [e.firstChild.textContent, e.lastChild.textContent]),
+    reach: sliders.map((s) => s.reachText.textContent),
     notice: notice.textContent, facts: facts.textContent, status: status.textContent,
   });
 
