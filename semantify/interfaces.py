@@ -332,6 +332,13 @@ class Scorer(ABC):
         emb = self.embed_descriptors(list(descriptors), templates)
         return self.similarity(sample_embeddings, emb).mean(axis=1)
 
+    def mesh_scores(self, vertices: np.ndarray, faces: np.ndarray, descriptors: Sequence[str]) -> np.ndarray:
+        """``(B, K)`` scores of ``(B, V, 3)`` meshes for a scorer that reads meshes (``needs_images``
+        false): by default its :meth:`scores` of :meth:`embed_samples`. A scorer that can score
+        fewer things than it embeds (a few measures out of all) overrides it, with the same
+        scores; re-scoring a bundle's few sliders (consistency training, slider fidelity) calls it."""
+        return np.asarray(self.scores(self.embed_samples(vertices=vertices, faces=faces), list(descriptors)))
+
     @property
     def options(self) -> dict[str, Any]:
         """JSON-able constructor options that rebuild this scorer (model, weights id...)."""

@@ -158,7 +158,10 @@ class MeshScorer:
 
     def scores(self, coefficients: np.ndarray, descriptors: Sequence[str], templates: Sequence[str] = ()) -> np.ndarray:
         """``(B, K)`` scores of ``descriptors`` (with the prompt ``templates``, for a text scorer)."""
-        emb = self.embed(vertices=self.vertices(coefficients))
+        vertices = self.vertices(coefficients)
+        if not self.needs_images:  # a mesh scorer scores only what is asked (a few measures of many)
+            return np.asarray(self.scorer.mesh_scores(vertices, self.model.faces, list(descriptors)), np.float64)
+        emb = self.embed(vertices=vertices)
         return np.asarray(self.scorer.scores(emb, list(descriptors), list(templates) or None), np.float64)
 
     def rescore(self, descriptors: Sequence[str], templates: Sequence[str] = ()) -> Rescore:

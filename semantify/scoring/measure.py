@@ -175,23 +175,49 @@ def section_girths(
     p2 = (c0 + t[:, None] * (c1 - c0))[:, [0, 2]]
     order = np.argsort(labels, kind="stable")  # each loop's points in cut-edge order
     starts = np.flatnonzero(np.r_[True, labels[order][1:] != labels[order][:-1]])
+    stops = np.r_[starts[1:], n]
+    # A loop's hull encloses no more than its bounding box: per mesh, loops are tried largest box
+    # first, and once a box is smaller than the largest hull found no later loop can win. The
+    # girth is the same as trying every loop (the first of equal hulls, in cut-edge order, wins).
+    points = p2[order]
+    box = ((np.maximum.reduceat(points[:, 0], starts) - np.minimum.reduceat(points[:, 0], starts))
+           * (np.maximum.reduceat(points[:, 1], starts) - np.minimum.reduceat(points[:, 1], starts)))
+    loop_mesh = node_b[order[starts]]
     best = np.full(B, -1.0)
-    for start, stop in zip(starts, np.r_[starts[1:], n], strict=True):
-        if stop - start < 3:
+    first = np.full(B, np.iinfo(np.int64).max)
+    for i in np.lexsort((np.arange(len(starts)), -box, loop_mesh)):
+        start, stop, mesh = starts[i], stops[i], loop_mesh[i]
+        if stop - start < 3 or box[i] < best[mesh]:
             continue
-        rows = order[start:stop]
         try:
-            hull = ConvexHull(p2[rows])
+            hull = ConvexHull(points[start:stop])
         except QhullError:
             continue
-        mesh = node_b[rows[0]]
-        if hull.volume > best[mesh]:  # in 2-D, volume is the area and area the perimeter
-            best[mesh], out[mesh] = float(hull.volume), float(hull.area)
+        # in 2-D, volume is the area and area the perimeter
+        if hull.volume > best[mesh] or (hull.volume == best[mesh] and i < first[mesh]):
+            best[mesh], out[mesh], first[mesh] = float(hull.volume), float(hull.area), i
     return out
 
 
 #: meshes measured at once (see :func:`measure_meshes`)
 CHUNK = 32
+#: threads a batch of meshes is measured on when the machine's cores are free (numpy's array work
+#: releases the GIL: 256 Anny bodies took 1.09 s on two threads against 2.30 s on one, the same
+#: measures bit for bit, since each mesh's measures never depend on the others in its chunk)
+THREADS = 2
+
+
+def measure_threads(count: int) -> int:
+    """Threads for measuring ``count`` meshes: :data:`THREADS`, at most the cores this process may
+    use, one when the cores are taken by other work (:func:`semantify.nets.cores_taken`)."""
+    import os
+
+    from semantify.nets import cores_taken
+
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if count < 2 or cores < 2 or cores_taken():
+        return 1
+    return min(THREADS, cores, count)
 
 
 def measure_meshes(
@@ -205,14 +231,29 @@ def measure_meshes(
     """``(B, len(names))`` float32 measures of ``(B, V, 3)`` meshes (metres, m^2, m^3).
 
     Meshes are measured :data:`CHUNK` at a time: a large batch's per-face arrays leave the CPU's
-    caches (256 Anny bodies at once took 3.4x as long as in chunks of 32)."""
+    caches (256 Anny bodies at once took 3.4x as long as in chunks of 32); the chunks go to
+    :func:`measure_threads` threads."""
     v = np.asarray(vertices, np.float64)
     if v.ndim == 2:
         v = v[None]
     topology = topology if topology is not None else unique_edges(faces)
-    if v.shape[0] > CHUNK:
-        return np.concatenate([measure_meshes(v[i : i + CHUNK], faces, up, front, names, topology)
-                               for i in range(0, v.shape[0], CHUNK)])
+    threads = measure_threads(v.shape[0])
+    if v.shape[0] > CHUNK or threads > 1:
+        step = min(CHUNK, -(-v.shape[0] // threads))
+        parts = [v[i : i + step] for i in range(0, v.shape[0], step)]
+        if threads == 1:
+            return np.concatenate([_measure_chunk(part, faces, up, front, names, topology) for part in parts])
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(threads) as pool:
+            return np.concatenate(list(pool.map(
+                lambda part: _measure_chunk(part, faces, up, front, names, topology), parts)))
+    return _measure_chunk(v, faces, up, front, names, topology)
+
+
+def _measure_chunk(v: np.ndarray, faces: np.ndarray, up: Sequence[float], front: Sequence[float],
+                   names: Sequence[str], topology: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """:func:`measure_meshes` of at most :data:`CHUNK` meshes, on this thread."""
     frame = axes(up, front)
     coords = v @ frame.T  # (B, V, 3): right, up, front
     lo, hi = coords.min(1), coords.max(1)
@@ -306,6 +347,21 @@ class MeasureScorer(Scorer):
         if emb.shape[-1] != len(MEASURES):
             raise ScorerError(f"measure embeddings hold {len(MEASURES)} measures, got {emb.shape[-1]} columns")
         return ratio_scores(emb, names).mean(axis=1).astype(np.float32)
+
+    def mesh_scores(self, vertices, faces, descriptors) -> np.ndarray:
+        """``(B, K)`` measures and ratios of meshes, measuring only the base measures they need
+        (a bundle's three sliders need no girth): the same numbers as :meth:`scores` of
+        :meth:`embed_samples`, which measures everything."""
+        names = self._names(descriptors)
+        needed = {n for name in names for n in ((RATIOS[name][0], RATIOS[name][1]) if name in RATIOS else (name,))}
+        base = [n for n in MEASURES if n in needed]
+        self._set_faces(faces)
+        v = vertices.detach().cpu().numpy() if hasattr(vertices, "detach") else np.asarray(vertices)
+        measured = measure_meshes(v, self._faces, self.up, self.front, base, self._topology)
+        full = np.zeros((measured.shape[0], 1, len(MEASURES)), np.float32)
+        for k, n in enumerate(base):
+            full[:, 0, list(MEASURES).index(n)] = measured[:, k]
+        return self.scores(full, descriptors)
 
     @property
     def options(self) -> dict[str, Any]:
