@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -197,6 +198,13 @@ class MorphableModel(ABC):
             tensors[name] = t.expand(batch, -1).contiguous()
         return self._vertices(tensors, pose)
 
+    def traceable(self) -> AbstractContextManager[None]:
+        """A context in which :meth:`_vertices` is plain torch operations that ``torch.export``
+        can trace (no custom kernels, no numpy), giving the same vertices: the static sliders page
+        (``semantify export --web``) is one ONNX graph traced inside it. Override it where the model
+        calls a kernel torch cannot trace; the default changes nothing."""
+        return nullcontext()
+
     def vertices_array(self, pose: Any = None, **spaces: Any) -> np.ndarray:
         """:meth:`vertices` as a ``(B, V, 3)`` float32 numpy array, computed without gradients.
 
@@ -323,6 +331,13 @@ class Scorer(ABC):
         """``(B, K)`` scores averaged over views."""
         emb = self.embed_descriptors(list(descriptors), templates)
         return self.similarity(sample_embeddings, emb).mean(axis=1)
+
+    def mesh_scores(self, vertices: np.ndarray, faces: np.ndarray, descriptors: Sequence[str]) -> np.ndarray:
+        """``(B, K)`` scores of ``(B, V, 3)`` meshes for a scorer that reads meshes (``needs_images``
+        false): by default its :meth:`scores` of :meth:`embed_samples`. A scorer that can score
+        fewer things than it embeds (a few measures out of all) overrides it, with the same
+        scores; re-scoring a bundle's few sliders (consistency training, slider fidelity) calls it."""
+        return np.asarray(self.scores(self.embed_samples(vertices=vertices, faces=faces), list(descriptors)))
 
     @property
     def options(self) -> dict[str, Any]:
