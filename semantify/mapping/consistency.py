@@ -45,6 +45,9 @@ PRIOR = 0.01
 BOX_BATCH = 256
 #: rounds of scoring the mapper's meshes for real and learning the surrogate again
 ROUNDS = 4
+#: steps of a round's score-model refit after the first (it starts from the last round's: the
+#: data grew by a quarter; the first round's refit, from scratch, takes the full 800)
+REFIT_STEPS = 200
 #: slider settings whose meshes each round scores for real (at most; see :func:`round_size`)
 ROUND_SETTINGS = 256
 #: the fewest settings a round scores for real
@@ -238,7 +241,9 @@ def train_consistent(
         repeat = max(1, len(s) // (4 * len(predicted)))  # the new pairs weigh a quarter of the dataset
         seen_c += [predicted] * repeat
         seen_s += [measured] * repeat
-        surrogate = fit_surrogate(np.concatenate(seen_c), np.concatenate(seen_s), descriptors, seed=seed + round_)
+        warm = round_ > 1 and surrogate is not None and list(surrogate.descriptors) == list(descriptors)
+        surrogate = fit_surrogate(np.concatenate(seen_c), np.concatenate(seen_s), descriptors, seed=seed + round_,
+                                  start=surrogate if warm else None, **({"steps": REFIT_STEPS} if warm else {}))
         count = (epochs - first) // rounds + (1 if round_ <= (epochs - first) % rounds else 0)
         if count < 1:
             continue

@@ -125,10 +125,13 @@ def fit_surrogate(
     lr: float = 3e-3,
     holdout: float = 0.1,
     seed: int = 0,
+    start: Surrogate | None = None,
 ) -> Surrogate:
     """Fit the surrogate on ``(N, D)`` coefficients and ``(N, M)`` scores (full-batch Adam,
     seeded, cosine-decayed learning rate); ``holdout`` of the rows measure its error. Above
-    ``MAX_ROWS`` samples it learns from a seeded random ``MAX_ROWS`` of them."""
+    ``MAX_ROWS`` samples it learns from a seeded random ``MAX_ROWS`` of them. ``start``: a
+    surrogate of the same shape whose weights training starts from (a refit on data that grew a
+    little needs a fraction of the steps)."""
     import torch
 
     c = np.asarray(coefficients, np.float32)
@@ -142,6 +145,10 @@ def fit_surrogate(
     hold, train = order[:n_hold], order[n_hold:]
     torch.manual_seed(int(seed))
     net = build_surrogate(c.shape[1], s.shape[1], hidden)
+    if start is not None:
+        if (start.coefficient_dim, len(start.descriptors), tuple(start.hidden)) != (c.shape[1], s.shape[1], tuple(hidden)):
+            raise InputError("a surrogate starts only from one of the same shape")
+        net.net.load_state_dict(start.network.net.state_dict())
     c_std = c[train].std(0)
     s_std = s[train].std(0)
     net.c_mean.copy_(torch.from_numpy(c[train].mean(0)))
