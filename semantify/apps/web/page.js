@@ -55,9 +55,16 @@
       let near = [];
       for (let r = 0; r < R; r++) if (far[r] <= reach.tolerance) near.push(r);
       if (near.length < reach.minPoints) {
-        const order = Array.from({length: R}, (_, r) => r);
-        order.sort((a, b) => far[a] - far[b] || a - b);  // stable, as numpy's argsort(kind="stable")
-        near = order.slice(0, reach.minPoints);
+        // the minPoints nearest, ties to the lower index (numpy's argsort(kind="stable")[:n]),
+        // kept in a short sorted list rather than sorting every point on each move
+        near = [];
+        for (let r = 0; r < R; r++) {
+          if (near.length === reach.minPoints && far[r] >= far[near[near.length - 1]]) continue;
+          let at = near.length;
+          while (at > 0 && far[near[at - 1]] > far[r]) at--;
+          near.splice(at, 0, r);
+          if (near.length > reach.minPoints) near.pop();
+        }
       }
       let lo = Infinity, hi = -Infinity, sum = 0;
       for (const r of near) { const v = P[r * K + k]; lo = Math.min(lo, v); hi = Math.max(hi, v); sum += v; }
@@ -215,7 +222,9 @@
       const ux = p[b] - p[a], uy = p[b + 1] - p[a + 1], uz = p[b + 2] - p[a + 2];
       const vx = p[c] - p[a], vy = p[c + 1] - p[a + 1], vz = p[c + 2] - p[a + 2];
       const nx = uy * vz - uz * vy, ny = uz * vx - ux * vz, nz = ux * vy - uy * vx;
-      for (const i of [a, b, c]) { normals[i] += nx; normals[i + 1] += ny; normals[i + 2] += nz; }
+      normals[a] += nx; normals[a + 1] += ny; normals[a + 2] += nz;  // no array per face: no garbage per move
+      normals[b] += nx; normals[b + 1] += ny; normals[b + 2] += nz;
+      normals[c] += nx; normals[c + 1] += ny; normals[c + 2] += nz;
     }
   }
   function matrix(aspect) {
@@ -271,8 +280,11 @@
     computeNormals();
     state.shown = shownPos;
     if (gl) {
-      gl.bindBuffer(gl.ARRAY_BUFFER, posBuf); gl.bufferData(gl.ARRAY_BUFFER, shownPos, gl.DYNAMIC_DRAW);
-      gl.bindBuffer(gl.ARRAY_BUFFER, nrmBuf); gl.bufferData(gl.ARRAY_BUFFER, normals, gl.DYNAMIC_DRAW);
+      for (const [buffer, data] of [[posBuf, shownPos], [nrmBuf, normals]]) {
+        gl.bindBuffer(gl.ARRAY_BUFFER, buffer);
+        if (first) gl.bufferData(gl.ARRAY_BUFFER, data, gl.DYNAMIC_DRAW);
+        else gl.bufferSubData(gl.ARRAY_BUFFER, 0, data);  // the same size every move: no new buffer
+      }
       if (first) { camera.target = [0, height / 2, 0]; camera.dist = Math.max(height, 0.2) * 1.9; }
       draw();
       gl.finish();
