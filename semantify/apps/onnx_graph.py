@@ -9,8 +9,7 @@ coefficients -> vertices, traced by ``torch.export`` (``torch.onnx.export(dynamo
   for the same products in plain torch);
 - what torch cannot export to ONNX is given a traceable equivalent: ``searchsorted`` (Anny's
   phenotype interpolation) becomes a count of the breakpoints below the value, and the small
-  batched ``linalg.solve_ex`` (roma's rotation fitting) becomes Gaussian elimination with
-  partial pivoting, unrolled for its static size;
+  batched ``linalg.solve_ex`` (roma's rotation fitting) becomes :func:`solve_small`;
 - the web runtime runs fewer operators in float64 than onnxruntime's native build
   (:data:`WEB_FLOAT64_OPS`, measured on the vendored runtime): any other operator that gets float64
   inputs is wrapped in casts to float32 and back (only ``acos``/``cos`` in roma's closed-form
@@ -88,15 +87,48 @@ def _needs_web() -> tuple[Any, Any]:
 # --------------------------------------------------------------------------------------------
 # Tracing
 # --------------------------------------------------------------------------------------------
+#: systems this small are solved by cofactors (a handful of graph nodes), larger ones by elimination
+COFACTOR_MAX = 4
+
+
+def _cofactor_terms(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """For the adjugate of an ``n x n`` matrix: ``(n*n, (n-1)!, n-1)`` flat indices of the entries
+    whose products make each entry's cofactor, and the ``(n*n, (n-1)!)`` signs of those products."""
+    import itertools
+
+    index, sign = [], []
+    for i in range(n):  # adj[i, j] = (-1)^(i+j) det(A without row j and column i)
+        for j in range(n):
+            rows = [r for r in range(n) if r != j]
+            cols = [c for c in range(n) if c != i]
+            terms, signs = [], []
+            for perm in itertools.permutations(range(n - 1)):
+                inversions = sum(1 for x in range(len(perm)) for y in range(x + 1, len(perm)) if perm[x] > perm[y])
+                terms.append([rows[k] * n + cols[perm[k]] for k in range(n - 1)])
+                signs.append((-1.0) ** (i + j + inversions))
+            index.append(terms)
+            sign.append(signs)
+    return np.asarray(index, np.int64), np.asarray(sign, np.float64)
+
+
 def solve_small(a: Any, b: Any, *, left: bool = True, check_errors: bool = False, out: Any = None) -> tuple[Any, Any]:
-    """``torch.linalg.solve_ex`` for a batch of small systems ``(..., n, n) x = (..., n, k)``, as
-    Gaussian elimination with partial pivoting unrolled for the static ``n``: operations every
-    ONNX runtime has. Returns ``(x, info)`` with ``info`` zero, as ``solve_ex`` does."""
+    """``torch.linalg.solve_ex`` for a batch of small systems ``(..., n, n) x = (..., n, k)`` in
+    operations every ONNX runtime has: up to :data:`COFACTOR_MAX`, ``x = adj(A) b / det(A)`` with the
+    adjugate's products gathered at once (a few graph nodes for the whole batch: each node costs
+    the web runtime as much as a small product); above it, Gaussian elimination with partial
+    pivoting unrolled for the static ``n``. Returns ``(x, info)`` with ``info`` zero, as ``solve_ex``."""
     import torch
 
     if not left or out is not None:
         raise NotImplementedError("solve_small solves A x = B only")
     n = a.shape[-1]
+    if 1 < n <= COFACTOR_MAX:
+        index, sign = _cofactor_terms(n)
+        flat = a.reshape(*a.shape[:-2], n * n)
+        picked = flat[..., torch.from_numpy(index.reshape(-1))].reshape(*a.shape[:-2], n * n, *index.shape[1:])
+        adjugate = (picked.prod(-1) * torch.from_numpy(sign).to(a.dtype)).sum(-1).reshape(*a.shape[:-2], n, n)
+        det = (a[..., 0, :] * adjugate[..., :, 0]).sum(-1)
+        return (adjugate @ b) / det[..., None, None], torch.zeros(a.shape[:-2], dtype=torch.int32, device=a.device)
     m = torch.cat([a, b], dim=-1)
     rows = torch.arange(n, device=m.device).view(*([1] * (m.dim() - 2)), n, 1)
     for k in range(n):
