@@ -35,6 +35,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from semantify.data.settings import RECORDED_BEFORE_PRECISION
 from semantify.errors import DatasetError, InputError
 from semantify.interfaces import MorphableModel, Scorer, scaled_similarity
 from semantify.io.atomic import atomic_path, remove_stale_temps, write_json
@@ -60,6 +61,9 @@ _UNCHECKED = ("embedding_dim", "units")
 _DERIVED = ("coefficient_names", "embedding_views", "vocabulary", "camera", "capabilities")
 #: manifest keys newer than format 1: a manifest written before them resumes and merges as before
 _ADDED_LATER = ("capabilities",)
+#: values recorded later than format 1, by their path in the manifest: where a manifest lacks one
+#: that the other has, it reads as the value every run before it used (CLIP's precision: float32)
+_IMPLIED = {("scorer", "options", "precision"): RECORDED_BEFORE_PRECISION}
 
 #: the manifest keys that say how the samples were rendered (what re-scoring needs: views, image
 #: size, renderer, camera framing; see :mod:`semantify.data.rescore`)
@@ -415,19 +419,48 @@ def open_dataset(path: str | Path, model_path: str | Path | None = None) -> Data
 # Folders: same settings, or a new folder
 # --------------------------------------------------------------------------------------------
 def _settings_differ(old: dict[str, Any], new: dict[str, Any], ignore: Iterable[str] = ()) -> str | None:
-    """The first setting that differs, as ``"key: old vs new"``, or ``None``."""
+    """The first setting that differs, as ``"key: old there, new now"`` (a nested one by its
+    path, ``scorer.options.precision``), or ``None``. A value recorded later than a manifest was
+    written (:data:`_IMPLIED`) reads, where it is absent, as what every run before it used."""
     skip = set(_UNCHECKED) | set(ignore)
+    old, new = _implied(old, new), _implied(new, old)
     keys = list(new) + [k for k in old if k not in new]
     keys = [k for k in keys if k not in _DERIVED] + [k for k in keys if k in _DERIVED]  # causes first
     for key in keys:
         if key in skip or (key in _ADDED_LATER and (key not in old or key not in new)):
             continue
         if old.get(key) != new.get(key):
-            a, b = json.dumps(old.get(key)), json.dumps(new.get(key))
+            where, a, b = _first_difference(key, old.get(key), new.get(key))
+            a, b = json.dumps(a), json.dumps(b)
             if len(a) > 80 or len(b) > 80:
-                return f"{key} differs"
-            return f"{key}: {a} there, {b} now"
+                return f"{where} differs"
+            return f"{where}: {a} there, {b} now"
     return None
+
+
+def _implied(manifest: dict[str, Any], other: dict[str, Any]) -> dict[str, Any]:
+    """A copy of ``manifest`` with the :data:`_IMPLIED` values it lacks where ``other`` has them."""
+    out = json.loads(json.dumps(manifest))
+    for path, value in _IMPLIED.items():
+        mine, theirs = _at(out, path[:-1]), _at(other, path[:-1])
+        if isinstance(mine, dict) and isinstance(theirs, dict) and path[-1] in theirs:
+            mine.setdefault(path[-1], value)
+    return out
+
+
+def _at(data: Any, path: Sequence[str]) -> Any:
+    for key in path:
+        data = data.get(key) if isinstance(data, dict) else None
+    return data
+
+
+def _first_difference(where: str, a: Any, b: Any) -> tuple[str, Any, Any]:
+    """The path of the first key at which two JSON values differ, and the values there."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in list(b) + [k for k in a if k not in b]:
+            if a.get(k) != b.get(k):
+                return _first_difference(f"{where}.{k}", a.get(k), b.get(k))
+    return where, a, b
 
 
 def prepare_folder(out: Path, manifest: dict[str, Any]) -> dict[str, Any]:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Sequence
+from contextlib import closing
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -214,7 +215,7 @@ def _run(out, model, settings, views, picture_renderer, scorer, manifest, *, pro
     every file, so a run on a cluster leaves the same folder as a local one."""
     from semantify.data.engines.base import Job
     from semantify.data.engines.work import batch_threads
-    from semantify.render import model_cameras, save_png
+    from semantify.render import model_cameras
 
     space, seed, shard_size = manifest["space"], manifest["seed"], manifest["shard_size"]
     plan = shard_plan(manifest["samples"], shard_size, check_shard(manifest["shard"]))
@@ -235,22 +236,31 @@ def _run(out, model, settings, views, picture_renderer, scorer, manifest, *, pro
     job = Job(manifest=dict(manifest), settings=settings, renderer=picture_renderer.reference(),
               image_rows=None if settings.save_images else frozenset(sheet.indices if sheet.needed else ()))
 
-    for result in engine.run(job, todo, tally, parts=(model, picture_renderer, scorer)):
-        r = result.shard
-        if images_dir is not None:
-            for index, images in result.images.items():
-                for k, view in enumerate(views):
-                    save_png(images_dir / f"{index:06d}-{_safe(view.name)}.png", images[k])
-        if manifest.get("embedding_dim") is None:
-            manifest["embedding_dim"] = int(result.embeddings.shape[-1])
-            write_json_atomic(out / MANIFEST, manifest)
-        if sheet.needed and r == sheet.shard:
-            sheet.write(np.stack([result.images[i] for i in sheet.indices]))
-        write_npz_atomic(
-            out / shard_name(r.start // shard_size),
-            {"coefficients": result.coefficients, "embeddings": result.embeddings,
-             "indices": np.arange(r.start, r.stop, dtype=np.int64)},
-        )
+    with closing(engine.run(job, todo, tally, parts=(model, picture_renderer, scorer))) as results:
+        for result in results:
+            _write(out, result, manifest, views, sheet, images_dir, shard_size)
+
+
+def _write(out: Path, result, manifest: dict[str, Any], views, sheet: _ContactSheet, images_dir: Path | None,
+           shard_size: int) -> None:
+    """Write one computed shard (its saved images, the contact sheet, the manifest's embedding size)."""
+    from semantify.render import save_png
+
+    r = result.shard
+    if images_dir is not None:
+        for index, images in result.images.items():
+            for k, view in enumerate(views):
+                save_png(images_dir / f"{index:06d}-{_safe(view.name)}.png", images[k])
+    if manifest.get("embedding_dim") is None:
+        manifest["embedding_dim"] = int(result.embeddings.shape[-1])
+        write_json_atomic(out / MANIFEST, manifest)
+    if sheet.needed and r == sheet.shard:
+        sheet.write(np.stack([result.images[i] for i in sheet.indices]))
+    write_npz_atomic(
+        out / shard_name(r.start // shard_size),
+        {"coefficients": result.coefficients, "embeddings": result.embeddings,
+         "indices": np.arange(r.start, r.stop, dtype=np.int64)},
+    )
 
 
 def _safe(name: str) -> str:

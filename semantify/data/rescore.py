@@ -11,12 +11,20 @@ that reads images gets renders made as the dataset's: the same views, image size
 camera framing (the cameras are framed once on the model's neutral mesh). A dataset's manifest
 records these as its *facts* (``views``, ``size``, ``renderer``, ``camera``); a bundle keeps a
 copy of them (:meth:`semantify.mapping.bundle.Bundle.dataset_facts`).
+
+Many batches go through the path in two overlapped stages (:func:`overlapped`): this thread
+makes the vertices and renders of batch ``i + 1`` while a second thread embeds batch ``i``. Both
+stages release the GIL while they compute (torch's kernels, the GL driver), so two threads
+of one process are enough; every torch op of both runs on one torch thread, so the embeddings
+have the bits of a run that does one batch after the other.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
-from typing import Any
+import queue
+import threading
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -26,6 +34,13 @@ from semantify.render.camera import DEFAULT_MARGIN
 
 #: ``(B, D)`` coefficients -> ``(B, K)`` scores
 Rescore = Callable[[np.ndarray], np.ndarray]
+#: rendered batches waiting for the embedding stage besides the one it embeds: the renders run at
+#: most this many batches (plus the one being drawn) ahead of the embeddings
+OVERLAP_DEPTH = 1
+#: torch's intra-op threads of both overlapped stages (see :mod:`semantify.data.engines.work`)
+OVERLAP_THREADS = 1
+
+Item, Made, Done = TypeVar("Item"), TypeVar("Made"), TypeVar("Done")
 
 
 # --------------------------------------------------------------------------------------------
@@ -158,21 +173,126 @@ class MeshScorer:
 
     def scores(self, coefficients: np.ndarray, descriptors: Sequence[str], templates: Sequence[str] = ()) -> np.ndarray:
         """``(B, K)`` scores of ``descriptors`` (with the prompt ``templates``, for a text scorer)."""
-        emb = self.embed(vertices=self.vertices(coefficients))
-        return np.asarray(self.scorer.scores(emb, list(descriptors), list(templates) or None), np.float64)
+        return self.scores_of(self.embed(vertices=self.vertices(coefficients)), descriptors, templates)
 
-    def rescore(self, descriptors: Sequence[str], templates: Sequence[str] = ()) -> Rescore:
+    def scores_of(self, embeddings: np.ndarray, descriptors: Sequence[str], templates: Sequence[str] = ()) -> np.ndarray:
+        """``(B, K)`` scores of ``descriptors`` from the samples' ``embeddings``."""
+        return np.asarray(self.scorer.scores(embeddings, list(descriptors), list(templates) or None), np.float64)
+
+    def rescore(self, descriptors: Sequence[str], templates: Sequence[str] = ()) -> MeshRescore:
         """``scores`` as a function of the coefficients alone."""
-        words, prompts = list(descriptors), list(templates)
-        return lambda coefficients: self.scores(coefficients, words, prompts)
+        return MeshRescore(self, tuple(descriptors), tuple(templates))
+
+
+class MeshRescore:
+    """:meth:`MeshScorer.scores` of fixed descriptors, called with coefficients alone (a
+    :data:`Rescore`); :func:`rescore_in_chunks` overlaps its rendering and embedding."""
+
+    def __init__(self, mesh: MeshScorer, descriptors: tuple[str, ...], templates: tuple[str, ...]):
+        self.mesh, self.descriptors, self.templates = mesh, descriptors, templates
+
+    def __call__(self, coefficients: np.ndarray) -> np.ndarray:
+        return self.mesh.scores(coefficients, self.descriptors, self.templates)
+
+    def render(self, coefficients: np.ndarray) -> np.ndarray:
+        return self.mesh.render(self.mesh.vertices(coefficients))
+
+    def score_images(self, images: np.ndarray) -> np.ndarray:
+        return self.mesh.scores_of(self.mesh.embed(images=images), self.descriptors, self.templates)
 
 
 def rescore_in_chunks(rescore: Rescore, coefficients: np.ndarray, progress: Progress | None = None,
                       chunk: int = 64) -> np.ndarray:
-    """``rescore`` over many coefficients, ``chunk`` at a time (bounded memory), with progress."""
-    out = []
-    for start in range(0, len(coefficients), chunk):
-        out.append(np.asarray(rescore(coefficients[start:start + chunk]), np.float64))
+    """``rescore`` over many coefficients, ``chunk`` at a time (bounded memory), with progress.
+    A :class:`MeshRescore` of a scorer that reads images renders the next chunk while this one
+    is embedded (:func:`overlapped`)."""
+    chunks = [coefficients[start:start + chunk] for start in range(0, len(coefficients), chunk)]
+    if isinstance(rescore, MeshRescore) and rescore.mesh.needs_images:
+        done = (scores for _, scores in overlapped(chunks, rescore.render, rescore.score_images))
+    else:
+        done = (rescore(c) for c in chunks)
+    out, count = [], 0
+    for scores in done:
+        out.append(np.asarray(scores, np.float64))
+        count += len(out[-1])
         if progress is not None:
-            progress(min(start + chunk, len(coefficients)), len(coefficients))
+            progress(count, len(coefficients))
     return np.concatenate(out) if out else np.zeros((0, 0))
+
+
+# --------------------------------------------------------------------------------------------
+# Two stages overlapped: render here, embed in a second thread
+# --------------------------------------------------------------------------------------------
+_STOP = object()
+
+
+def overlapped(items: Iterable[Item], first: Callable[[Item], Made], second: Callable[[Made], Done], *,
+               depth: int = OVERLAP_DEPTH, threads: int = OVERLAP_THREADS) -> Iterator[tuple[Item, Done]]:
+    """``(item, second(first(item)))`` for every item, in order, with ``first`` of the next items
+    computed in this thread while ``second`` works on an earlier one in a worker thread. At most
+    ``depth`` results of ``first`` wait for ``second`` (a bounded queue), so memory does not grow
+    with the items.
+
+    Every torch op of both stages runs on ``threads`` torch threads: the count is set once, here,
+    before the worker starts, and put back after it has stopped (torch's setting is the
+    process's, so the stages could not each set their own), and a ``with torch_threads(...)``
+    block inside either stage finds it already set.
+
+    A stage's error is raised here, after the results of the items before it (as one stage after
+    the other would have delivered them). Closing the iterator early (``break``, an error in the
+    code using the results) stops the worker after the item it is on; use it in a ``with
+    contextlib.closing(...)`` block so that happens at once.
+    """
+    from semantify.nets import torch_threads
+
+    todo: queue.Queue = queue.Queue(maxsize=max(1, int(depth)))
+    done: queue.Queue = queue.Queue()
+    failed = threading.Event()
+
+    def work() -> None:
+        while (job := todo.get()) is not _STOP:
+            if failed.is_set():  # after an error: the queue is emptied, nothing more computed
+                continue
+            item, made = job
+            try:
+                done.put((item, second(made), None))
+            except BaseException as exc:  # noqa: BLE001 - raised again in the caller's thread
+                failed.set()
+                done.put((item, None, exc))
+
+    def result(entry: tuple[Item, Any, BaseException | None]) -> tuple[Item, Done]:
+        item, value, exc = entry
+        if exc is not None:
+            raise exc
+        return item, value
+
+    with torch_threads(threads):
+        worker = threading.Thread(target=work, name="semantify-embed", daemon=True)
+        worker.start()
+        waiting, error = 0, None
+        try:
+            for item in items:
+                while waiting and not done.empty():
+                    waiting -= 1
+                    yield result(done.get())
+                try:
+                    made = first(item)
+                except Exception as exc:  # noqa: BLE001 - the earlier items' results first
+                    error = exc
+                    break
+                todo.put((item, made))  # waits while `depth` renders wait for the worker
+                waiting += 1
+            while waiting:
+                waiting -= 1
+                yield result(done.get())
+            if error is not None:
+                raise error
+        finally:
+            failed.set()
+            while True:  # what is still queued is dropped; then the worker stops
+                try:
+                    todo.get_nowait()
+                except queue.Empty:
+                    break
+            todo.put(_STOP)
+            worker.join()

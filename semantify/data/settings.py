@@ -31,7 +31,7 @@ from semantify.limits import (
     check_seed,
 )
 from semantify.render.camera import check_view_count
-from semantify.scoring import DEFAULT_SCORER
+from semantify.scoring import DEFAULT_SCORER, PRECISION_CHOICES
 
 DEFAULT_SHARD_SIZE = 250
 DEFAULT_BATCH_SIZE = 32
@@ -40,7 +40,10 @@ ENGINES = ("local", "ray")
 #: the help panels the command line groups the options in
 PANEL_MODEL, PANEL_DATA, PANEL_SCORER, PANEL_ENGINE = "Model", "Dataset", "Scorer", "Engine"
 #: the settings that go to a scorer that takes them, under the option names it registers
-SCORER_OPTIONS = {"clip_model": "model", "clip_weights": "weights", "device": "device", "quick_gelu": "quick_gelu"}
+SCORER_OPTIONS = {"clip_model": "model", "clip_weights": "weights", "device": "device", "quick_gelu": "quick_gelu",
+                  "precision": "precision"}
+#: the precision of a dataset whose manifest records none (every one made before it was recorded)
+RECORDED_BEFORE_PRECISION = "float32"
 
 
 @dataclass(frozen=True)
@@ -110,6 +113,7 @@ class GenerationSettings:
     clip_weights: str | None = field(default=None, metadata=_flag("--clip-weights", help="Pretrained tag (default openai; downloaded once by open_clip), a local weights file or a Hugging Face snapshot folder (check it with `semantify clip check`).", panel=PANEL_SCORER))
     quick_gelu: bool | None = field(default=None, metadata=_flag("--quick-gelu/--no-quick-gelu", help="Activation the CLIP weights were trained with (QuickGELU for OpenAI's). Default: read from the weights (tag, open_clip_config.json, cache folder, file name); refused when nothing says.", panel=PANEL_SCORER))
     device: str | None = field(default=None, metadata=_flag("--device", help="Torch device for CLIP (default: cuda if available, else cpu).", panel=PANEL_SCORER))
+    precision: str = field(default="auto", metadata=_flag("--precision", help="What CLIP computes in: auto (bfloat16 on a CUDA device that has it, else float16 on CUDA; float32 on a CPU), float32, bfloat16 or float16. Recorded in the manifest: it changes the embeddings.", panel=PANEL_SCORER))
     size: int = field(default=224, metadata=_flag("--size", help="Render size in pixels (square).", panel=PANEL_DATA, min=16, max=MAX_IMAGE_SIZE))
     seed: int = field(default=0, metadata=_flag("--seed", help="Sample i depends only on (seed, i).", panel=PANEL_DATA, min=0, max=MAX_SEED))
     shard: tuple[int, int] | None = field(default=None, metadata=_flag("--shard", help="Make part I of N (0-based, e.g. 0/4); join the parts with `semantify merge`.", panel=PANEL_DATA, type=str | None, parse=parse_shard))
@@ -146,6 +150,10 @@ class GenerationSettings:
         if engine not in ENGINES:
             raise InputError(f"--engine {self.engine!r}: choose one of {', '.join(ENGINES)}")
         fix(self, "engine", engine)
+        precision = str(self.precision or "auto").strip().lower()
+        if precision not in PRECISION_CHOICES:
+            raise InputError(f"--precision {self.precision!r}: choose one of {', '.join(PRECISION_CHOICES)}")
+        fix(self, "precision", precision)
         if not 0 <= self.gpus_per_scorer <= MAX_GPUS:  # NaN too
             raise InputError(f"--gpus-per-scorer {self.gpus_per_scorer:g}: give 0 to {MAX_GPUS} GPUs (fractions share a GPU)")
 
@@ -185,7 +193,7 @@ class GenerationSettings:
         (batch size, engine, device, where the model's files are) is not recorded: the defaults,
         or ``changes``."""
         model, scorer = manifest["model"], manifest["scorer"]
-        options = dict(scorer.get("options") or {})
+        options = {"precision": RECORDED_BEFORE_PRECISION, **(scorer.get("options") or {})}
         views = [{k: v[k] for k in ("name", "azimuth", "elevation")} for v in manifest.get("views") or ()]
         recorded = {
             "model": model["name"], "model_options": dict(model.get("options") or {}), "space": manifest["space"],

@@ -25,6 +25,6 @@ def measure(**options):
 @hookimpl
 def register_scorers(register):
     register("clip", clip, summary="open_clip: logit scale x cosine of render and text embeddings",
-             needs_images=True, options=("model", "weights", "device", "quick_gelu", "batch_size"))
+             needs_images=True, options=("model", "weights", "device", "quick_gelu", "batch_size", "precision"))
     register("measure", measure, summary="mesh measurements in metres (height, girths, volume...); offline",
              needs_images=False, options=())

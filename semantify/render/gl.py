@@ -2,7 +2,10 @@
 
 The GL platform is ``PYOPENGL_PLATFORM`` when it is set; otherwise EGL is tried first (GPU or
 Mesa's software EGL) and OSMesa second, each probed in a short subprocess because PyOpenGL fixes
-its platform at first import. One :class:`pyrender.OffscreenRenderer` (one GL context) and one
+its platform at first import. On EGL the context is made on a GPU when the machine has one
+(:func:`gpu_egl_device`: an NVIDIA device, the CUDA device torch uses, else the first device
+that is not Mesa's software one), unless ``EGL_DEVICE_ID`` says which; :attr:`PyrenderRenderer.device`
+is what the context draws with (``GL_RENDERER``, e.g. ``llvmpipe (LLVM 15.0.6, 256 bits)``). One :class:`pyrender.OffscreenRenderer` (one GL context) and one
 scene (camera, lights) serve the whole run; per sample only the mesh node is swapped. Only the
 offscreen renderer is used (pyrender's viewer needs a display).
 
@@ -32,6 +35,9 @@ _PROBE = (
     "s.add(pyrender.PerspectiveCamera(yfov=0.5)); r.render(s); r.delete()"
 )
 _chosen_platform: str | None = None
+#: EGL device extensions: an NVIDIA GPU (with its CUDA device number), Mesa's software device
+EGL_NV_CUDA, EGL_MESA_SOFTWARE = "EGL_NV_device_cuda", "EGL_MESA_device_software"
+_EGL_EXTENSIONS, _EGL_CUDA_DEVICE_NV = 0x3055, 0x323A
 #: pyrender light intensity per unit of the shared Lambert weights (matched to `soft` by eye and mean)
 LIGHT_SCALE = 1.3
 
@@ -73,6 +79,62 @@ def choose_platform() -> str:
         "(Debian: apt-get install libegl1 libgl1-mesa-dri, or libosmesa6 with PyOpenGL>=3.1.4), set "
         "PYOPENGL_PLATFORM=egl|osmesa, or use --renderer soft"
     )
+
+
+def gpu_egl_device(devices: Sequence[tuple[str, int | None]], cuda_device: int = 0) -> int | None:
+    """Which EGL device pyrender should draw on, given each device's ``(extensions, CUDA device
+    number or None)``: the NVIDIA device of ``cuda_device`` (the one torch uses), else the first
+    NVIDIA device, else the first that is not Mesa's software device; ``None`` when there is no
+    GPU (pyrender's default, device 0, is then used)."""
+    nvidia = [i for i, (ext, _) in enumerate(devices) if EGL_NV_CUDA in ext.split()]
+    same = [i for i in nvidia if devices[i][1] == cuda_device]
+    if same or nvidia:
+        return (same or nvidia)[0]
+    hardware = [i for i, (ext, _) in enumerate(devices) if EGL_MESA_SOFTWARE not in ext.split()]
+    return hardware[0] if hardware and len(hardware) < len(devices) else None
+
+
+def egl_devices() -> list[tuple[str, int | None]]:
+    """The EGL devices of this machine as :func:`gpu_egl_device` takes them (call on EGL only)."""
+    import ctypes
+
+    from pyrender.platforms import egl
+
+    out: list[tuple[str, int | None]] = []
+    for device in egl.query_devices():
+        raw = getattr(device, "_display", None)
+        text = egl._eglQueryDeviceStringEXT(raw, _EGL_EXTENSIONS) if raw is not None else None
+        ext = text.decode("ascii", "replace") if text else ""
+        cuda = None
+        if EGL_NV_CUDA in ext.split():
+            query = egl._get_egl_func("eglQueryDeviceAttribEXT", egl.egl.EGLBoolean, egl._EGLDeviceEXT,
+                                      egl.egl.EGLint, ctypes.POINTER(ctypes.c_long))
+            value = ctypes.c_long(-1)
+            if query is not None and query(raw, _EGL_CUDA_DEVICE_NV, ctypes.byref(value)):
+                cuda = int(value.value)
+        out.append((ext, cuda))
+    return out
+
+
+def _choose_egl_device() -> None:
+    """Point pyrender at the GPU's EGL device (``EGL_DEVICE_ID``, which pyrender reads) unless it is set."""
+    if os.environ.get("EGL_DEVICE_ID", "").strip():
+        return
+    try:
+        index = gpu_egl_device(egl_devices(), _torch_cuda_device())
+    except Exception:  # noqa: BLE001 - no device query extension: pyrender's default device
+        return
+    if index is not None:
+        os.environ["EGL_DEVICE_ID"] = str(index)
+
+
+def _torch_cuda_device() -> int:
+    """The CUDA device torch uses, when torch is loaded and has one (else 0)."""
+    torch = sys.modules.get("torch")
+    try:
+        return int(torch.cuda.current_device()) if torch is not None and torch.cuda.is_available() else 0
+    except Exception:  # noqa: BLE001
+        return 0
 
 
 def preload_triton() -> None:
@@ -125,6 +187,8 @@ class PyrenderRenderer(Renderer):
         self._scene = None
         self._camera_node = None
         self._size = None
+        #: what the GL context draws with (``GL_RENDERER``), once it has started
+        self.device = ""
 
     @property
     def options(self) -> dict[str, Any]:
@@ -139,8 +203,14 @@ class PyrenderRenderer(Renderer):
         except Exception as exc:  # noqa: BLE001 - ImportError, or PyOpenGL failing to load a platform
             raise RendererError(f"pyrender cannot start ({exc}); install EGL/OSMesa or use --renderer soft") from None
         if self._renderer is None:
+            if self.platform == "egl":
+                _choose_egl_device()
             try:
                 self._renderer = pyrender.OffscreenRenderer(size, size)
+                from OpenGL.GL import GL_RENDERER, glGetString
+
+                name = glGetString(GL_RENDERER)
+                self.device = name.decode("ascii", "replace") if isinstance(name, bytes) else str(name or "")
             except Exception as exc:  # noqa: BLE001
                 raise RendererError(
                     f"no OpenGL context on platform {self.platform or 'default'!r} ({exc}); "

@@ -16,6 +16,14 @@
   the model's input size (the usual case) that is a per-channel normalisation, done batched.
 - Descriptors: the bare word by default (as the paper), or templates such as
   ``"a photo of a {} person"``, whose normalised text embeddings are averaged (an ensemble).
+- ``precision``: what the towers compute in: ``float32`` (the default of the object), or
+  ``bfloat16``/``float16`` under torch's autocast (the weights stay float32); ``auto`` picks
+  with :func:`choose_precision` (bfloat16 on a CUDA device that has it, else float16 on CUDA,
+  float32 on a CPU). The choice changes the embeddings' bits, so it is one of the scorer's
+  options: a dataset's manifest records it and its scorer is rebuilt with it.
+- On a CUDA device the images travel as uint8 through a pinned host buffer and are normalised
+  on the device, and the images per forward pass are chosen from the device's free memory
+  (:func:`encode_batch_size`).
 
 Offline and not cached, one :class:`~semantify.errors.ScorerError` names the file to copy,
 where open_clip caches it on a connected machine, and how to pass it.
@@ -47,6 +55,76 @@ DEFAULT_MODEL = "ViT-B-32"
 #: texts encoded on one torch thread (a few words: thread start-up and waiting cost more than the work)
 SMALL_TEXT_BATCH = 32
 DEFAULT_WEIGHTS = "openai"
+#: what the towers can compute in (``auto`` chooses one of them for the device)
+PRECISIONS = ("float32", "bfloat16", "float16")
+AUTO = "auto"
+#: the share of a CUDA device's free memory the image batches may take (the rest: other work,
+#: the allocator's rounding, an estimate that is short)
+MEMORY_SHARE = 0.5
+#: the most images in one forward pass on a GPU (more gains nothing measurable and holds memory)
+MAX_ENCODE_BATCH = 1024
+
+
+# --------------------------------------------------------------------------------------------
+# The device: precision and batch size (pure functions of what the device says, tested on CPU)
+# --------------------------------------------------------------------------------------------
+def choose_precision(requested: str | None, device: str, bfloat16: bool = False) -> str:
+    """The precision the towers compute in on ``device`` (``"cpu"``, ``"cuda"``, ``"cuda:1"``).
+
+    ``requested`` ``auto`` (or None): bfloat16 on a CUDA device that supports it (``bfloat16``:
+    what ``torch.cuda.is_bf16_supported()`` says of it), float16 on another CUDA device, float32
+    anywhere else, so a CPU computes what it always did. A named precision is used as it is, on
+    any device (torch's CPU autocast does both half types; bfloat16 is fast on CPUs with AMX).
+    """
+    choice = AUTO if requested is None else str(requested).strip().lower()
+    if choice == AUTO:
+        if str(device).split(":")[0] == "cuda":
+            return "bfloat16" if bfloat16 else "float16"
+        return "float32"
+    if choice not in PRECISIONS:
+        raise ScorerError(f"CLIP precision {requested!r}: choose auto or one of {', '.join(PRECISIONS)}")
+    return choice
+
+
+def device_has_bfloat16(device: str) -> bool:
+    """Whether ``device`` is a CUDA device that computes in bfloat16 (compute capability 8 or more)."""
+    import torch
+
+    if str(device).split(":")[0] != "cuda" or not torch.cuda.is_available():
+        return False
+    with torch.cuda.device(torch.device(device)):
+        return bool(torch.cuda.is_bf16_supported())
+
+
+def image_bytes(vision_cfg: dict[str, Any], precision: str) -> int:
+    """An upper estimate of the device memory one image takes in a forward pass of the image
+    tower described by open_clip's ``vision_cfg`` (no gradients: one block's activations live
+    at a time). A vision transformer of ``T`` tokens, width ``W`` and ``H`` heads holds about
+    ``14 T W`` values (its input, the normalised input, q, k and v, the attention output, the MLP's
+    4W hidden values before and after the activation) and ``2 H T^2`` attention weights, in the
+    precision's bytes, plus the float32 input image; other towers (ResNets) are counted as 64
+    float32 copies of the input. Doubled for what the estimate leaves out."""
+    size = vision_cfg.get("image_size", 224)
+    side = int(size[0] if isinstance(size, (list, tuple)) else size)
+    picture = 3 * side * side * 4
+    layers, width = vision_cfg.get("layers"), vision_cfg.get("width")
+    patch = vision_cfg.get("patch_size")
+    if not isinstance(layers, int) or not isinstance(width, int) or not isinstance(patch, int):
+        return 2 * 64 * picture
+    tokens = (side // patch) ** 2 + 1
+    heads = max(1, width // int(vision_cfg.get("head_width", 64)))
+    values = 14 * tokens * width + 2 * heads * tokens * tokens
+    return 2 * (values * (4 if precision == "float32" else 2) + picture)
+
+
+def encode_batch_size(free_bytes: int, per_image: int, share: float = MEMORY_SHARE, most: int = MAX_ENCODE_BATCH) -> int:
+    """Images per forward pass on a GPU: the largest power of two whose images take at most
+    ``share`` of the ``free_bytes`` (``torch.cuda.mem_get_info``), from 1 to ``most``."""
+    fits = int(max(0, free_bytes) * share) // max(1, int(per_image))
+    batch = 1
+    while batch * 2 <= min(fits, most):
+        batch *= 2
+    return batch
 
 
 def _online(host: str = "huggingface.co", port: int = 443, timeout: float = 3.0) -> bool:
@@ -168,13 +246,19 @@ class ClipScorer(Scorer):
         device: str | None = None,
         quick_gelu: bool | None = None,
         batch_size: int = 64,
+        precision: str = "float32",
     ):
         import torch
 
         self.model_arg = _absolute_if_file(str(model))  # a dataset made here must work from another folder
         self.weights_arg = _absolute_if_file(str(weights))
         self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+        #: what the towers compute in (``auto`` resolved for the device): one of :data:`PRECISIONS`
+        self.precision = choose_precision(precision, self.device, device_has_bfloat16(self.device))
         self.batch_size = int(batch_size)
+        self._cuda = torch.device(self.device).type == "cuda"
+        self._host: Any = None  # the pinned uint8 buffer images go to a CUDA device through
+        self._gpu_batch: int | None = None
         #: messages about a doubtful pairing (also issued with :func:`warnings.warn`)
         self.warnings: list[str] = []
         #: the local checkpoint (None while open_clip downloads a tag)
@@ -328,20 +412,70 @@ class ClipScorer(Scorer):
 
         images = np.asarray(images)
         if images.shape[1:3] == self.image_size:  # open_clip's resize and crop are identities here
-            x = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float().div_(255.0)
-            return (x - self._mean) / self._std
+            return self._normalise(torch.from_numpy(np.ascontiguousarray(images)))
         from PIL import Image
 
         return torch.stack([self._preprocess(Image.fromarray(img)) for img in images])
+
+    def autocast(self):
+        """A ``with`` block computing in :attr:`precision` (torch's autocast; nothing for float32).
+        Autocast is per thread, so it is entered where the towers run."""
+        import torch
+
+        if self.precision == "float32":
+            return contextlib.nullcontext()
+        return torch.autocast(torch.device(self.device).type, dtype=getattr(torch, self.precision))
+
+    def images_per_pass(self) -> int:
+        """Images per forward pass: :attr:`batch_size` on a CPU; on a CUDA device what its free
+        memory holds (:func:`encode_batch_size`, measured once, after the model is on it)."""
+        if not self._cuda:
+            return self.batch_size
+        if self._gpu_batch is None:
+            import open_clip
+            import torch
+
+            free, _ = torch.cuda.mem_get_info(torch.device(self.device))
+            vision = (open_clip.get_model_config(self.model_name) or {}).get("vision_cfg") or {}
+            self._gpu_batch = encode_batch_size(free, image_bytes(vision, self.precision))
+        return self._gpu_batch
+
+    def to_device(self, images: np.ndarray, pinned: bool | None = None):
+        """``(N, H, W, 3)`` uint8 images at the model's input size -> the normalised ``(N, 3, H, W)``
+        float32 tensor on the device, computed there: the uint8 pixels (a quarter of the float
+        bytes) are copied into a reused pinned host buffer (``pinned``: by default on CUDA) and
+        sent without blocking. The buffer is written again only after the pass that read it has
+        returned its embeddings to the host, which waits for the copy."""
+        import torch
+
+        pinned = self._cuda if pinned is None else pinned
+        pixels = torch.from_numpy(np.ascontiguousarray(images))
+        if pinned:
+            if self._host is None or self._host.numel() < pixels.numel():
+                self._host = torch.empty(pixels.numel(), dtype=torch.uint8, pin_memory=True)
+            staged = self._host[: pixels.numel()].view(pixels.shape)
+            staged.copy_(pixels)
+            pixels = staged
+        return self._normalise(pixels.to(self.device, non_blocking=pinned))
+
+    def _normalise(self, pixels):
+        """``(N, H, W, 3)`` uint8 pixels -> ``(N, 3, H, W)`` float32, normalised where they are."""
+        x = pixels.permute(0, 3, 1, 2).float().div_(255.0)
+        return (x - self._mean.to(x.device)) / self._std.to(x.device)
 
     def encode_images(self, images: np.ndarray) -> np.ndarray:
         """``(N, E)`` unit-length float32 embeddings of ``(N, H, W, 3)`` uint8 images, in batches."""
         import torch
 
         out = []
-        with torch.no_grad():
-            for start in range(0, len(images), self.batch_size):
-                x = self.preprocess(images[start : start + self.batch_size]).to(self.device)
+        step = self.images_per_pass()
+        with torch.no_grad(), self.autocast():
+            for start in range(0, len(images), step):
+                chunk = np.asarray(images[start : start + step])
+                if self._cuda and chunk.shape[1:3] == self.image_size:
+                    x = self.to_device(chunk)
+                else:  # as the CPU always did (and open_clip's resize for other sizes)
+                    x = self.preprocess(chunk).to(self.device)
                 e = self._model.encode_image(x)
                 out.append(torch.nn.functional.normalize(e.float(), dim=-1).cpu().numpy())
         return np.concatenate(out) if out else np.zeros((0, self.embedding_dim or 0), np.float32)
@@ -362,7 +496,7 @@ class ClipScorer(Scorer):
         # by other work; the same embeddings, bit for bit, on 1, 2 or 4 threads
         few = len(texts) <= SMALL_TEXT_BATCH
         threads = torch_threads(1) if few or cores_taken() else contextlib.nullcontext()
-        with torch.no_grad(), threads:
+        with torch.no_grad(), threads, self.autocast():
             for start in range(0, len(texts), 256):
                 rows = torch.from_numpy(order[start : start + 256])
                 e = self._encode_tokens(tokens[rows], int(lengths[rows].max()))
@@ -383,9 +517,10 @@ class ClipScorer(Scorer):
         tokens = tokens.to(self.device)
         if self._cut_padding is None:
             self._cut_padding = _supports_short_text(model)
-            if self._cut_padding:  # compare with open_clip's own path on these tokens once
-                full = model.encode_text(tokens[:4])
-                short = _short_text(model, tokens[:4], int(_token_lengths(tokens[:4]).max()))
+            if self._cut_padding:  # compare with open_clip's own path on these tokens once, in float32
+                with torch.autocast(torch.device(self.device).type, enabled=False):
+                    full = model.encode_text(tokens[:4])
+                    short = _short_text(model, tokens[:4], int(_token_lengths(tokens[:4]).max()))
                 self._cut_padding = bool(torch.allclose(full, short, atol=1e-4 * float(full.abs().max()) + 1e-6))
         if self._cut_padding and length < tokens.shape[1]:
             return _short_text(model, tokens, length)
@@ -418,10 +553,12 @@ class ClipScorer(Scorer):
 
     @property
     def options(self) -> dict[str, Any]:
-        return {"model": self.model_arg, "weights": self.weights_arg, "quick_gelu": self.quick_gelu}
+        return {"model": self.model_arg, "weights": self.weights_arg, "quick_gelu": self.quick_gelu,
+                "precision": self.precision}
 
     def reference(self) -> dict[str, Any]:
-        """``{name, options, weights_id, activation: {quick_gelu, reason}}`` (the manifest's ``scorer``)."""
+        """``{name, options, weights_id, activation: {quick_gelu, reason}}`` (the manifest's ``scorer``;
+        ``options`` holds the precision the towers computed in)."""
         activation = {"quick_gelu": self.quick_gelu, "reason": self.activation.reason}
         return {"name": self.name, "options": self.options, "weights_id": self.weights_id, "activation": activation}
 

@@ -1,18 +1,36 @@
-"""The local engine: every batch in this process, with the driver's own objects."""
+"""The local engine: every batch in this process, with the driver's own objects.
+
+With a scorer that reads images, the batches go through two overlapped stages
+(:func:`semantify.data.rescore.overlapped`): this thread samples, makes the vertices and renders
+batch ``i + 1`` (the renderer's GL context stays in the thread that made it) while a second
+thread embeds batch ``i``; at most one rendered batch waits between them. Both stages run on one
+torch thread (:data:`~semantify.data.engines.work.BATCH_THREADS`), as every batch of every engine
+does, so the shards and the manifest are byte for byte those of ``LocalEngine(overlap=False)``,
+which does one batch after the other. A scorer that reads meshes (``measure``) has no render to
+overlap: its batches run one after the other.
+"""
 
 from __future__ import annotations
 
 from collections.abc import Iterable, Iterator
+from contextlib import closing
+
+import numpy as np
 
 from semantify.data.engines.base import Engine, Job, Parts, ShardResult
 from semantify.progress import Tally
 
 
 class LocalEngine(Engine):
+    """:param overlap: render the next batch while this one is embedded (the same files)"""
+
     name = "local"
 
+    def __init__(self, overlap: bool = True):
+        self.overlap = bool(overlap)
+
     def run(self, job: Job, shards: Iterable[range], tally: Tally, parts: Parts = None) -> Iterator[ShardResult]:
-        from semantify.data.engines.work import BatchWork, assemble
+        from semantify.data.engines.work import BatchWork
 
         if parts is None:
             work = BatchWork.from_job(job)
@@ -20,12 +38,45 @@ class LocalEngine(Engine):
         else:
             work, owned = BatchWork(job, *parts), False
         try:
-            for shard in shards:
-                batches = []
-                for indices in job.batches(shard):
-                    batches.append(work.batch(indices))
-                    tally.add(len(indices))
-                yield assemble(shard, batches)
+            if self.overlap and job.needs_images:
+                yield from _overlapped(work, job, shards, tally)
+            else:
+                yield from _one_after_another(work, job, shards, tally)
         finally:
             if owned:
                 work.close()
+
+    def describe(self) -> str:
+        return self.name if self.overlap else f"{self.name} (no overlap)"
+
+
+def _one_after_another(work, job: Job, shards: Iterable[range], tally: Tally) -> Iterator[ShardResult]:
+    from semantify.data.engines.work import assemble
+
+    for shard in shards:
+        batches = []
+        for indices in job.batches(shard):
+            batches.append(work.batch(indices))
+            tally.add(len(indices))
+        yield assemble(shard, batches)
+
+
+def _overlapped(work, job: Job, shards: Iterable[range], tally: Tally) -> Iterator[ShardResult]:
+    from semantify.data.engines.work import BATCH_THREADS, assemble
+    from semantify.data.rescore import overlapped
+
+    def planned() -> Iterator[tuple[range, np.ndarray, bool]]:  # lazily: shards are planned as they go
+        for shard in shards:
+            batches = job.batches(shard)
+            for k, indices in enumerate(batches):
+                yield shard, indices, k == len(batches) - 1
+
+    stages = overlapped(planned(), lambda b: work.render(b[1]), work.score, threads=BATCH_THREADS)
+    with closing(stages):
+        results = []
+        for (shard, indices, last), result in stages:
+            results.append(result)
+            tally.add(len(indices))
+            if last:
+                yield assemble(shard, results)
+                results = []
