@@ -1,22 +1,35 @@
-"""Dataset generation throughput, measured in one run on the same renders.
+"""Dataset generation throughput: the pipeline against its own stages, measured in one run.
 
-Prints: samples/s of the whole pipeline (sample -> vertices -> render -> encode -> write), the
-render-only and encode-only rates on the same samples and batches, the pipeline's overhead over
-render + encode (target: under 15%), and the cost of scoring 30 descriptors versus 3 from the
-stored embeddings, against the per-descriptor CLIP forward pass the original public code used
-(every image encoded again for every descriptor).
+For each renderer (``soft``, ``pyrender``) and CLIP (a tiny random open_clip config, and the
+ViT-B-32 architecture with random weights: the real cost, meaningless scores) it prints, on the
+same batches:
 
-Uses real CLIP weights when open_clip has them cached (or ``--clip-weights FILE``), else a tiny
-random open_clip config at 224 px (the output says which). Run from the repository root::
+- render only: the first stage as the pipeline runs it (sample, vertices, render);
+- encode only: the second stage on those renders (CLIP's image tower);
+- pipeline: ``generate`` end to end (every file written) with the stages overlapped (the local
+  engine: this thread renders batch i+1 while a second thread encodes batch i);
+- no overlap: the same, one batch after the other (``LocalEngine(overlap=False)``);
+- pipeline / slower stage: the target is at least 0.9 (issue 20).
 
-    .venv/bin/python bench/dataset_throughput.py --samples 256 --renderer soft
+Every stage runs on one torch thread, as generation does. It also prints how much each stage
+holds Python's GIL (how late a thread that sleeps 2 ms wakes beside it, against an idle
+process): the reason two threads of one process are enough to overlap them. ``--descriptors``
+adds the cost of scoring 30 descriptors against 3 from stored embeddings, and against the
+original per-descriptor CLIP passes. The load average is printed with every row (the figures
+are only comparable on a machine whose load did not change). Run from the repository root::
+
+    .venv/bin/python bench/dataset_throughput.py                 # toy model, 192 samples, ~5 min on 2 cores
+    .venv/bin/python bench/dataset_throughput.py --plugin anny --renderers pyrender --clips ViT-B-32
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -27,146 +40,181 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 
-def pick_clip(args, tmp: Path):
-    """(scorer, label): real weights if given or cached, else the tiny config."""
+def build_clip(name: str, args, tmp: Path):
+    """(scorer, label): the tiny config, or an open_clip architecture with random weights
+    (``--clip-weights``: real ones)."""
     import semantify
-    from semantify.scoring.clip import cached_weights
 
+    if name == "tiny":
+        from tests.fixtures.clip import make_tiny_clip
+
+        tiny = make_tiny_clip(tmp / "tiny-clip", image_size=args.size)
+        s = semantify.get_scorer("clip", model=tiny.model, weights=tiny.weights, device=args.device,
+                                 precision=args.precision)
+        return s, f"tiny config ({args.size} px, random)"
     if args.clip_weights:
-        s = semantify.get_scorer("clip", model=args.clip_model, weights=args.clip_weights, device=args.device)
-        return s, f"{args.clip_model} weights {args.clip_weights}"
-    if cached_weights(args.clip_model, "openai"):
-        s = semantify.get_scorer("clip", model=args.clip_model, weights="openai", device=args.device)
-        return s, f"{args.clip_model} openai (cached)"
-    if args.random_weights:
-        import json
+        s = semantify.get_scorer("clip", model=name, weights=args.clip_weights, device=args.device,
+                                 precision=args.precision)
+        return s, f"{name} ({Path(args.clip_weights).name})"
+    import open_clip
+    import torch
+    from safetensors.torch import save_file
 
-        import open_clip
-        import torch
-        from safetensors.torch import save_file
-
-        cfg = open_clip.get_model_config(args.clip_model)
-        path = tmp / f"{args.clip_model}-random.json"
-        path.write_text(json.dumps(cfg))
-        torch.manual_seed(0)
-        state = {k: v.contiguous() for k, v in open_clip.CLIP(**cfg).state_dict().items()}
-        save_file(state, str(tmp / "random.safetensors"))
-        s = semantify.get_scorer("clip", model=str(path), weights=str(tmp / "random.safetensors"), device=args.device)
-        return s, f"{args.clip_model} architecture with RANDOM weights (real cost, meaningless scores)"
-    from tests.fixtures.clip import make_tiny_clip
-
-    tiny = make_tiny_clip(tmp / "tiny-clip", image_size=args.size)
-    s = semantify.get_scorer("clip", model=tiny.model, weights=tiny.weights, device=args.device)
-    return s, "TINY random open_clip config (no real CLIP weights here): rates are not ViT-B-32's"
+    cfg = open_clip.get_model_config(name)
+    config = tmp / f"{name}-random.json"
+    config.write_text(json.dumps(cfg))
+    torch.manual_seed(0)
+    weights = tmp / f"{name}-random.safetensors"
+    save_file({k: v.contiguous() for k, v in open_clip.CLIP(**cfg).state_dict().items()}, str(weights))
+    s = semantify.get_scorer("clip", model=str(config), weights=str(weights), quick_gelu=False, device=args.device,
+                             precision=args.precision)
+    return s, f"{name} (random weights)"
 
 
-CPU: dict[str, float] = {}
+def load() -> str:
+    return " ".join(f"{x:.1f}" for x in os.getloadavg())
 
 
-def timed(fn, *a, _key=None, **k):
-    """Run ``fn``; return its result and wall seconds (CPU seconds of all threads go to ``CPU``)."""
-    t, c = time.perf_counter(), time.process_time()
-    out = fn(*a, **k)
-    if _key:
-        CPU[_key] = time.process_time() - c
+def timed(fn, *args, **kwargs):
+    t = time.perf_counter()
+    out = fn(*args, **kwargs)
     return out, time.perf_counter() - t
+
+
+def gil_probe(fn, *args) -> float:
+    """Mean ms by which a thread sleeping 2 ms at a time wakes late while ``fn`` runs (the GIL
+    held by ``fn``'s thread delays it; an idle process gives the baseline)."""
+    stop, late = threading.Event(), []
+
+    def probe():
+        while not stop.is_set():
+            t = time.perf_counter()
+            time.sleep(0.002)
+            late.append(time.perf_counter() - t - 0.002)
+
+    thread = threading.Thread(target=probe)
+    thread.start()
+    try:
+        fn(*args)
+    finally:
+        stop.set()
+        thread.join()
+    return 1000 * float(np.mean(late)) if late else float("nan")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--plugin", default="toy")
-    ap.add_argument("--samples", type=int, default=256)
-    ap.add_argument("--renderer", default="soft")
+    ap.add_argument("--plugin", default="toy", help="model (toy, anny...)")
+    ap.add_argument("--samples", type=int, default=192)
+    ap.add_argument("--batch-size", type=int, default=16)
+    ap.add_argument("--renderers", default="soft,pyrender")
+    ap.add_argument("--clips", default="tiny,ViT-B-32", help="tiny and/or open_clip architecture names")
     ap.add_argument("--views", default="front,side")
     ap.add_argument("--size", type=int, default=224)
-    ap.add_argument("--batch-size", type=int, default=32)
-    ap.add_argument("--clip-model", default="ViT-B-32")
-    ap.add_argument("--clip-weights", default=None)
+    ap.add_argument("--clip-weights", default=None, help="real weights for the architecture rows (default: random)")
     ap.add_argument("--device", default=None)
-    ap.add_argument("--random-weights", action="store_true",
-                    help="without real weights: time the real --clip-model architecture with random weights")
-    ap.add_argument("--threads", type=int, default=None,
-                    help="torch CPU threads (1 gives steadier figures on a machine shared with other jobs)")
-    ap.add_argument("--legacy-descriptors", type=int, default=3,
-                    help="per-descriptor passes actually run for the original method (the rest extrapolated)")
+    ap.add_argument("--precision", default="float32", help="auto, float32, bfloat16 or float16")
+    ap.add_argument("--descriptors", action="store_true", help="also time descriptor scoring (stored embeddings)")
     args = ap.parse_args()
 
-    import torch
-
-    if args.threads:
-        torch.set_num_threads(args.threads)
-
     import semantify
-    from semantify.data.generate import camera_margin, generate_dataset
-    from semantify.render import model_cameras
+    from semantify.errors import RendererError
 
     tmp = Path(tempfile.mkdtemp(prefix="semantify-bench-"))
     model = semantify.get_model(args.plugin)
-    scorer, clip_label = pick_clip(args, tmp)
-    renderer = semantify.get_renderer(args.renderer)
-    space = model.default_space
     n, bs = args.samples, args.batch_size
-    margin = camera_margin(model, space, n, 0, args.views.split(","))
-    cameras = model_cameras(model, args.views, margin=margin)
-    coeffs = model.spaces[space].sampler.sample(np.arange(n), 0)
-    with torch.no_grad():
-        verts = [model.vertices(**{space: coeffs[i : i + bs]}) for i in range(0, n, bs)]
+    run = {"samples": n, "batch_size": bs, "views": args.views, "size": args.size, "shard_size": n}
+    clips = [build_clip(name.strip(), args, tmp) for name in args.clips.split(",") if name.strip()]
+    idle = gil_probe(time.sleep, 2)
+    print(f"model {args.plugin}, {n} samples x {len(args.views.split(','))} views at {args.size} px, batch {bs}; "
+          f"every stage on one torch thread; device {clips[0][0].device}, precision {clips[0][0].precision}")
+    print(f"load average at the start: {load()}; a sleeping thread wakes {idle:.2f} ms late in an idle process")
+    print(f"{'renderer':<22} {'CLIP':<28} {'render only':>12} {'encode only':>12} {'pipeline':>10} "
+          f"{'no overlap':>11} {'pipe/slower':>12} {'no overlap/slower':>18}  load")
+    notes, last = [], None
+    for rname in [r.strip() for r in args.renderers.split(",") if r.strip()]:
+        try:
+            renderer = semantify.get_renderer(rname)
+        except RendererError as exc:
+            print(f"{rname}: skipped ({exc})")
+            continue
+        stage: dict = {}  # the renders and their time: the same for every CLIP
+        with renderer:
+            warm_up(model, renderer, clips, args)
+            for scorer, label in clips:
+                last = row(model, renderer, rname, scorer, label, tmp / f"{rname}-{label.split()[0]}", run, stage, notes)
+    for line in notes:
+        print("GIL: " + line)
+    print(f"load average at the end: {load()}")
+    if args.descriptors and last is not None:
+        descriptor_costs(*last, args)
 
-    # warm-up (first GL context, first kernels), not timed
-    renderer.render(verts[0][:2], model.faces, cameras, args.size, model.vertex_colors)
-    scorer.embed_samples(images=renderer.render(verts[0][:2], model.faces, cameras, args.size))
 
-    def render_all():
-        return [renderer.render(v, model.faces, cameras, args.size, model.vertex_colors) for v in verts]
+def warm_up(model, renderer, clips, args) -> None:
+    """The first GL context, the first kernels of each CLIP: not timed."""
+    from semantify.render import model_cameras
 
-    def encode_all(images):
-        return [scorer.embed_samples(images=im) for im in images]
+    space = model.default_space
+    verts = model.vertices_array(**{space: model.spaces[space].sampler.sample(np.arange(2), 0)})
+    images = renderer.render(verts, model.faces, model_cameras(model, args.views), args.size, model.vertex_colors)
+    for scorer, _ in clips:
+        scorer.embed_samples(images=images)
 
-    # render and encode alone before and after the pipeline; the faster of the two counts
-    images, t_render = timed(render_all, _key="render")
-    _, t_encode = timed(encode_all, images, _key="encode")
-    ds, t_pipe = timed(generate_dataset, tmp / "ds", model, renderer=renderer, scorer=scorer, samples=n,
-                       views=args.views, size=args.size, batch_size=bs, _key="pipeline")
-    cpu_first = dict(CPU)
-    _, t_render2 = timed(render_all, _key="render")
-    _, t_encode2 = timed(encode_all, images, _key="encode")
-    t_render, t_encode = min(t_render, t_render2), min(t_encode, t_encode2)
-    CPU["render"], CPU["encode"] = min(CPU["render"], cpu_first["render"]), min(CPU["encode"], cpu_first["encode"])
-    renderer.close()
 
+def row(model, renderer, rname, scorer, label, out, run, stage, notes):
+    """One row: the pipeline overlapped, the stages alone on its batches, the pipeline without overlap."""
+    from semantify.data.engines.base import Job
+    from semantify.data.engines.local import LocalEngine
+    from semantify.data.engines.work import BatchWork, batch_threads
+    from semantify.data.generate import generate_dataset
+    from semantify.data.settings import GenerationSettings
+
+    n = run["samples"]
+    ds, t_pipe = timed(generate_dataset, out / "on", model, renderer=renderer, scorer=scorer,
+                       engine=LocalEngine(overlap=True), **run)
+    job = Job(manifest=ds.manifest, settings=GenerationSettings.of_parts(model, scorer, renderer, **run),
+              renderer=renderer.reference(), image_rows=frozenset())
+    work = BatchWork(job, model, renderer, scorer)
+    batches = job.batches(range(n))
+
+    def render(some):
+        return [work.render(b) for b in some]
+
+    def encode(some):
+        return [work.score(r) for r in some]
+
+    with batch_threads():
+        if not stage:
+            stage["rendered"], stage["seconds"] = timed(render, batches)
+            device = getattr(renderer, "device", "")
+            notes.append(f"{rname}{' (' + renderer.platform + ', ' + device + ')' if device else ''}: a sleeping "
+                         f"thread wakes {gil_probe(render, batches[:2]):.2f} ms late beside rendering")
+        _, t_encode = timed(encode, stage["rendered"])
+        notes.append(f"{label}: a sleeping thread wakes {gil_probe(encode, stage['rendered'][:2]):.2f} ms late "
+                     "beside encoding")
+    _, t_seq = timed(generate_dataset, out / "off", model, renderer=renderer, scorer=scorer,
+                     engine=LocalEngine(overlap=False), **run)
+    same = all((out / "on" / f.name).read_bytes() == f.read_bytes() for f in (out / "off").iterdir() if f.is_file())
+    t_render = stage["seconds"]
+    slower = max(t_render, t_encode)
+    print(f"{rname:<22} {label:<28} {n / t_render:>10.1f}/s {n / t_encode:>10.1f}/s {n / t_pipe:>8.1f}/s "
+          f"{n / t_seq:>9.1f}/s {slower / t_pipe:>12.2f} {slower / t_seq:>18.2f}  {load()}"
+          + ("" if same else "  FILES DIFFER"), flush=True)
+    return ds, scorer, stage["rendered"]
+
+
+def descriptor_costs(ds, scorer, rendered, args) -> None:
+    """Scoring 3 and 30 descriptors from stored embeddings against the original public code's
+    per-descriptor CLIP pass (every image encoded again for every descriptor)."""
     words = [f"descriptor {i}" for i in range(30)]
-    ds.scores(words[:1], scorer=scorer)  # warm the text tower
+    ds.scores(words[:1], scorer=scorer)  # the text tower warm
     _, t3 = timed(ds.scores, words[:3], scorer=scorer)
     _, t30 = timed(ds.scores, words, scorer=scorer)
-
-    # the original public code: for every descriptor, CLIP(image, text) over every render
-    flat = np.concatenate(images).reshape(-1, args.size, args.size, 3)
-
-    def legacy_pass(word):
-        scorer.encode_images(flat)
-        scorer.encode_texts([word])
-
-    k_run = max(1, min(args.legacy_descriptors, 30))
-    _, t_leg = timed(lambda: [legacy_pass(w) for w in words[:k_run]])
-    per_desc = t_leg / k_run
-
-    dev = scorer.device
-    gl = getattr(renderer, "platform", "")
-    print(f"model {args.plugin}, {n} samples x {len(cameras)} views at {args.size}px, batch {bs}")
-    print(f"renderer {args.renderer}{' (' + gl + ')' if gl else ''}; CLIP {clip_label}; device {dev}; "
-          f"torch threads {torch.get_num_threads()}")
-    print(f"pipeline      {n / t_pipe:8.1f} samples/s  ({t_pipe:.2f} s)")
-    print(f"render only   {n / t_render:8.1f} samples/s  ({t_render:.2f} s)")
-    print(f"encode only   {n / t_encode:8.1f} samples/s  ({t_encode:.2f} s)")
-    overhead = t_pipe / (t_render + t_encode) - 1
-    cpu_overhead = CPU["pipeline"] / (CPU["render"] + CPU["encode"]) - 1
-    print(f"overhead      {100 * overhead:8.1f} %  of render + encode, wall clock (target < 15%)")
-    print(f"overhead      {100 * cpu_overhead:8.1f} %  in CPU seconds (steadier on a shared machine)")
-    print(f"score 3  descriptors from stored embeddings: {1000 * t3:8.1f} ms")
-    print(f"score 30 descriptors from stored embeddings: {1000 * t30:8.1f} ms  (x{t30 / t3:.2f} of 3)")
-    print(f"original per-descriptor CLIP passes: {per_desc:.2f} s each -> 3: {3 * per_desc:.1f} s, "
-          f"30: {30 * per_desc:.1f} s ({k_run} measured, rest extrapolated); "
-          f"stored embeddings are x{30 * per_desc / t30:.0f} faster for 30")
+    flat = np.concatenate([r["images"] for r in rendered]).reshape(-1, args.size, args.size, 3)
+    _, t_pass = timed(lambda: (scorer.encode_images(flat), scorer.encode_texts(words[:1])))
+    print(f"score 3 descriptors from stored embeddings: {1000 * t3:.1f} ms; 30: {1000 * t30:.1f} ms (x{t30 / t3:.2f})")
+    print(f"the original per-descriptor CLIP pass: {t_pass:.2f} s each (30: {30 * t_pass:.0f} s); "
+          f"stored embeddings are x{30 * t_pass / t30:.0f} faster for 30")
 
 
 if __name__ == "__main__":
