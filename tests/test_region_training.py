@@ -6,7 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from semantify.mapping.consistency import BOX_SHARE, REGION_JITTER, draw_settings, region_points, train_consistent
+from semantify.mapping.consistency import (
+    BOX_SHARE,
+    REGION_JITTER,
+    draw_settings,
+    region_points,
+    train_consistent,
+)
 
 
 def corner_case(n: int = 400, seed: int = 0):
