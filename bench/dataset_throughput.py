@@ -9,7 +9,15 @@ same batches:
 - pipeline: ``generate`` end to end (every file written) with the stages overlapped (the local
   engine: this thread renders batch i+1 while a second thread encodes batch i);
 - no overlap: the same, one batch after the other (``LocalEngine(overlap=False)``);
-- pipeline / slower stage: the target is at least 0.9 (issue 20).
+- pipeline / slower stage: the target is at least 0.9 (issue 20);
+- pipe CPU: the pipeline's CPU seconds over those of the two stages alone (what it does beyond
+  them: sampling the framing, the files, the queue; steadier than wall time on a shared machine);
+- 2 cores: how much of a second core the machine gave just before the row (the speed of each of
+  two single-thread processes at once against one alone: 1.00 on two free cores, 0.50 when other
+  jobs leave one), which bounds what overlapping two stages can gain.
+
+With ``--repeat N`` each figure is the best of N runs, interleaved (on a machine shared with other
+jobs a single run moves by 15%).
 
 Every stage runs on one torch thread, as generation does. It also prints how much each stage
 holds Python's GIL (how late a thread that sleeps 2 ms wakes beside it, against an idle
@@ -75,10 +83,46 @@ def load() -> str:
     return " ".join(f"{x:.1f}" for x in os.getloadavg())
 
 
+#: CPU seconds (every thread of this process) of the last :func:`timed` call
+CPU = [0.0]
+
+
 def timed(fn, *args, **kwargs):
-    t = time.perf_counter()
+    """``fn``'s result and wall seconds (its CPU seconds in :data:`CPU`)."""
+    t, c = time.perf_counter(), time.process_time()
     out = fn(*args, **kwargs)
+    CPU[0] = time.process_time() - c
     return out, time.perf_counter() - t
+
+
+def _spin(count: int = 20_000_000) -> float:
+    t = time.perf_counter()
+    total = 0
+    for i in range(count):
+        total += i
+    return time.perf_counter() - t
+
+
+def _spin_into(queue) -> None:
+    queue.put(_spin())
+
+
+def two_cores() -> float:
+    """How much of two cores this machine gives now: the speed of each of two single-thread
+    processes running at once, against one alone (1.0 on two free cores, 0.5 when other jobs
+    leave one). Overlapping two stages cannot gain more than this allows."""
+    import multiprocessing as mp
+
+    alone = _spin()
+    ctx = mp.get_context("spawn")
+    queue = ctx.Queue()
+    procs = [ctx.Process(target=_spin_into, args=(queue,)) for _ in range(2)]
+    for proc in procs:
+        proc.start()
+    both = max(queue.get(), queue.get())
+    for proc in procs:
+        proc.join()
+    return alone / both
 
 
 def gil_probe(fn, *args) -> float:
@@ -114,6 +158,7 @@ def main() -> None:
     ap.add_argument("--clip-weights", default=None, help="real weights for the architecture rows (default: random)")
     ap.add_argument("--device", default=None)
     ap.add_argument("--precision", default="float32", help="auto, float32, bfloat16 or float16")
+    ap.add_argument("--repeat", type=int, default=1, help="every figure the best of this many runs (interleaved)")
     ap.add_argument("--descriptors", action="store_true", help="also time descriptor scoring (stored embeddings)")
     args = ap.parse_args()
 
@@ -128,9 +173,10 @@ def main() -> None:
     idle = gil_probe(time.sleep, 2)
     print(f"model {args.plugin}, {n} samples x {len(args.views.split(','))} views at {args.size} px, batch {bs}; "
           f"every stage on one torch thread; device {clips[0][0].device}, precision {clips[0][0].precision}")
-    print(f"load average at the start: {load()}; a sleeping thread wakes {idle:.2f} ms late in an idle process")
+    print(f"load average at the start: {load()}; two single-thread processes at once each run at {two_cores():.2f} "
+          f"of one alone (1.00: two free cores); a sleeping thread wakes {idle:.2f} ms late in an idle process")
     print(f"{'renderer':<22} {'CLIP':<28} {'render only':>12} {'encode only':>12} {'pipeline':>10} "
-          f"{'no overlap':>11} {'pipe/slower':>12} {'no overlap/slower':>18}  load")
+          f"{'no overlap':>11} {'pipe/slower':>12} {'no overlap/slower':>18} {'pipe CPU':>10} {'2 cores':>8}  load")
     notes, last = [], None
     for rname in [r.strip() for r in args.renderers.split(",") if r.strip()]:
         try:
@@ -142,10 +188,12 @@ def main() -> None:
         with renderer:
             warm_up(model, renderer, clips, args)
             for scorer, label in clips:
-                last = row(model, renderer, rname, scorer, label, tmp / f"{rname}-{label.split()[0]}", run, stage, notes)
+                last = row(model, renderer, rname, scorer, label, tmp / f"{rname}-{label.split()[0]}", run, stage, notes,
+                           args.repeat)
     for line in notes:
         print("GIL: " + line)
-    print(f"load average at the end: {load()}")
+    print(f"load average at the end: {load()}; two single-thread processes at once each run at {two_cores():.2f} "
+          "of one alone")
     if args.descriptors and last is not None:
         descriptor_costs(*last, args)
 
@@ -161,7 +209,7 @@ def warm_up(model, renderer, clips, args) -> None:
         scorer.embed_samples(images=images)
 
 
-def row(model, renderer, rname, scorer, label, out, run, stage, notes):
+def row(model, renderer, rname, scorer, label, out, run, stage, notes, repeat):
     """One row: the pipeline overlapped, the stages alone on its batches, the pipeline without overlap."""
     from semantify.data.engines.base import Job
     from semantify.data.engines.local import LocalEngine
@@ -170,35 +218,49 @@ def row(model, renderer, rname, scorer, label, out, run, stage, notes):
     from semantify.data.settings import GenerationSettings
 
     n = run["samples"]
-    ds, t_pipe = timed(generate_dataset, out / "on", model, renderer=renderer, scorer=scorer,
-                       engine=LocalEngine(overlap=True), **run)
-    job = Job(manifest=ds.manifest, settings=GenerationSettings.of_parts(model, scorer, renderer, **run),
-              renderer=renderer.reference(), image_rows=frozenset())
-    work = BatchWork(job, model, renderer, scorer)
-    batches = job.batches(range(n))
+    capacity = two_cores()
+    t_pipe, t_encode, t_seq, cpu = [], [], [], {"pipe": [], "encode": []}
+    for k in range(repeat):  # interleaved: a change of the machine's load touches every figure alike
+        ds, t = timed(generate_dataset, out / f"on{k}", model, renderer=renderer, scorer=scorer,
+                      engine=LocalEngine(overlap=True), **run)
+        t_pipe.append(t)
+        cpu["pipe"].append(CPU[0])
+        job = Job(manifest=ds.manifest, settings=GenerationSettings.of_parts(model, scorer, renderer, **run),
+                  renderer=renderer.reference(), image_rows=frozenset())
+        work = BatchWork(job, model, renderer, scorer)
+        batches = job.batches(range(n))
 
-    def render(some):
-        return [work.render(b) for b in some]
+        def render(some, work=work):
+            return [work.render(b) for b in some]
 
-    def encode(some):
-        return [work.score(r) for r in some]
+        def encode(some, work=work):
+            return [work.score(r) for r in some]
 
+        with batch_threads():
+            if len(stage.get("seconds", ())) <= k:  # the same renders for every CLIP
+                stage["rendered"], t = timed(render, batches)
+                stage.setdefault("seconds", []).append(t)
+                stage.setdefault("cpu", []).append(CPU[0])
+            t_encode.append(timed(encode, stage["rendered"])[1])
+            cpu["encode"].append(CPU[0])
+        t_seq.append(timed(generate_dataset, out / f"off{k}", model, renderer=renderer, scorer=scorer,
+                           engine=LocalEngine(overlap=False), **run)[1])
     with batch_threads():
-        if not stage:
-            stage["rendered"], stage["seconds"] = timed(render, batches)
+        if "gil" not in stage:
             device = getattr(renderer, "device", "")
+            stage["gil"] = gil_probe(render, batches[:2])
             notes.append(f"{rname}{' (' + renderer.platform + ', ' + device + ')' if device else ''}: a sleeping "
-                         f"thread wakes {gil_probe(render, batches[:2]):.2f} ms late beside rendering")
-        _, t_encode = timed(encode, stage["rendered"])
+                         f"thread wakes {stage['gil']:.2f} ms late beside rendering")
         notes.append(f"{label}: a sleeping thread wakes {gil_probe(encode, stage['rendered'][:2]):.2f} ms late "
                      "beside encoding")
-    _, t_seq = timed(generate_dataset, out / "off", model, renderer=renderer, scorer=scorer,
-                     engine=LocalEngine(overlap=False), **run)
-    same = all((out / "on" / f.name).read_bytes() == f.read_bytes() for f in (out / "off").iterdir() if f.is_file())
-    t_render = stage["seconds"]
+    out = out / "on0"
+    t_pipe, t_encode, t_seq, t_render = min(t_pipe), min(t_encode), min(t_seq), min(stage["seconds"])
+    same = all((out / f.name).read_bytes() == f.read_bytes() for f in (out.parent / "off0").iterdir() if f.is_file())
     slower = max(t_render, t_encode)
+    extra = min(cpu["pipe"]) / (min(stage["cpu"]) + min(cpu["encode"])) - 1
     print(f"{rname:<22} {label:<28} {n / t_render:>10.1f}/s {n / t_encode:>10.1f}/s {n / t_pipe:>8.1f}/s "
-          f"{n / t_seq:>9.1f}/s {slower / t_pipe:>12.2f} {slower / t_seq:>18.2f}  {load()}"
+          f"{n / t_seq:>9.1f}/s {slower / t_pipe:>12.2f} {slower / t_seq:>18.2f} {100 * extra:>+9.1f}% "
+          f"{capacity:>8.2f}  {load()}"
           + ("" if same else "  FILES DIFFER"), flush=True)
     return ds, scorer, stage["rendered"]
 

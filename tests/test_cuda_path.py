@@ -93,6 +93,8 @@ def test_a_dataset_records_its_precision_and_its_scorer_is_rebuilt_with_it(tiny_
     np.testing.assert_allclose(half.embeddings, full.embeddings, atol=0.05)  # ... and only a little
     reopened = open_dataset(half.path)
     assert reopened.scorer().precision == "bfloat16" and reopened.settings.precision == "bfloat16"
+    scores = reopened.scores(["tall", "round"])  # the text tower in bfloat16 too
+    assert scores.shape == (12, 2) and np.isfinite(scores).all()
 
 
 def test_a_dataset_is_not_resumed_or_merged_with_another_precision(tiny_clip, tmp_path):
