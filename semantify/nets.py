@@ -40,6 +40,13 @@ def torch_threads(count: int = 1):
         torch.set_num_threads(before)
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity where the system has one)."""
+    import os
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
 def cores_taken() -> bool:
     """Whether the machine's cores are taken by other work: the 1-minute load average is at
     least the cores this process may run on. torch's threads then wait for each other (on the
@@ -52,7 +59,7 @@ def cores_taken() -> bool:
         load = os.getloadavg()[0]
     except (AttributeError, OSError):  # no load average here (Windows): keep every thread
         return False
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    cores = usable_cores()
     return cores > 1 and load >= cores
 
 

@@ -31,7 +31,6 @@ import html
 import json
 import math
 import re
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -111,8 +110,9 @@ def runtime_module() -> str:
     return text[:found.start()] + "globalThis.ort={" + ",".join(f"{n}:{names[n]}" for n in wanted) + "};"
 
 
-def page_data(bundle: Bundle, check: GraphCheck) -> dict[str, Any]:
-    """The page's facts (``data.js``), all plain data."""
+def page_data(bundle: Bundle, body: str) -> dict[str, Any]:
+    """The page's facts (``data.js``), all plain data; ``body``: how its bodies are computed (the
+    end of the facts line)."""
     from semantify.apps.slider_session import (
         bundle_title,
         format_value,
@@ -146,11 +146,8 @@ def page_data(bundle: Bundle, check: GraphCheck) -> dict[str, Any]:
         "title": bundle_title(bundle), "bundle": Path(str(bundle.path)).name, "model": model, "scorer": scorer,
         "intro": intro, "descriptors": descriptors, "vertex_count": int(model_obj.num_vertices),
         "faces": _b64(faces.tobytes()), "up": [float(x) for x in model_obj.up], "front": [float(x) for x in model_obj.front],
-        "graph": {"input": INPUT, "output": OUTPUT, "max_error_m": check.max_error_m},
         "facts": (f"bundle {Path(str(bundle.path)).name} · model {model} · scorer {scorer or 'none'} · "
-                  f"units: {', '.join(sorted(set(d['unit'] for d in descriptors if d['unit']))) or 'none'} · "
-                  f"bodies computed in this page by the bundle's own network and model "
-                  f"(within {check.max_error_m * 1000:.4f} mm of semantify's)"),
+                  f"units: {', '.join(sorted(set(d['unit'] for d in descriptors if d['unit']))) or 'none'} · {body}"),
         "reach": None, "pool": None,
     }
     if bundle.reach_points is not None and len(bundle.reach_points):
@@ -212,8 +209,8 @@ def write_web_page(bundle: Bundle, out: str | Path, *, overwrite: bool = False, 
     bundle's shape keys, fitted on ``samples`` slider settings; its error is on the page and in
     :attr:`WebPage.check`). An existing ``out`` is replaced only with ``overwrite`` and only when
     it is a page semantify wrote (:func:`semantify.io.folders.check_replaceable`)."""
-    from semantify.io.atomic import TEMP_MARK, atomic_dir, check_writable, is_temp
-    from semantify.io.folders import check_replaceable, folder_lock, foreign_entry
+    from semantify.io.atomic import atomic_dir, check_writable
+    from semantify.io.folders import check_replaceable, folder_lock, remove_stale_writes
 
     final = Path(out).expanduser()
     check_writable(final, "--web", folder=True)
@@ -224,17 +221,18 @@ def write_web_page(bundle: Bundle, out: str | Path, *, overwrite: bool = False, 
     if shape_keys:
         linear, keys = linear_data(bundle, samples, seed, progress)
         check = GraphCheck(keys.error_mm_max / 1000.0, samples, math.nan, [])
-        data = page_data(bundle, check)
+        data = page_data(bundle, f"approximate bodies: the bundle's shape keys, {keys.error_mm_mean:.2f} mm from "
+                                 f"semantify's on average, at most {keys.error_mm_max:.2f} mm")
         data["linear"] = linear
-        data["facts"] = (f"{data['facts'].split(' · bodies')[0]} · approximate bodies: the bundle's shape keys, "
-                         f"{keys.error_mm_mean:.2f} mm from semantify's on average, at most {keys.error_mm_max:.2f} mm")
     else:
         if progress is not None:
             progress(0, 1, stage="tracing the bundle into one ONNX graph and checking it")
         graph, check = bundle_graph(bundle)
         if progress is not None:
             progress(1, 1, stage="tracing the bundle into one ONNX graph and checking it")
-        data = page_data(bundle, check)
+        data = page_data(bundle, f"bodies computed in this page by the bundle's own network and model "
+                                 f"(within {check.max_error_m * 1000:.4f} mm of semantify's)")
+        data["graph"] = {"input": INPUT, "output": OUTPUT, "max_error_m": check.max_error_m}
         texts["model.js"] = f'window.SEMANTIFY_GRAPH = "{_b64(gzip.compress(graph, 9, mtime=0))}";\n'
         texts["runtime.js"] = f'window.SEMANTIFY_RUNTIME = "{_b64((VENDOR / "ort-wasm-simd-threaded.wasm.gz").read_bytes())}";\n'
         texts["THIRD-PARTY-NOTICES.txt"] = _notices()
@@ -248,9 +246,7 @@ def write_web_page(bundle: Bundle, out: str | Path, *, overwrite: bool = False, 
               "files": sorted([*texts, MARKER])}
     with folder_lock(final):
         check_replaceable(final, "page", "--force")
-        for stale in final.parent.glob(f".{final.name}{TEMP_MARK}*"):  # left by a killed run (we hold the lock)
-            if is_temp(stale.name) and foreign_entry(stale, "page", complete=False) is None:
-                shutil.rmtree(stale, ignore_errors=True)
+        remove_stale_writes(final, "page")  # left by a killed run (we hold the lock)
         with atomic_dir(final) as tmp:
             for name, text in texts.items():
                 (tmp / name).write_text(text, encoding="utf-8")

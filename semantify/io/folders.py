@@ -26,7 +26,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from semantify.errors import InputError
-from semantify.io.atomic import TEMP_MARK, aside_paths
+from semantify.io.atomic import TEMP_MARK, aside_paths, is_temp
 
 #: marker file, its ``format``, the other files it always writes, and the other names it may write
 KINDS: dict[str, tuple[str, str, tuple[str, ...], tuple[str, ...]]] = {
@@ -151,6 +151,14 @@ def recover(final: Path, kind: str, delete: bool = True) -> None:
 # --------------------------------------------------------------------------------------------
 # One run per folder
 # --------------------------------------------------------------------------------------------
+def remove_stale_writes(final: Path, kind: str) -> None:
+    """Remove the temporary folders a killed run left beside ``final`` while it wrote a ``kind``
+    folder, each holding only names semantify writes there. Call it holding :func:`folder_lock`."""
+    for stale in final.parent.glob(f".{final.name}{TEMP_MARK}*"):
+        if is_temp(stale.name) and foreign_entry(stale, kind, complete=False) is None:
+            shutil.rmtree(stale, ignore_errors=True)
+
+
 class FolderBusyError(InputError):
     """Another process is writing the same output folder."""
 

@@ -23,8 +23,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from semantify.errors import BundleError, InputError
-from semantify.io.atomic import TEMP_MARK, atomic_dir, is_temp
-from semantify.io.folders import check_replaceable, folder_lock, foreign_entry, recover
+from semantify.io.atomic import atomic_dir
+from semantify.io.folders import check_replaceable, folder_lock, recover, remove_stale_writes
 from semantify.io.schema import jsonable
 from semantify.mapping.mapper import Mapper, TrainResult, build_network
 from semantify.nets import forward_rows
@@ -134,9 +134,7 @@ def save_bundle(
         if final.exists() and not overwrite:
             raise BundleError(f"{str(final)!r} already exists; choose another folder or pass --overwrite to replace it")
         check_replaceable(final, "bundle")
-        for stale in final.parent.glob(f".{final.name}{TEMP_MARK}*"):  # left by a killed run (we hold the lock)
-            if is_temp(stale.name) and foreign_entry(stale, "bundle", complete=False) is None:
-                shutil.rmtree(stale, ignore_errors=True)
+        remove_stale_writes(final, "bundle")  # left by a killed run (we hold the lock)
         with atomic_dir(final) as tmp:
             (tmp / WEIGHTS_FILE).write_bytes(weights_bytes(m.state_dict()))
             (tmp / META_FILE).write_text(json.dumps(meta, indent=2, allow_nan=False) + "\n", encoding="utf-8")

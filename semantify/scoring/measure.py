@@ -210,11 +210,9 @@ THREADS = 2
 def measure_threads(count: int) -> int:
     """Threads for measuring ``count`` meshes: :data:`THREADS`, at most the cores this process may
     use, one when the cores are taken by other work (:func:`semantify.nets.cores_taken`)."""
-    import os
+    from semantify.nets import cores_taken, usable_cores
 
-    from semantify.nets import cores_taken
-
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    cores = usable_cores()
     if count < 2 or cores < 2 or cores_taken():
         return 1
     return min(THREADS, cores, count)
