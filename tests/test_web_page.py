@@ -242,6 +242,19 @@ def test_the_runtime_is_the_vendored_one_and_its_exports_are_found():
     assert source["package"] == "onnxruntime-web" and source["license"] == "MIT"
 
 
+@pytest.mark.parametrize("n", [2, 3, 4, 5])
+def test_the_traceable_solve_solves_as_torch_does(n):
+    """Cofactors up to 4x4 (roma's rotation fit), elimination with pivoting above."""
+    import torch
+
+    from semantify.apps.onnx_graph import solve_small
+
+    a = torch.randn(6, 5, n, n, dtype=torch.float64, generator=torch.Generator().manual_seed(n))
+    b = torch.randn(6, 5, n, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(n + 10))
+    x, info = solve_small(a, b)
+    assert torch.allclose(x, torch.linalg.solve(a, b), rtol=1e-9, atol=1e-9) and not info.any()
+
+
 def test_anny_traces_to_the_same_bodies_it_makes(anny_model):
     import torch
 

@@ -241,7 +241,7 @@ def train_consistent(
         repeat = max(1, len(s) // (4 * len(predicted)))  # the new pairs weigh a quarter of the dataset
         seen_c += [predicted] * repeat
         seen_s += [measured] * repeat
-        warm = round_ > 1 and surrogate is not None and list(surrogate.descriptors) == list(descriptors)
+        warm = round_ > 1  # the last round's surrogate was fitted on these descriptors: same shape
         surrogate = fit_surrogate(np.concatenate(seen_c), np.concatenate(seen_s), descriptors, seed=seed + round_,
                                   start=surrogate if warm else None, **({"steps": REFIT_STEPS} if warm else {}))
         count = (epochs - first) // rounds + (1 if round_ <= (epochs - first) % rounds else 0)
