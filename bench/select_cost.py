@@ -102,8 +102,9 @@ def main() -> None:
             listing.write_text("\n".join(words[:n]) + "\n", encoding="utf-8")
             runs: dict[str, list] = {kind: [] for kind in kinds}
             for r in range(args.repeat):  # interleaved, so that each kind meets the same load
-                cache = Path(tmp) / f"text-embeddings-{n}-{r}"
                 for kind in kinds:  # the older code, then words never embedded before, then the same again
+                    # the older code keeps its own embeddings: the first run of this code embeds anew
+                    cache = Path(tmp) / (f"text-embeddings-{n}-{r}" + ("-before" if kind == "before" else ""))
                     out = Path(tmp) / f"sel-{n}-{kind}-{r}"
                     runs[kind].append((*run_select(dataset, listing, out, cache, args.before if kind == "before" else None),
                                        out))

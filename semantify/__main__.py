@@ -1,3 +1,3 @@
-from semantify.cli import main
+from semantify.cli import run
 
-main()
+run()

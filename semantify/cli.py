@@ -122,5 +122,41 @@ def main() -> None:
     sys.exit(code if isinstance(code, int) else 0)
 
 
+def run() -> None:
+    """The program (``semantify``, ``python -m semantify``): :func:`main`, then the exit.
+
+    Once a command is done, its files closed and its ``atexit`` work run, the interpreter's own
+    teardown is skipped: freeing the modules torch, open_clip and scikit-learn load takes over a
+    second on a small machine and does nothing a user needs. Where another ordinary (non-daemon)
+    thread is still running, a profiler or debugger is attached (``python -m cProfile``), or
+    the exit status is not a number, the exit is the ordinary one.
+    """
+    try:
+        main()
+        code: object = 0
+    except SystemExit as exc:
+        code = 0 if exc.code is None else exc.code
+    _exit(code)
+
+
+def _exit(code: object) -> None:
+    import threading
+
+    others = [t for t in threading.enumerate() if t is not threading.main_thread() and t.is_alive() and not t.daemon]
+    watched = sys.getprofile() is not None or sys.gettrace() is not None  # a profiler or debugger writes on the way out
+    if isinstance(code, bool) or not isinstance(code, int) or others or watched:
+        sys.exit(code)
+    import atexit
+    import os
+
+    atexit._run_exitfuncs()  # what an ordinary exit runs first (Ray's shutdown, temporary folders, logging)
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe: nothing more can reach it
+            pass
+    os._exit(code)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    main()
+    run()

@@ -37,6 +37,33 @@ def test_version_prints_the_package_version():
     assert result.stdout.strip() == f"semantify {semantify.__version__}"
 
 
+def test_the_program_exits_with_its_status_after_its_exit_work_and_its_threads(tmp_path):
+    """The program skips the interpreter's teardown, but not what an exit must do: ``atexit``
+    work (temporary folders, Ray's shutdown) runs, output is flushed, the status is kept, and a
+    thread still writing is waited for."""
+    code = textwrap.dedent(f"""
+        import atexit, sys, threading, time
+        from pathlib import Path
+        from semantify.cli import _exit
+        out = Path({str(tmp_path)!r})
+        atexit.register(lambda: (out / "atexit").write_text("ran"))
+        if sys.argv[1] == "thread":
+            threading.Thread(target=lambda: (time.sleep(0.5), (out / "thread").write_text("done"))).start()
+        sys.stdout.write("unflushed line")  # no newline: still buffered
+        _exit(int(sys.argv[2]))
+    """)
+    for mode, status in (("plain", 3), ("thread", 0)):
+        result = subprocess.run([sys.executable, "-c", code, mode, str(status)], capture_output=True, text=True)
+        assert result.returncode == status, result.stderr
+        assert result.stdout == "unflushed line"
+        assert (tmp_path / "atexit").read_text() == "ran"
+        (tmp_path / "atexit").unlink()
+    assert (tmp_path / "thread").read_text() == "done"
+    profiled = subprocess.run([sys.executable, "-m", "cProfile", "-o", str(tmp_path / "prof"), "-m", "semantify",
+                               "--version"], capture_output=True, text=True)
+    assert profiled.returncode == 0 and (tmp_path / "prof").stat().st_size > 0, "a profiler writes its file on the way out"
+
+
 def test_help_path_does_not_import_torch():
     code = textwrap.dedent("""
         import sys

@@ -57,7 +57,7 @@ def test_the_distribution_name_is_one_the_readme_installs_and_the_plugins_depend
     root = README.parent
     project = tomllib.loads((root / "pyproject.toml").read_text(encoding="utf-8"))["project"]
     assert DISTRIBUTION != "semantify" and project["name"] == DISTRIBUTION
-    assert project["scripts"] == {"semantify": "semantify.cli:main"}
+    assert project["scripts"] == {"semantify": "semantify.cli:run"}
     assert all(extra.startswith(f"{DISTRIBUTION}[") for extra in project["optional-dependencies"]["all"])
     plugins = sorted([*root.glob("plugins/*/pyproject.toml"), *root.glob("examples/*/pyproject.toml")])
     assert len(plugins) >= 5

@@ -166,6 +166,46 @@ def test_clip_image_embeddings_equal_open_clip_on_the_same_images(clip_scorer, t
         np.testing.assert_allclose(ours.reshape(6, -1), ref, atol=1e-5)
 
 
+def test_clip_built_without_random_weights_holds_exactly_open_clips_weights(clip_scorer, tiny_clip):
+    """The scorer skips drawing initial weights that its strict load overwrites: every weight
+    and buffer (the text mask included) is the one open_clip's own loading gives."""
+    import torch
+
+    model, _, _ = direct_open_clip(tiny_clip)
+    ours = dict(clip_scorer._model.state_dict())
+    theirs = dict(model.state_dict())
+    assert ours.keys() == theirs.keys()
+    for key, value in theirs.items():
+        assert torch.equal(ours[key], value), key
+    for (key, value), (_, mine) in zip(model.named_buffers(), clip_scorer._model.named_buffers(), strict=True):
+        assert torch.equal(mine, value), key
+
+
+def test_a_random_tensor_that_no_load_writes_is_noticed():
+    """A model with a randomly drawn tensor outside its state dict cannot skip its random fills
+    (the scorer then builds it again the ordinary way)."""
+    import torch
+
+    from semantify.scoring.clip import _SkippedRandomInit
+
+    class Loaded(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.lin = torch.nn.Linear(3, 2)
+
+    class Unloaded(Loaded):
+        def __init__(self):
+            super().__init__()
+            self.register_buffer("noise", torch.empty(4).normal_(), persistent=False)
+
+    with _SkippedRandomInit() as skipped:
+        model = Loaded()
+    assert len(skipped.skipped) == 2 and skipped.all_loaded(model)  # weight and bias, both in the state dict
+    with _SkippedRandomInit() as skipped:
+        model = Unloaded()
+    assert not skipped.all_loaded(model)
+
+
 def test_clip_score_is_logit_scale_times_cosine(clip_scorer, tiny_clip):
     import torch
 

@@ -176,6 +176,55 @@ def _preprocess_overrides(cfg: dict[str, Any]) -> dict[str, Any]:
     return {arg: cfg[key] for key, arg in keys.items() if cfg.get(key) is not None}
 
 
+#: torch's random fills (``Tensor`` methods and ``torch.nn.init`` functions): what building a
+#: model draws its initial weights with
+RANDOM_FILLS = ("uniform_", "normal_", "trunc_normal_", "kaiming_uniform_", "kaiming_normal_", "xavier_uniform_",
+                "xavier_normal_", "orthogonal_", "sparse_", "random_", "bernoulli_", "exponential_", "log_normal_",
+                "cauchy_", "geometric_")
+
+
+class _SkippedRandomInit:
+    """A ``with`` block in which torch's random fills leave their tensor as it is (allocated, not
+    drawn), remembering each tensor so skipped; :meth:`all_loaded` then says whether a model's
+    state dict (which a strict load overwrites entirely) holds every one of them. Only used
+    around building a model whose every weight is loaded next."""
+
+    def __init__(self):
+        import torch
+
+        self.skipped: list[Any] = []
+        fills = {getattr(torch.Tensor, n, None) for n in RANDOM_FILLS} | {getattr(torch.nn.init, n, None) for n in RANDOM_FILLS}
+        fills.discard(None)
+        outer = self
+
+        class Mode(torch.overrides.TorchFunctionMode):
+            def __torch_function__(self, func, types, args=(), kwargs=None):
+                kwargs = kwargs or {}
+                if func in fills:
+                    tensor = args[0] if args else kwargs.get("tensor")
+                    if tensor is not None:
+                        outer.skipped.append(tensor)
+                        return tensor
+                return func(*args, **kwargs)
+
+        self._mode = Mode()
+
+    def __enter__(self) -> _SkippedRandomInit:
+        self._mode.__enter__()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._mode.__exit__(*exc)
+
+    def all_loaded(self, model) -> bool:
+        """True when every skipped tensor (or the tensor it is a view of) is in ``model``'s state
+        dict, so that the strict load that followed wrote it."""
+        loaded = {t.untyped_storage().data_ptr() for t in model.state_dict(keep_vars=True).values()}
+        ok = all(t.untyped_storage().data_ptr() in loaded for t in self.skipped)
+        self.skipped.clear()
+        return ok
+
+
 @contextmanager
 def _quiet_open_clip():
     """open_clip logs "initialized randomly" when a model is built before its weights load."""
@@ -263,7 +312,16 @@ class ClipScorer(Scorer):
         self.warnings: list[str] = []
         #: the local checkpoint (None while open_clip downloads a tag)
         self.weights_file: WeightsFile | None = None
+        self._weights_id: str | None = None
         self._load(quick_gelu)
+
+    @property
+    def weights_id(self) -> str | None:
+        """What names the weights' contents: ``sha256:<16 hex>`` of a local file (waiting for
+        its hash, read beside the build), or ``<model>:<tag>`` of open_clip's registry."""
+        if self._weights_id is None and self.weights_file is not None:
+            self._weights_id = "sha256:" + self.weights_file.sha256[:16]
+        return self._weights_id
 
     # -- loading -----------------------------------------------------------------------------
     def _model_name(self) -> str:
@@ -316,7 +374,7 @@ class ClipScorer(Scorer):
         evidence = Activation(qg, f"open_clip's registry entry for {name}/{tag}")
         activation, warning = clip_weights.choose_activation(evidence, quick_gelu, f"CLIP weights {name}/{tag}", name)
         self._warn(warning)
-        self.weights_id = f"{name}:{tag}"
+        self._weights_id = f"{name}:{tag}"
         checkpoint = cached_weights(name, tag)
         if checkpoint is None:
             if not _online():
@@ -334,7 +392,7 @@ class ClipScorer(Scorer):
         clip_weights.check_architecture(wf, name, model_cfg)
         activation, warning = clip_weights.decide_activation(wf, name, model_cfg, quick_gelu)
         self._warn(warning)
-        self.weights_id = "sha256:" + wf.sha256[:16]
+        wf.hash_in_background()  # read when the reference is (weights_id), after the model is built
         if wf.hf_config is not None:  # as open_clip's local-dir loading merges it
             preprocess = _preprocess_overrides(wf.hf_config.get("preprocess_cfg") or {})
         else:  # as the tag its cache folder holds
@@ -359,13 +417,21 @@ class ClipScorer(Scorer):
         activation_kwargs: dict[str, Any] = (
             {"force_quick_gelu": True} if self.quick_gelu else ({"quick_gelu": False} if model_cfg.get("quick_gelu") else {})
         )
-        try:
-            with _quiet_open_clip():
+        def build(skip_random_init: bool):
+            with _quiet_open_clip(), (_SkippedRandomInit() if skip_random_init else contextlib.nullcontext()) as skipped:
                 model, _, preprocess = open_clip.create_model_and_transforms(
                     name, pretrained=checkpoint, device="cpu", **activation_kwargs, **preprocess_overrides
                 )
             if checkpoint is None and self.weights_file is not None:
                 load_torchscript_into(model, self.weights_file.path)
+            return model, preprocess, skipped
+
+        try:
+            # every weight is then loaded (strictly), so drawing random ones first is wasted time
+            # (half the build of ViT-B-32); a tensor the load did not fill means building again
+            model, preprocess, skipped = build(True)
+            if not skipped.all_loaded(model):
+                model, preprocess, _ = build(False)
         except ScorerError:
             raise
         except Exception as exc:  # noqa: BLE001 - open_clip raises RuntimeError/KeyError/OSError...

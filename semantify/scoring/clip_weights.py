@@ -24,6 +24,7 @@ from __future__ import annotations
 import hashlib
 import os
 import re
+import threading
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -59,15 +60,42 @@ class WeightsFile:
     format: str  # "safetensors", "torch" or "torchscript"
     hf_config: dict[str, Any] | None = None  # the open_clip_config.json beside it
     _sha256: str | None = field(default=None, repr=False)
+    _hashing: tuple[threading.Thread, dict[str, Any]] | None = field(default=None, repr=False)
 
     @property
     def label(self) -> str:
         return FORMAT_LABELS[self.format] + (" in a Hugging Face snapshot folder" if self.given.is_dir() else "")
 
+    def hash_in_background(self) -> None:
+        """Start reading the file's sha256 on a thread of its own, so that building a model from
+        the file goes on meanwhile (hashing and reading let go of the GIL: ViT-B-32's 600 MB take
+        half a second); :attr:`sha256` waits for it."""
+        if self._sha256 is not None or self._hashing is not None:
+            return
+        box: dict[str, Any] = {}
+
+        def work() -> None:
+            try:
+                box["sha256"] = sha256_of(self.path)
+            except BaseException as exc:  # noqa: BLE001 - raised where the hash is read
+                box["error"] = exc
+
+        thread = threading.Thread(target=work, name="semantify-sha256", daemon=True)
+        thread.start()
+        self._hashing = (thread, box)
+
     @property
     def sha256(self) -> str:
         if self._sha256 is None:
-            self._sha256 = sha256_of(self.path)
+            if self._hashing is not None:
+                thread, box = self._hashing
+                thread.join()
+                self._hashing = None
+                if "error" in box:
+                    raise box["error"]
+                self._sha256 = box["sha256"]
+            else:
+                self._sha256 = sha256_of(self.path)
         return self._sha256
 
 
