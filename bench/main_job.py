@@ -1,10 +1,11 @@
 """Where the README's main job spends its time: `semantify fit-model` on Anny's adults, stage by stage.
 
 Runs the README's first command (``fit-model --plugin anny --model-option population=adults
---scorer measure --include height``) into a temporary folder, twice per checkout:
+--scorer measure --include height``) into a temporary folder, per checkout:
 
 - as a user runs it, in a fresh process (``python -m semantify``): its wall time, start-up and
-  exit included;
+  exit included (``--repeat N`` times, interleaved with the other checkout's; the fastest counts:
+  on a shared 2-core machine the same run varies by a third);
 - in this process with the pipeline's stages timed: generation (sampling, Anny's vertices,
   measuring), the selection, the score model's fits, the slider ranges, the mapper's training
   (its first half, the rescoring rounds on real meshes, the rest), the evaluation and the bundle.
@@ -16,7 +17,7 @@ the same runs are made with that code first, on the same machine and load, and t
 repository root on an idle machine (two jobs on 2 cores slow each other several-fold)::
 
     .venv/bin/python bench/main_job.py
-    .venv/bin/python bench/main_job.py --before /tmp/old
+    .venv/bin/python bench/main_job.py --before /tmp/old --repeat 2
 """
 
 from __future__ import annotations
@@ -52,7 +53,7 @@ STAGES = [
 ]
 
 
-def _timed(totals: dict, label: str, fn):
+def _timed(totals: dict, label: str, fn, returns_work: bool = False):
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         t0 = time.perf_counter()
@@ -61,7 +62,7 @@ def _timed(totals: dict, label: str, fn):
         finally:
             totals[label][0] += time.perf_counter() - t0
             totals[label][1] += 1
-        if label.strip().startswith("rescoring"):  # rescore() returns the function that does the work
+        if returns_work:  # rescore() returns the function that does the work: timed under its own label
             return _timed(totals, label + " ", out)
         return out
 
@@ -76,7 +77,7 @@ def staged_run(out: Path) -> dict:
         *path, name = attr.split(".")
         for part in path:
             owner = getattr(owner, part)
-        setattr(owner, name, _timed(totals, label, getattr(owner, name)))
+        setattr(owner, name, _timed(totals, label, getattr(owner, name), returns_work=attr == "MeshScorer.rescore"))
     from semantify.cli import main
 
     sys.argv = ["semantify", *COMMAND, "--out", str(out)]
@@ -91,6 +92,16 @@ def staged_run(out: Path) -> dict:
     if calls is not None:
         totals["  rescoring rounds' meshes"] = [calls[0], calls[1]]
     return dict(totals)
+
+
+def settle(below: float = 0.6, most: float = 240.0) -> float:
+    """Wait (at most ``most`` seconds) for the 1-minute load average to fall below ``below``; the
+    load it starts at. A run right after another starts with the load of the last (the job
+    measures on one thread when the cores look taken), so each run waits for the cores first."""
+    t0 = time.perf_counter()
+    while os.getloadavg()[0] >= below and time.perf_counter() - t0 < most:
+        time.sleep(5)
+    return os.getloadavg()[0]
 
 
 def _env(code: Path) -> dict:
@@ -118,6 +129,8 @@ def digests(out: Path) -> dict[str, str]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--before", type=Path, default=None, help="another semantify checkout, run first")
+    parser.add_argument("--repeat", type=int, default=1, help="fresh runs per checkout, interleaved (the fastest counts)")
+    parser.add_argument("--no-stages", action="store_true", help="only the fresh runs")
     parser.add_argument("--staged-only", action="store_true", help=argparse.SUPPRESS)  # the child run of a checkout
     parser.add_argument("--out", type=Path, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -127,34 +140,45 @@ def main() -> None:
     load = os.getloadavg()[0]
     print(f"`semantify {' '.join(COMMAND)}`: {os.cpu_count()} cores, load average {load:.1f}")
     codes = ([("before", args.before.resolve())] if args.before else []) + [("now", ROOT)]
-    results = {}
+    walls: dict[str, list[float]] = {name: [] for name, _ in codes}
+    files: dict[str, dict[str, str]] = {}
+    stages: dict[str, dict] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for name, code in codes:
-            wall = fresh_run(code, Path(tmp) / f"{name}-fresh")
-            child = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--staged-only", "--out",
-                                    str(Path(tmp) / f"{name}-staged")], cwd=code, env=_env(code),
-                                   capture_output=True, text=True)
-            if child.returncode != 0:
-                raise SystemExit(f"the staged run failed: {child.stderr.strip()[-800:]}")
-            stages = json.loads(child.stdout.strip().splitlines()[-1])
-            results[name] = (wall, stages, digests(Path(tmp) / f"{name}-fresh"), digests(Path(tmp) / f"{name}-staged"))
-        print(f"\n{'stage':42s}" + "".join(f"{n:>16s}" for n, _ in codes))
-        print(f"{'whole job, fresh process (as a user runs it)':42s}" + "".join(f"{results[n][0]:14.1f} s" for n, _ in codes))
-        labels = [label for *_, label in STAGES] + ["whole job, in process"]
-        for label in labels:
-            row = [results[n][1].get(label) for n, _ in codes]
-            print(f"{label:42s}" + "".join(f"{r[0]:14.1f} s" if r else f"{'-':>16s}" for r in row)
+        for r in range(args.repeat):  # interleaved, so that each checkout meets the same machine
+            for name, code in codes:
+                start_load = settle()
+                walls[name].append(fresh_run(code, Path(tmp) / f"{name}-fresh-{r}"))
+                print(f"{name}, run {r + 1}: {walls[name][-1]:.1f} s (started at load average {start_load:.1f})")
+                files.setdefault(name, digests(Path(tmp) / f"{name}-fresh-{r}"))
+                if digests(Path(tmp) / f"{name}-fresh-{r}") != files[name]:
+                    print(f"    NOTE: {name}'s runs did not write the same files")
+        if not args.no_stages:
+            for name, code in codes:
+                start_load = settle()
+                child = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--staged-only", "--out",
+                                        str(Path(tmp) / f"{name}-staged")], cwd=code, env=_env(code),
+                                       capture_output=True, text=True)
+                if child.returncode != 0:
+                    raise SystemExit(f"the staged run failed: {child.stderr.strip()[-800:]}")
+                stages[name] = json.loads(child.stdout.strip().splitlines()[-1])
+                same = digests(Path(tmp) / f"{name}-staged") == files[name]
+                print(f"{name}, staged run (started at load average {start_load:.1f}): "
+                      f"the same files as its fresh runs: {'yes' if same else 'NO'}")
+    print(f"\n{'stage':44s}" + "".join(f"{n:>16s}" for n, _ in codes))
+    print(f"{'whole job, fresh process (fastest)':44s}" + "".join(f"{min(walls[n]):14.1f} s" for n, _ in codes))
+    if stages:
+        for label in [label for *_, label in STAGES] + ["whole job, in process"]:
+            row = [stages[n].get(label) for n, _ in codes]
+            print(f"{label:44s}" + "".join(f"{r[0]:14.1f} s" if r else f"{'-':>16s}" for r in row)
                   + (f"   ({row[-1][1]} calls)" if row[-1] and row[-1][1] > 1 else ""))
-        now = results["now"]
-        print(f"\nfresh and staged runs wrote the same dataset and mapper: {'yes' if now[2] == now[3] else 'NO'}")
-        if args.before:
-            before = results["before"]
-            same_data = {k: v for k, v in before[2].items() if k.startswith("dataset")} == \
-                        {k: v for k, v in now[2].items() if k.startswith("dataset")}
-            same_mapper = before[2].get("bundle/mapper.safetensors") == now[2].get("bundle/mapper.safetensors")
-            print(f"before and now: dataset files {'identical' if same_data else 'DIFFERENT'}, "
-                  f"mapper.safetensors {'identical' if same_mapper else 'different'}; "
-                  f"whole job {before[0] / now[0]:.2f}x faster")
+    if args.before:
+        before, now = files["before"], files["now"]
+        same_data = {k: v for k, v in before.items() if k.startswith("dataset")} == \
+                    {k: v for k, v in now.items() if k.startswith("dataset")}
+        same_mapper = before.get("bundle/mapper.safetensors") == now.get("bundle/mapper.safetensors")
+        print(f"\nbefore and now: dataset files {'identical' if same_data else 'DIFFERENT'}, "
+              f"mapper.safetensors {'identical' if same_mapper else 'different'}; "
+              f"whole job {min(walls['before']) / min(walls['now']):.2f}x faster (fastest runs)")
     print(f"load average at the end: {os.getloadavg()[0]:.1f}")
 
 

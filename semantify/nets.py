@@ -5,6 +5,7 @@ and run with these, so the two networks are made the same way."""
 from __future__ import annotations
 
 import contextlib
+from collections import deque
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any
 
@@ -47,12 +48,59 @@ def usable_cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
+#: the span the 1-minute load average mostly reflects (seconds)
+LOAD_WINDOW = 60.0
+#: fewer free cores than this (the cores less the load of other work) count as taken
+FREE_CORES = 1.0
+_own_samples: deque[tuple[float, float]] = deque()
+
+
+def own_load() -> float:
+    """This process's own part of the load average: the cores it kept busy (CPU seconds of all
+    its threads per second) over about the last minute, measured from its earlier calls (the
+    first call: since the process started, where the system says when that was)."""
+    import os
+    import time
+
+    now, cpu = time.monotonic(), time.process_time()
+    samples = _own_samples
+    while samples and now - samples[0][0] > LOAD_WINDOW:
+        samples.popleft()
+    if samples and now - samples[0][0] >= 1.0:
+        since, cpu_then = samples[0]
+    else:
+        since, cpu_then = now - _process_age(), 0.0
+    samples.append((now, cpu))
+    if now - since < 1.0:
+        return 0.0
+    rate = (cpu - cpu_then) / (now - since)
+    # the load average is a decaying mean: a process that started less than a minute ago weighs
+    # in by the part of the minute it has run
+    return max(0.0, rate * min(1.0, (now - since) / LOAD_WINDOW))
+
+
+def _process_age() -> float:
+    """Seconds since this process started (0 where the system does not say)."""
+    import os
+
+    try:
+        with open("/proc/self/stat", "rb") as f:
+            fields = f.read().rsplit(b")", 1)[1].split()
+        with open("/proc/uptime", "rb") as f:
+            uptime = float(f.read().split()[0])
+        return max(0.0, uptime - int(fields[19]) / os.sysconf("SC_CLK_TCK"))
+    except (OSError, ValueError, IndexError):
+        return 0.0
+
+
 def cores_taken() -> bool:
-    """Whether the machine's cores are taken by other work: the 1-minute load average is at
-    least the cores this process may run on. torch's threads then wait for each other (on the
-    2-core development machine at load 7, CLIP's text tower took 15.5 s for 1,500 words on two
-    threads and 8.4 s on one, the same embeddings bit for bit), so work that would use them all
-    runs on one instead."""
+    """Whether the machine's cores are taken by other work: fewer than :data:`FREE_CORES` of
+    the cores this process may run on are left by the 1-minute load average less this
+    process's own part of it (:func:`own_load`: a long job's own threads must not make it
+    think the machine busy). torch's threads then wait for each other (on the 2-core
+    development machine at load 7, CLIP's text tower took 15.5 s for 1,500 words on two threads
+    and 8.4 s on one, the same embeddings bit for bit), so work that would use them all runs on
+    one instead."""
     import os
 
     try:
@@ -60,7 +108,7 @@ def cores_taken() -> bool:
     except (AttributeError, OSError):  # no load average here (Windows): keep every thread
         return False
     cores = usable_cores()
-    return cores > 1 and load >= cores
+    return cores > 1 and cores - max(0.0, load - own_load()) < FREE_CORES
 
 
 def mlp(inputs: int, hidden: Sequence[int], outputs: int, activation: Any):

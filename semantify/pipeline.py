@@ -33,7 +33,7 @@ if TYPE_CHECKING:  # pragma: no cover
 
 #: fit-model's training defaults: the paper's 50 epochs at batch 1500 and lr 1e-4 take only ~100
 #: optimiser steps on a few thousand samples and underfit; these converge (see docs/selection.md)
-FIT_EPOCHS, FIT_BATCH_SIZE, FIT_LR = 150, 256, 1e-3
+FIT_EPOCHS, FIT_BATCH_SIZE, FIT_LR = 75, 256, 1e-3
 PAPER_EPOCHS, PAPER_BATCH_SIZE, PAPER_LR = 50, 1500, 1e-4
 #: validation samples whose meshes give the per-vertex error (evenly spread over the split)
 EVAL_MESHES = 10_000

@@ -100,6 +100,29 @@ def test_threads_and_few_measures_give_the_same_numbers(toy_model, monkeypatch):
                                   scorer.scores(scorer.embed_samples(vertices=bodies), words))
 
 
+def test_a_jobs_own_threads_do_not_make_the_machine_look_busy(monkeypatch):
+    """The load average counts this process's own threads: a minute of its own two-thread work
+    (load 2 on 2 cores) still measures on both cores, the same load from other work does not,
+    and this process's part is the CPU it used lately."""
+    import os
+    import time
+
+    from semantify import nets
+
+    monkeypatch.setattr(nets, "usable_cores", lambda: 2)
+    monkeypatch.setattr(os, "getloadavg", lambda: (2.0, 2.0, 2.0))
+    monkeypatch.setattr(nets, "own_load", lambda: 1.9)  # ours: the machine is free for us
+    assert not nets.cores_taken()
+    monkeypatch.setattr(nets, "own_load", lambda: 0.0)  # someone else's
+    assert nets.cores_taken()
+    monkeypatch.undo()
+    nets.own_load()
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < 1.5:  # one core busy for 1.5 s
+        pass
+    assert 0.003 < nets.own_load() < 0.06  # at most 1.5/60 of a core, as a minute's decaying average weighs it (less when busy)
+
+
 def test_measure_scorer_follows_the_models_axes(toy_model):
     import semantify
 

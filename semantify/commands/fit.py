@@ -295,8 +295,9 @@ def fit_model_command(
     """Generate a dataset, select descriptors and train the mapper, in one command.
 
     Run it again with other descriptor options (and --overwrite) to retrain from the same
-    dataset without rendering again. Training defaults here converge (150 epochs, batch 256,
-    lr 1e-3); --paper-defaults uses the paper's 50 epochs, batch 1500, lr 1e-4.
+    dataset without rendering again. Training defaults here converge (75 epochs, batch 256,
+    lr 1e-3, with rounds of scoring the mapper's meshes); --paper-defaults uses the paper's 50
+    epochs, batch 1500, lr 1e-4.
     """
     from semantify.selection.clusters import parse_k_range
 

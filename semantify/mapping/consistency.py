@@ -45,8 +45,8 @@ PRIOR = 0.01
 BOX_BATCH = 256
 #: rounds of scoring the mapper's meshes for real and learning the surrogate again
 ROUNDS = 4
-#: steps of a round's score-model refit after the first (it starts from the last round's: the
-#: data grew by a quarter; the first round's refit, from scratch, takes the full 800)
+#: steps of a round's score-model refit (it starts from the score model it replaces: the
+#: selection's, cut to the sliders, or the last round's; the data grew by a quarter)
 REFIT_STEPS = 200
 #: slider settings whose meshes each round scores for real (at most; see :func:`round_size`)
 ROUND_SETTINGS = 256
@@ -195,7 +195,8 @@ def train_consistent(
         train_mapper,
         validation_errors,
     )
-    from semantify.selection.surrogate import fit_surrogate
+    from semantify.nets import torch_threads
+    from semantify.selection.surrogate import fit_surrogate, same_shape
 
     s = np.asarray(scores, np.float32)
     c = np.asarray(coefficients, np.float32)
@@ -241,9 +242,12 @@ def train_consistent(
         repeat = max(1, len(s) // (4 * len(predicted)))  # the new pairs weigh a quarter of the dataset
         seen_c += [predicted] * repeat
         seen_s += [measured] * repeat
-        warm = round_ > 1  # the last round's surrogate was fitted on these descriptors: same shape
-        surrogate = fit_surrogate(np.concatenate(seen_c), np.concatenate(seen_s), descriptors, seed=seed + round_,
-                                  start=surrogate if warm else None, **({"steps": REFIT_STEPS} if warm else {}))
+        # the surrogate has these descriptors' shape (the selection's, cut to them, or the last
+        # round's): the refit starts from it; a small network, so on one thread
+        warm = same_shape(surrogate, c.shape[1], s.shape[1])
+        with torch_threads(1):
+            surrogate = fit_surrogate(np.concatenate(seen_c), np.concatenate(seen_s), descriptors, seed=seed + round_,
+                                      start=surrogate if warm else None, **({"steps": REFIT_STEPS} if warm else {}))
         count = (epochs - first) // rounds + (1 if round_ <= (epochs - first) % rounds else 0)
         if count < 1:
             continue

@@ -96,23 +96,18 @@ class Surrogate:
         return net.eval()
 
     def restricted(self, names: Sequence[str]) -> Surrogate:
-        """The same model giving only the scores of ``names`` (in that order)."""
-        import torch
-        from torch import nn
-
-        columns = torch.as_tensor(self.subset(names))
-        full = self.network
-
-        class Columns(nn.Module):
-            def __init__(self):
-                super().__init__()
-                self.full = full
-
-            def forward(self, coefficients):
-                return self.full(coefficients)[:, columns]
-
-        return Surrogate(Columns().eval(), list(names), self.coefficient_dim, self.hidden,
+        """The same model giving only the scores of ``names`` (in that order): a surrogate of
+        their shape (its last layer cut to their rows, :meth:`columns`), which a refit on those
+        descriptors can start from."""
+        return Surrogate(self.columns(self.subset(names)), [str(n) for n in names], self.coefficient_dim, self.hidden,
                          {n: self.holdout_error[n] for n in names if n in self.holdout_error})
+
+
+def same_shape(surrogate: Surrogate | None, coefficient_dim: int, num_scores: int, hidden: Sequence[int] = HIDDEN) -> bool:
+    """Whether ``surrogate`` is a network :func:`fit_surrogate` can start from for this shape."""
+    return (surrogate is not None and hasattr(getattr(surrogate, "network", None), "net")
+            and (surrogate.coefficient_dim, len(surrogate.descriptors), tuple(surrogate.hidden))
+            == (int(coefficient_dim), int(num_scores), tuple(int(h) for h in hidden)))
 
 
 def fit_surrogate(
@@ -146,7 +141,7 @@ def fit_surrogate(
     torch.manual_seed(int(seed))
     net = build_surrogate(c.shape[1], s.shape[1], hidden)
     if start is not None:
-        if (start.coefficient_dim, len(start.descriptors), tuple(start.hidden)) != (c.shape[1], s.shape[1], tuple(hidden)):
+        if not same_shape(start, c.shape[1], s.shape[1], hidden):
             raise InputError("a surrogate starts only from one of the same shape")
         net.net.load_state_dict(start.network.net.state_dict())
     c_std = c[train].std(0)
