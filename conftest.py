@@ -12,7 +12,11 @@ The README's ``python -m pytest`` runs in worker processes (pyproject's ``addopt
 Work goes out in groups, one group to one worker (``pytest_collection_modifyitems`` below):
 
 - a test file's tests are a group, so its module fixtures are built once;
-- every test that uses the local Ray instance (``ray_cluster``) is one group: one Ray at a time;
+- every test that uses the local Ray instance (``ray_cluster``) is one group, "ray", so that the
+  instance is started once; tests/test_ray_cluster.py's multi-node cluster is another,
+  "ray-nodes". The two may run at the same time (each Ray has its own ports and folders, and
+  neither is one that an address-less ``ray.init()`` joins), as may the Ray tests that start
+  their own instance or cluster (their files' groups);
 - every test that drives headless Chromium (``chromium``) is one group: one browser at a time,
   each with the CPU that software WebGL needs;
 - :data:`FIRST` groups are sent out first, the longest ones, so that no worker is left with a
@@ -48,6 +52,7 @@ FIXTURE_GROUPS = {"ray_cluster": "ray", "chromium": "browser"}
 #: the groups that take longest (about 20 s or more on 2 busy cores), longest first: a worker
 #: that starts one of them early leaves the short ones to fill the other workers' time
 FIRST = (
+    "ray-nodes",
     "ray",
     "tests/test_fit.py",
     "browser",

@@ -3,30 +3,25 @@
 Each test gives a second mistake the command would only meet later (a model that fails to
 build, a bundle that does not exist): the error a user gets must be the first one, alone on one
 line, so they learn it at once instead of after building a model or computing a mesh.
+
+The commands run in this process (``run_cli``, isolated as a new process would be): the order
+of the errors is what is tested, not a process of its own.
 """
 
 from __future__ import annotations
 
-import os
 import socket
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 from semantify.errors import InputError
+from tests.fixtures.cli import run_cli
 
 #: a place even root cannot create files in (a virtual file system)
 UNWRITABLE = Path("/proc/semantify-cannot-write-here")
 #: Anny with an option its constructor refuses: an error only building the model would give
 BROKEN_ANNY = ["-p", "anny", "--model-option", "batch_size=0"]
-
-
-def run_cli(*args, timeout=300):
-    env = {k: v for k, v in os.environ.items() if k != "SEMANTIFY_STRICT_PLUGINS"}
-    return subprocess.run([sys.executable, "-m", "semantify", *map(str, args)], capture_output=True, text=True,
-                          env=env, timeout=timeout)
 
 
 def one_error_line(result) -> str:
@@ -134,12 +129,10 @@ OUT_OF_LIMITS = [
 
 @pytest.mark.parametrize("command,args,words", OUT_OF_LIMITS, ids=lambda v: v if isinstance(v, str) else None)
 def test_a_size_or_seed_out_of_limits_is_one_line_before_the_dataset_or_bundle_is_read(command, args, words, tmp_path):
-    from tests.fixtures.cli import run_cli as run_here
-
     out = tmp_path / "out"
     where = {"train": ["--out", out, "--descriptors", "tall"], "export": ["--out", tmp_path / "keys.glb"],
              "evaluate": ["--out", out], "select": ["--out", out], "discover": ["--out", out]}[command]
-    line = one_error_line(run_here(command, tmp_path / NOWHERE, *where, *args))
+    line = one_error_line(run_cli(command, tmp_path / NOWHERE, *where, *args))
     assert words in line, line
     assert NOWHERE not in line and not out.exists() and not (tmp_path / "keys.glb").exists()
 
@@ -153,12 +146,10 @@ def test_a_size_or_seed_out_of_limits_is_one_line_before_the_dataset_or_bundle_i
     (["--size", "100000"], "--size must be a whole number from 16 to 2,048"),
 ])
 def test_a_generation_size_out_of_limits_is_one_line_before_the_model_is_built(command, args, words, tmp_path):
-    from tests.fixtures.cli import run_cli as run_here
-
     if command == "fit-model" and args[0] == "--batch-size":
         args = ["--train-batch-size", "100000000"]
         words = "--train-batch-size must be a whole number from 1 to 10,000,000"
-    line = one_error_line(run_here(command, *BROKEN_ANNY, "--scorer", "measure", "--out", tmp_path / "run", *args))
+    line = one_error_line(run_cli(command, *BROKEN_ANNY, "--scorer", "measure", "--out", tmp_path / "run", *args))
     assert words in line, line
     assert not (tmp_path / "run").exists()
 
@@ -170,19 +161,15 @@ def test_a_generation_size_out_of_limits_is_one_line_before_the_model_is_built(c
     (["--num-descriptors", "0"], "--num-descriptors must be a whole number from 1"),
 ])
 def test_fit_models_training_and_selection_options_are_checked_before_hours_of_generation(args, words, tmp_path):
-    from tests.fixtures.cli import run_cli as run_here
-
-    line = one_error_line(run_here("fit-model", *BROKEN_ANNY, "--scorer", "measure", "--out", tmp_path / "run", *args))
+    line = one_error_line(run_cli("fit-model", *BROKEN_ANNY, "--scorer", "measure", "--out", tmp_path / "run", *args))
     assert words in line and "batch_size" not in line, line
     assert not (tmp_path / "run").exists()
 
 
 def test_a_model_option_that_would_build_a_huge_mesh_is_refused_by_the_model(tmp_path):
-    from tests.fixtures.cli import run_cli as run_here
-
     for model, option, words in (("toy", "rings=1000000000", "rings must be from 4 to 512"),
                                  ("blob", "subdivisions=30", "subdivisions must be from 0 to 7")):
-        line = one_error_line(run_here("generate", "-p", model, "--model-option", option, "--scorer", "measure",
+        line = one_error_line(run_cli("generate", "-p", model, "--model-option", option, "--scorer", "measure",
                                        "--samples", "4", "--out", tmp_path / model))
         assert words in line, line
         assert not (tmp_path / model).exists()
@@ -199,8 +186,6 @@ LONG_NAME = "n" * 300  # longer than a file name may be (255 bytes): a look-up r
     ["sliders", "b", "--save-dir", LONG_NAME, "--port", "1"], ["descriptors", f"{LONG_NAME}/words.txt"],
 ])
 def test_a_path_too_long_for_the_file_system_is_one_line(args, tmp_path):
-    from tests.fixtures.cli import run_cli as run_here
-
-    line = one_error_line(run_here(*args, cwd=tmp_path))
+    line = one_error_line(run_cli(*args, cwd=tmp_path))
     assert "bytes (at most 255)" in line or "too long for the file system" in line, line
     assert len(line) < 400 and not list(tmp_path.iterdir())

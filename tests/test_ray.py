@@ -1,7 +1,13 @@
 """Generation on Ray: the same files as a local run, retries, resuming, worker errors, the CLI.
 
-Every test shares one local Ray instance (``ray_cluster``: 2 CPUs, no GPU); runs are small, and
-those whose point is not several workers start one (each worker imports torch, CLIP, the model).
+The tests that run on Ray in this process share one local Ray instance (``ray_cluster``: 2 CPUs,
+no GPU; conftest.py's ``FIXTURE_GROUPS`` puts them in one pytest-xdist worker, the "ray" group);
+runs are small, and those whose point is not several workers start one (each worker imports
+torch, CLIP, the model). The others (a ``semantify`` process with a Ray instance of its own, no
+Ray at all, an unreachable address) are this file's group and may run beside the "ray" group and
+tests/test_ray_cluster.py's cluster: every Ray instance has its own ports and session folder, and
+none of them is one that ``ray.init()`` without an address would join (that cluster does not
+write its address where Ray looks for one).
 """
 
 from __future__ import annotations
@@ -15,9 +21,6 @@ import pytest
 
 from semantify.errors import EngineError
 from tests.fixtures.cli import one_line_error, run_cli
-
-#: one Ray instance for the module (pytest-xdist's --dist loadgroup keeps such tests in one worker)
-pytestmark = pytest.mark.xdist_group("ray")
 
 SIZE = 64
 SMALL = {"samples": 20, "shard_size": 6, "batch_size": 4, "size": SIZE}
@@ -213,11 +216,19 @@ def test_a_local_run_on_two_threads_writes_the_files_of_ray_workers_on_one(tmp_p
     Anny's (64 bodies x 136 blend shapes x 41,154 coordinates) has other float bits on two
     threads than on one; the local run used every core, each Ray worker one, and the shards
     differed. ``AVX2_MKL`` makes MKL take those kernels on any x86 processor, as there."""
+    from concurrent.futures import ThreadPoolExecutor
+
     common = ["generate", "--plugin", "anny", "--scorer", "measure", "--samples", 64, "--batch-size", 64,
               "--size", 32]
-    local = run_process(*common, "--out", tmp_path / "local", env={**AVX2_MKL, "OMP_NUM_THREADS": "2"})
+    # the two processes at once (the Ray one mostly waits for its instance and workers to start);
+    # each one's float bits depend on its own thread count, not on what else the machine runs
+    with ThreadPoolExecutor(2) as pool:
+        local = pool.submit(run_process, *common, "--out", tmp_path / "local",
+                            env={**AVX2_MKL, "OMP_NUM_THREADS": "2"})
+        on_ray = pool.submit(run_process, *common, "--engine", "ray", "--out", tmp_path / "ray",
+                             env=AVX2_MKL)  # its own Ray
+        local, on_ray = local.result(), on_ray.result()
     assert local.returncode == 0, local.stderr
-    on_ray = run_process(*common, "--engine", "ray", "--out", tmp_path / "ray", env=AVX2_MKL)  # its own Ray
     assert on_ray.returncode == 0, on_ray.stderr
     assert folder_files(tmp_path / "ray") == folder_files(tmp_path / "local")
 

@@ -6,6 +6,12 @@ The cluster (``nodes``) is :class:`ray.cluster_utils.Cluster`: a head and two wo
 CPU each, each with a resource of its own and a temporary folder of its own (no file is shared
 between nodes but what Ray itself sends: the dataset folder is the driver's only). Tests that
 remove or add nodes put the cluster back as they found it.
+
+The tests on that cluster are one pytest-xdist group ("ray-nodes"), which may run beside
+tests/test_ray.py's: the cluster does not write its address to ``/tmp/ray/ray_current_cluster``
+(:class:`Nodes`), so a ``ray.init()`` elsewhere on the machine without an address starts its own
+instance instead of joining this one. The ``ray start`` recipe starts its own nodes and is this
+file's group.
 """
 
 from __future__ import annotations
@@ -23,7 +29,7 @@ import pytest
 
 from tests.test_ray import folder_files, run_process, wait_until
 
-pytestmark = pytest.mark.xdist_group("ray")
+pytestmark = pytest.mark.xdist_group("ray-nodes")
 
 #: toy bodies, measured: many small batches, so that a run has batches in flight on every node
 RUN = {"scorer": "measure", "renderer": None, "samples": 96, "shard_size": 12, "batch_size": 2, "size": 32}
@@ -35,12 +41,20 @@ class Nodes:
     node ids by name."""
 
     def __init__(self):
+        from unittest import mock
+
+        import ray._private.utils
         from ray.cluster_utils import Cluster
 
         self.root = Path(tempfile.mkdtemp(prefix="sem-ray-", dir="/tmp"))  # short: Ray's socket paths
         self.cluster = Cluster(enable_token_auth=False)
         self.nodes: dict[str, object] = {}
-        self.add("head")
+        # Cluster writes the head's address to /tmp/ray/ray_current_cluster "for convenience in unit
+        # testing", where every ray.init() without an address on this machine would find it and
+        # join this cluster (tests/test_ray.py's `semantify` process with a Ray of its own, running
+        # in another worker): the tests here connect by address, and nothing else should
+        with mock.patch.object(ray._private.utils, "write_ray_address", lambda *args, **kwargs: None):
+            self.add("head")
         for name in ("a", "b"):
             self.add(name)
 
@@ -190,7 +204,9 @@ def test_the_driver_dies_the_cluster_stays_and_a_rerun_resumes(nodes, toy_model,
 
     from semantify.data.generate import generate_dataset
 
-    args = ["generate", "--plugin", "toy", "--scorer", "measure", "--samples", 2000, "--batch-size", 4,
+    # 4 shards of 250 (the command's shard size) of many small batches: after the first shard
+    # the driver has 3 shards to go when it is killed
+    args = ["generate", "--plugin", "toy", "--scorer", "measure", "--samples", 1000, "--batch-size", 4,
             "--size", 32, "--engine", "ray", "--address", nodes.address, "--out", tmp_path / "ray"]
     out = tmp_path / "ray"
     env = {k: v for k, v in os.environ.items() if k not in ("SEMANTIFY_STRICT_PLUGINS", "RAY_ADDRESS")}
@@ -204,7 +220,7 @@ def test_the_driver_dies_the_cluster_stays_and_a_rerun_resumes(nodes, toy_model,
         if driver.poll() is None:
             driver.kill()
     written = {p.name: (p.stat().st_ino, p.stat().st_mtime_ns) for p in out.glob("shard-*.npz")}
-    assert 0 < len(written) < 8, "killed after its first shard, before its last"
+    assert 0 < len(written) < 4, "killed after its first shard, before its last"
     assert all(n["Alive"] for n in ray.nodes() if n["NodeID"] in {nodes.node_id(x) for x in nodes.nodes}), \
         "every node of the cluster is still up"
     assert wait_until(lambda: not alive_workers(), 60), "the dead driver's workers are stopped"
@@ -214,7 +230,7 @@ def test_the_driver_dies_the_cluster_stays_and_a_rerun_resumes(nodes, toy_model,
     for name, stat in written.items():
         p = out / name
         assert (p.stat().st_ino, p.stat().st_mtime_ns) == stat, f"{name} was kept, not computed again"
-    generate_dataset(tmp_path / "local", toy_model, scorer="measure", renderer=None, samples=2000, batch_size=4,
+    generate_dataset(tmp_path / "local", toy_model, scorer="measure", renderer=None, samples=1000, batch_size=4,
                      size=32)
     assert folder_files(out) == folder_files(tmp_path / "local")
 
@@ -269,6 +285,7 @@ def ray_start(log: Path, *args) -> subprocess.Popen:
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("tests/test_ray_cluster.py")  # its own nodes: no need to wait for the cluster's group
 def test_the_ray_start_recipe_of_the_docs_writes_the_files_of_a_local_run(tmp_path):
     """docs/scale.md's recipe for a real cluster, on this machine: ``ray start --head`` and ``ray
     start --address`` (each node with its own --temp-dir: nothing shared), then ``semantify
