@@ -49,15 +49,24 @@ MAX_WORKERS = 4
 #: groups that fixtures name: tests that use the fixture run one after another, in one worker
 FIXTURE_GROUPS = {"ray_cluster": "ray", "chromium": "browser"}
 
-#: the groups that take longest (about 20 s or more on 2 busy cores), longest first: a worker
-#: that starts one of them early leaves the short ones to fill the other workers' time
+#: the groups that take longest (about 10 s or more on 2 busy cores), longest first: a worker
+#: that starts one of them early leaves the short ones to fill the other workers' time (the
+#: browser tests' group is the longest since the Ray tests are four groups: about 100 s, then
+#: "ray" 80, "ray-nodes" 60, tests/test_fit.py 50, tests/test_ray.py 30; 2 workers on 2 cores)
 FIRST = (
-    "ray-nodes",
-    "ray",
-    "tests/test_fit.py",
     "browser",
+    "ray",
+    "ray-nodes",
+    "tests/test_fit.py",
+    "tests/test_ray.py",
     "plugins/semantify-anny/tests/test_anny_commands.py",
     "tests/test_fidelity.py",
+    "tests/test_progress.py",
+    "tests/test_ray_cluster.py",
+    "tests/test_dataset.py",
+    "tests/test_sliders_sessions.py",
+    "tests/test_sliders_security.py",
+    "tests/test_web_page.py",
     "tests/test_discover.py",
     "tests/test_reachable.py",
 )

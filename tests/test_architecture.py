@@ -15,6 +15,7 @@
 from __future__ import annotations
 
 import ast
+import functools
 import re
 from pathlib import Path
 
@@ -52,6 +53,13 @@ def module_name(path: Path) -> str:
 
 
 def modules() -> dict[str, ast.Module]:
+    """Module name -> its parsed source (the trees are read, never changed)."""
+    return dict(_parsed())
+
+
+@functools.cache
+def _parsed() -> dict[str, ast.Module]:
+    # parsed once for the file's tests (each read every module: 0.5-1 s a test on a busy machine)
     return {module_name(p): ast.parse(p.read_text(encoding="utf-8")) for p in sorted(PACKAGE.rglob("*.py"))}
 
 
@@ -91,6 +99,11 @@ def in_cli(name: str) -> bool:
 
 def import_graph() -> dict[str, set[str]]:
     """Library module -> the library modules it imports (anywhere in the file)."""
+    return {name: set(edges) for name, edges in _import_graph().items()}
+
+
+@functools.cache
+def _import_graph() -> dict[str, set[str]]:
     mods = modules()
     graph: dict[str, set[str]] = {}
     for name, tree in mods.items():

@@ -221,12 +221,15 @@ def test_a_local_run_on_two_threads_writes_the_files_of_ray_workers_on_one(tmp_p
     common = ["generate", "--plugin", "anny", "--scorer", "measure", "--samples", 64, "--batch-size", 64,
               "--size", 32]
     # the two processes at once (the Ray one mostly waits for its instance and workers to start);
-    # each one's float bits depend on its own thread count, not on what else the machine runs
+    # each one's float bits depend on its own thread count, not on what else the machine runs.
+    # The Ray one's own instance declares one CPU (RAY_OVERRIDE_RESOURCES, what Ray's autoscaler
+    # sets on the nodes it starts): the one batch of 64 goes to one worker either way, and a
+    # second worker would load Anny for nothing
     with ThreadPoolExecutor(2) as pool:
         local = pool.submit(run_process, *common, "--out", tmp_path / "local",
                             env={**AVX2_MKL, "OMP_NUM_THREADS": "2"})
         on_ray = pool.submit(run_process, *common, "--engine", "ray", "--out", tmp_path / "ray",
-                             env=AVX2_MKL)  # its own Ray
+                             env={**AVX2_MKL, "RAY_OVERRIDE_RESOURCES": '{"CPU": 1}'})  # its own Ray
         local, on_ray = local.result(), on_ray.result()
     assert local.returncode == 0, local.stderr
     assert on_ray.returncode == 0, on_ray.stderr
