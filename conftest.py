@@ -50,13 +50,14 @@ MAX_WORKERS = 4
 FIXTURE_GROUPS = {"ray_cluster": "ray", "chromium": "browser"}
 
 #: the groups that take longest (about 10 s or more on 2 busy cores), longest first: a worker
-#: that starts one of them early leaves the short ones to fill the other workers' time (the
-#: browser tests' group is the longest since the Ray tests are four groups: about 100 s, then
-#: "ray" 80, "ray-nodes" 60, tests/test_fit.py 50, tests/test_ray.py 30; 2 workers on 2 cores)
+#: that starts one of them early leaves the short ones to fill the other workers' time. The two
+#: Ray groups start side by side (about 80 and 60 s on 2 busy cores), the browser's (about 100 s)
+#: goes to the worker that is done first: beside the browser's software WebGL, which takes more
+#: than a core while a page loads, the Ray tests' actor starts took ~30 s longer in all
 FIRST = (
-    "browser",
     "ray",
     "ray-nodes",
+    "browser",
     "tests/test_fit.py",
     "tests/test_ray.py",
     "plugins/semantify-anny/tests/test_anny_commands.py",

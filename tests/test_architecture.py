@@ -177,8 +177,9 @@ def test_no_module_level_getattr_and_no_reexports():
 
 def test_no_private_name_is_imported_from_another_module():
     offenders = []
-    for path in [*PACKAGE.rglob("*.py"), *ROOT.glob("plugins/*/semantify_*/*.py"), *ROOT.glob("examples/*/*/*.py")]:
-        tree = ast.parse(path.read_text(encoding="utf-8"))
+    library = {p: _parsed()[module_name(p)] for p in PACKAGE.rglob("*.py")}  # parsed once already
+    for path in [*library, *ROOT.glob("plugins/*/semantify_*/*.py"), *ROOT.glob("examples/*/*/*.py")]:
+        tree = library.get(path) or ast.parse(path.read_text(encoding="utf-8"))
         for target, names, line in imports(tree):
             if target.startswith("semantify"):
                 offenders += [f"{path.relative_to(ROOT)}:{line} imports {target}.{n}" for n in names
