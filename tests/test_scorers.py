@@ -100,6 +100,22 @@ def test_threads_and_few_measures_give_the_same_numbers(toy_model, monkeypatch):
                                   scorer.scores(scorer.embed_samples(vertices=bodies), words))
 
 
+def test_volume_and_area_in_pieces_are_the_numbers_of_all_meshes_at_once(toy_model, monkeypatch):
+    """Meshes go through volume and area a few at a time (for the CPU's caches): bit for bit
+    the numbers of the whole batch at once, and of each mesh alone."""
+    from semantify.scoring import measure
+
+    bodies = toy_model.vertices_array(shape=toy_model.spaces["shape"].sampler.sample(np.arange(11), 4))
+    pieces = measure.volume_and_area(bodies, toy_model.faces)
+    monkeypatch.setattr(measure, "VOLUME_MESHES", 64)
+    whole = measure.volume_and_area(bodies, toy_model.faces)
+    for a, b in zip(pieces, whole, strict=True):
+        np.testing.assert_array_equal(a, b)
+    volume, area = measure.volume_and_area(bodies[3:5], toy_model.faces)
+    np.testing.assert_array_equal(volume, whole[0][3:5])
+    np.testing.assert_array_equal(area, whole[1][3:5])
+
+
 def test_a_jobs_own_threads_do_not_make_the_machine_look_busy(monkeypatch):
     """The load average counts this process's own threads: a minute of its own two-thread work
     (load 2 on 2 cores) still measures on both cores, the same load from other work does not,
@@ -116,6 +132,9 @@ def test_a_jobs_own_threads_do_not_make_the_machine_look_busy(monkeypatch):
     monkeypatch.setattr(nets, "own_load", lambda: 0.0)  # someone else's
     assert nets.cores_taken()
     monkeypatch.undo()
+    from collections import deque
+
+    monkeypatch.setattr(nets, "_own_samples", deque())  # what this process did before the test is not counted
     nets.own_load()
     t0 = time.perf_counter()
     while time.perf_counter() - t0 < 1.5:  # one core busy for 1.5 s

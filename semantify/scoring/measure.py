@@ -115,24 +115,53 @@ def unique_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return edges, inverse.reshape(-1, 3)
 
 
-def _cross(a: Sequence[np.ndarray], b: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+#: meshes whose volume and area are computed at once: their per-face arrays then stay in the
+#: CPU's caches (32 Anny bodies in pieces of 4 took 0.08 s against 0.12 s at once, the same
+#: numbers bit for bit: each mesh's sums are its own)
+VOLUME_MESHES = 4
+
+
+def _cross_into(a: Sequence[np.ndarray], b: Sequence[np.ndarray], scratch: np.ndarray) -> tuple[np.ndarray, ...]:
     """The cross product of vectors given as their three component arrays: ``np.cross``'s
-    products in its order, on contiguous components (``np.cross`` on ``(B, F, 3)`` arrays was
-    most of the time of a batch's measures)."""
+    products in its order, on contiguous components, into new arrays through one ``scratch``
+    array (``np.cross`` on ``(B, F, 3)`` arrays was most of the time of a batch's measures)."""
     a0, a1, a2 = a
     b0, b1, b2 = b
-    return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+    out = []
+    for u, v, w, z in ((a1, b2, a2, b1), (a2, b0, a0, b2), (a0, b1, a1, b0)):
+        c = np.multiply(u, v)
+        np.multiply(w, z, out=scratch)
+        out.append(np.subtract(c, scratch, out=c))
+    return tuple(out)
 
 
 def volume_and_area(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Enclosed volume (absolute) and surface area of ``(B, V, 3)`` meshes."""
-    comp = np.ascontiguousarray(np.moveaxis(np.asarray(vertices, np.float64), -1, 0))  # (3, B, V)
+    """Enclosed volume (absolute) and surface area of ``(B, V, 3)`` meshes, :data:`VOLUME_MESHES`
+    at a time."""
+    v = np.asarray(vertices, np.float64)
     faces = np.asarray(faces, np.int64)
+    if len(v) <= VOLUME_MESHES:
+        return _volume_and_area(v, faces)
+    parts = [_volume_and_area(v[i : i + VOLUME_MESHES], faces) for i in range(0, len(v), VOLUME_MESHES)]
+    return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+
+def _volume_and_area(v: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    comp = np.ascontiguousarray(np.moveaxis(v, -1, 0))  # (3, B, V)
     p0, p1, p2 = (comp[:, :, faces[:, k]] for k in range(3))  # (3, B, F) each
-    cx, cy, cz = _cross(p1 - p0, p2 - p0)
-    area = 0.5 * np.sqrt(cx * cx + cy * cy + cz * cz).sum(1)
-    dx, dy, dz = _cross(p1, p2)
-    volume = np.abs((p0[0] * dx + p0[1] * dy + p0[2] * dz).sum(1)) / 6.0
+    scratch = np.empty_like(p0[0])
+    cx, cy, cz = _cross_into(p1 - p0, p2 - p0, scratch)
+    for c in (cx, cy, cz):  # |c|^2 summed in the order cx^2 + cy^2 + cz^2
+        np.multiply(c, c, out=c)
+    np.add(cx, cy, out=cx)
+    np.add(cx, cz, out=cx)
+    area = 0.5 * np.sqrt(cx, out=cx).sum(1)
+    dx, dy, dz = _cross_into(p1, p2, scratch)
+    for p, d in zip(p0, (dx, dy, dz), strict=True):
+        np.multiply(p, d, out=d)
+    np.add(dx, dy, out=dx)
+    np.add(dx, dz, out=dx)
+    volume = np.abs(dx.sum(1)) / 6.0
     return volume, area
 
 
@@ -159,12 +188,15 @@ def section_girths(
     node_b, node_e = np.nonzero(crossing)  # every cut edge of every mesh, mesh by mesh
     if len(node_b) == 0:
         return out
-    fc = crossing[:, face_edges]  # (B, F, 3)
-    face_b, face_f = np.nonzero(fc.sum(2) == 2)
-    local = np.full(crossing.shape, -1, np.int64)
-    local[node_b, node_e] = np.arange(len(node_b))
-    pairs = face_edges[face_f][fc[face_b, face_f]].reshape(-1, 2)  # the two cut edges of each cut face
-    a, b = local[face_b, pairs[:, 0]], local[face_b, pairs[:, 1]]
+    # a plane cuts none or two of a triangle's edges, so a face is cut where its first or second is
+    face_b, face_f = np.nonzero(crossing[:, face_edges[:, 0]] | crossing[:, face_edges[:, 1]])
+    sides = face_edges[face_f]  # (cut faces, 3)
+    cut = crossing[face_b[:, None], sides]
+    pairs = sides[cut].reshape(-1, 2)  # the two cut edges of each cut face, in the face's order
+    # each cut edge's number in (node_b, node_e), which np.nonzero gave in row-major order
+    flat = node_b * crossing.shape[1] + node_e
+    a = np.searchsorted(flat, face_b * crossing.shape[1] + pairs[:, 0])
+    b = np.searchsorted(flat, face_b * crossing.shape[1] + pairs[:, 1])
     n = len(node_b)
     _, labels = connected_components(coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n)), directed=False)
     e0, e1 = edges[node_e, 0], edges[node_e, 1]
