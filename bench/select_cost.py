@@ -35,6 +35,21 @@ An earlier run at load 4.6 gave 3 words 17.8 s before, 12.1 s first, 9.3 s again
 of the 3 words' 7.5 s: the imports (torch 2 s, torch._dynamo 1.5 s, which Adam imports on first
 use, scikit-learn 1.5 s), K-means, the score model and the reach search (about 1 s each), the
 plots.
+
+Then (issue 21, the last part) the program skips the interpreter's teardown once a command is
+done (1.1-1.3 s after torch, open_clip and scikit-learn), CLIP is built without drawing the random
+weights its load overwrites (0.5 s of ViT-B-32's build) and the weights' sha256 is read on a
+thread beside the build (0.5 s). Measured with ``--words 3,1500 --repeat 2 --before`` (the commit
+before) on the idle machine (load average 0.6), the same ``selection.json`` every time:
+
+| words | before | first time | again (kept embeddings) |
+|---|---|---|---|
+| 3 | 10.6 s (10.9 s CPU) | 7.8 s (8.6 s CPU) | 6.3 s (6.5 s CPU) |
+| 1,500 | 25.2 s (28.5 s CPU) | 18.8 s (22.4 s CPU) | 15.5 s (15.8 s CPU) |
+
+What the first 3-word run's 7.8 s holds: the imports (torch 1.5 s, open_clip 1.8 s of which
+torchvision and torch._dynamo 1.3 s, scikit-learn 1.1 s, matplotlib 0.6 s), building ViT-B-32 and
+loading its weights 0.7 s, K-means 0.4 s, the score model and the reach search 1.3 s, the plots.
 """
 
 from __future__ import annotations
