@@ -183,7 +183,7 @@ def test_a_node_that_joins_mid_run_gets_work(nodes, toy_model, local_run, tmp_pa
         if done and not joined:
             joined.append(nodes.add("d").node_id)
         elif joined and joined[0] not in engine.report.by_node:
-            time.sleep(0.2)  # the run waits a little for the new node's worker to start (imports, the model)
+            time.sleep(1.0)  # the run waits for the new node's worker to start (imports, the model: slow when busy)
 
     try:
         generate_dataset(tmp_path / "ray", toy_model, engine=engine, progress=add_node_d, **RUN)
