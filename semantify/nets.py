@@ -59,7 +59,6 @@ def own_load() -> float:
     """This process's own part of the load average: the cores it kept busy (CPU seconds of all
     its threads per second) over about the last minute, measured from its earlier calls (the
     first call: since the process started, where the system says when that was)."""
-    import os
     import time
 
     now, cpu = time.monotonic(), time.process_time()
