@@ -348,6 +348,13 @@ class Scorer(ABC):
         """Learn what the scorer needs from the model it will score (e.g. its up and front axes,
         its faces). Called by dataset generation before scoring; the default does nothing."""
 
+    def parallel(self, samples: int) -> AbstractContextManager[None]:
+        """A context in which this process scores about ``samples`` samples, batch after batch
+        (a dataset's): inside it a scorer may use more of the machine than one call would pay
+        for (the ``measure`` scorer starts worker processes), and it gives them back on leaving.
+        The scores are the same inside and outside it; the default changes nothing."""
+        return nullcontext()
+
     def reference(self) -> dict[str, Any]:
         """What a dataset or bundle stores to build this scorer again (:func:`semantify.plugins.rebuild`)."""
         return {"name": self.name, "options": options_of(self)}

@@ -55,13 +55,48 @@ FREE_CORES = 1.0
 _own_samples: deque[tuple[float, float]] = deque()
 
 
-def own_load() -> float:
-    """This process's own part of the load average: the cores it kept busy (CPU seconds of all
-    its threads per second) over about the last minute, measured from its earlier calls (the
-    first call: since the process started, where the system says when that was)."""
+#: worker processes this process started for its own work (their CPU is its own load)
+_helpers: set[int] = set()
+
+
+def add_helper_process(pid: int) -> None:
+    """Count a worker process this process started (e.g. the ``measure`` scorer's) as part of its
+    own load (:func:`own_load`), so its work does not make :func:`cores_taken` think the machine
+    busy with other work."""
+    _helpers.add(int(pid))
+
+
+def remove_helper_process(pid: int) -> None:
+    """The worker has stopped (once waited for, its CPU is in the process's children's times)."""
+    _helpers.discard(int(pid))
+
+
+def own_cpu() -> float:
+    """CPU seconds of this process, of its children that ended and were waited for, and of its
+    live helper processes (:func:`add_helper_process`)."""
+    import os
     import time
 
-    now, cpu = time.monotonic(), time.process_time()
+    t = os.times()
+    cpu = time.process_time() + t.children_user + t.children_system
+    for pid in tuple(_helpers):
+        try:
+            with open(f"/proc/{pid}/stat", "rb") as f:
+                fields = f.read().rsplit(b")", 1)[1].split()
+            cpu += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        except (OSError, ValueError, IndexError):  # ended, or no /proc here
+            continue
+    return cpu
+
+
+def own_load() -> float:
+    """This process's own part of the load average: the cores it kept busy (CPU seconds of all
+    its threads, and of the worker processes it started, per second) over about the last minute,
+    measured from its earlier calls (the first call: since the process started, where the system
+    says when that was)."""
+    import time
+
+    now, cpu = time.monotonic(), own_cpu()
     samples = _own_samples
     while samples and now - samples[0][0] > LOAD_WINDOW:
         samples.popleft()

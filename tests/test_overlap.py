@@ -25,13 +25,19 @@ def folder_files(path):
     return {p.relative_to(path).as_posix(): p.read_bytes() for p in sorted(path.rglob("*")) if p.is_file()}
 
 
-def make(out, model, scorer, overlap, **changes):
+def make(out, model, scorer, overlap, progress=None, **changes):
     from semantify.data.engines.local import LocalEngine
     from semantify.data.generate import generate_dataset
 
     seen = []
-    generate_dataset(out, model, scorer=scorer, engine=LocalEngine(overlap=overlap),
-                     progress=lambda done, total: seen.append(done), **{**RUN, **changes})
+
+    def told(done, total):
+        seen.append(done)
+        if progress is not None:
+            progress(done, total)
+
+    generate_dataset(out, model, scorer=scorer, engine=LocalEngine(overlap=overlap), progress=told,
+                     **{**RUN, **changes})
     return seen
 
 
@@ -78,6 +84,39 @@ def test_both_stages_compute_on_one_torch_thread_in_a_process_on_two(toy_model, 
         torch.set_num_threads(before)
     assert {stage for stage, _ in seen} == {"embed", "render"} and {n for _, n in seen} == {1}
     assert after == 2
+
+
+@pytest.mark.parametrize("model_name", ["toy", "anny"])
+def test_a_measured_run_with_worker_processes_writes_the_bytes_of_one_batch_after_the_other(
+        model_name, toy_model, request, tmp_path, monkeypatch):
+    """The ``measure`` scorer's run: this thread makes the next batch's vertices while worker
+    processes measure this one; every file is the one a run without workers or overlap writes,
+    on the toy and on Anny, stopped and resumed too."""
+    import semantify
+    from semantify import nets
+    from semantify.scoring import measure
+
+    model = toy_model if model_name == "toy" else request.getfixturevalue("anny_model")
+    monkeypatch.setattr(nets, "usable_cores", lambda: 2)
+    monkeypatch.setattr(nets, "cores_taken", lambda: False)
+    monkeypatch.setattr(measure, "PROCESS_MIN_MESHES", 10)
+    used = []
+    real = measure.MeasureWorkers.measure
+    monkeypatch.setattr(measure.MeasureWorkers, "measure", lambda self, *a: used.append(len(a[0])) or real(self, *a))
+
+    def stop(done, total):
+        if done > 15:
+            raise KeyboardInterrupt
+
+    run = {**RUN, "samples": 40}
+    with pytest.raises(KeyboardInterrupt):
+        make(tmp_path / "on", model, semantify.get_scorer("measure"), True, progress=stop, **run)
+    make(tmp_path / "on", model, semantify.get_scorer("measure"), True, **run)
+    assert sum(used) >= 40, "every batch was measured by the workers (those of the stopped shard twice)"
+    monkeypatch.setattr(measure, "PROCESS_MIN_MESHES", 10**9)
+    make(tmp_path / "off", model, semantify.get_scorer("measure"), False, **run)
+    on, off = folder_files(tmp_path / "on"), folder_files(tmp_path / "off")
+    assert len([n for n in on if n.startswith("shard-")]) == 6 and on == off
 
 
 def soft():

@@ -100,6 +100,97 @@ def test_threads_and_few_measures_give_the_same_numbers(toy_model, monkeypatch):
                                   scorer.scores(scorer.embed_samples(vertices=bodies), words))
 
 
+def test_worker_processes_measure_the_bits_of_this_process(toy_model, anny_model):
+    """A large job's meshes measured in worker processes (:class:`MeasureWorkers`): the numbers
+    of this process bit for bit, on the toy and on Anny, float32 vertices as float64 ones, a
+    second mesh sent when the meshes change, and a worker that stops replaced by the others."""
+    import os
+    import signal
+
+    from semantify.scoring import measure
+
+    names = tuple(measure.MEASURES)
+    toy = toy_model.vertices_array(shape=toy_model.spaces["shape"].sampler.sample(np.arange(70), 3))
+    space = anny_model.spaces["phenotype"]
+    anny = anny_model.vertices_array(phenotype=space.sampler.sample(np.arange(12), 5))
+    toy_topology, anny_topology = measure.unique_edges(toy_model.faces), measure.unique_edges(anny_model.faces)
+    here_toy = measure.measure_meshes(toy, toy_model.faces, toy_model.up, toy_model.front, names, toy_topology)
+    here_anny = measure.measure_meshes(anny, anny_model.faces, anny_model.up, anny_model.front, names, anny_topology)
+    with measure.MeasureWorkers(2) as workers:
+        assert workers.count == 2
+        got = measure.measure_meshes(toy, toy_model.faces, toy_model.up, toy_model.front, names, toy_topology, workers)
+        assert got.dtype == np.float32 and got.tobytes() == here_toy.tobytes()
+        got = measure.measure_meshes(anny, anny_model.faces, anny_model.up, anny_model.front, names, anny_topology,
+                                     workers)
+        assert got.tobytes() == here_anny.tobytes(), "the workers were sent Anny's mesh after the toy's"
+        got = measure.measure_meshes(toy.astype(np.float64), toy_model.faces, toy_model.up, toy_model.front, names,
+                                     toy_topology, workers)
+        assert got.tobytes() == here_toy.tobytes()
+        os.kill(workers._procs[0].pid, signal.SIGKILL)  # a worker dies (out of memory, killed by hand)
+        workers._procs[0].wait()
+        got = measure.measure_meshes(toy, toy_model.faces, toy_model.up, toy_model.front, names, toy_topology, workers)
+        assert got.tobytes() == here_toy.tobytes() and workers.count == 1
+        pids = [p.pid for p in workers._procs if p is not None]
+    for pid in pids:
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)  # the worker has ended and was waited for
+
+
+def test_measure_scorer_starts_workers_only_for_a_large_job_on_free_cores(toy_model, monkeypatch):
+    """``scorer.parallel(samples)`` starts worker processes for a job of at least
+    PROCESS_MIN_MESHES meshes on free cores, gives the same embeddings inside as outside, stops
+    them on leaving, even when the job is interrupted, and counts their CPU as this process's
+    own load."""
+    import semantify
+    from semantify import nets
+    from semantify.scoring import measure
+
+    scorer = semantify.get_scorer("measure")
+    scorer.bind(toy_model)
+    bodies = toy_model.vertices_array(shape=toy_model.spaces["shape"].sampler.sample(np.arange(40), 1))
+    outside = scorer.embed_samples(vertices=bodies)
+    with scorer.parallel(measure.PROCESS_MIN_MESHES - 1):
+        assert scorer._workers is None, "a small job measures here: workers would cost more than they save"
+    monkeypatch.setattr(nets, "usable_cores", lambda: 2)
+    monkeypatch.setattr(nets, "cores_taken", lambda: True)
+    with scorer.parallel(10 * measure.PROCESS_MIN_MESHES):
+        assert scorer._workers is None, "no workers when other work has the cores"
+    monkeypatch.setattr(nets, "cores_taken", lambda: False)
+    with pytest.raises(KeyboardInterrupt), scorer.parallel(measure.PROCESS_MIN_MESHES):
+        workers = scorer._workers
+        assert workers is not None and workers.count == 2
+        assert {p.pid for p in workers._procs} <= nets._helpers
+        cpu_before = nets.own_cpu()
+        inside = scorer.embed_samples(vertices=bodies)
+        assert inside.tobytes() == outside.tobytes()
+        assert nets.own_cpu() > cpu_before, "the workers' CPU is counted as this process's"
+        raise KeyboardInterrupt
+    assert scorer._workers is None and all(p.poll() is not None for p in workers._procs)
+    assert not nets._helpers & {p.pid for p in workers._procs}
+
+
+def test_worker_processes_start_from_a_script_without_a_main_guard(tmp_path):
+    """A user's script that measures a large job at its top level (no ``if __name__ ==
+    "__main__"``) runs once: the workers are fresh interpreters that never import it."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "job.py"
+    script.write_text(
+        "import numpy as np\n"
+        "from semantify.scoring import measure\n"
+        "print('script ran', flush=True)\n"
+        "v = np.random.default_rng(0).normal(size=(6, 4, 3)).astype(np.float32)\n"
+        "f = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 1], [1, 3, 2]])\n"
+        "with measure.MeasureWorkers(2) as w:\n"
+        "    a = measure.measure_meshes(v, f, workers=w)\n"
+        "assert a.tobytes() == measure.measure_meshes(v, f).tobytes()\n"
+        "print('measured', a.shape)\n")
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.splitlines() == ["script ran", "measured (6, 12)"] and done.stderr == ""
+
+
 def test_volume_and_area_in_pieces_are_the_numbers_of_all_meshes_at_once(toy_model, monkeypatch):
     """Meshes go through volume and area a few at a time (for the CPU's caches): bit for bit
     the numbers of the whole batch at once, and of each mesh alone."""

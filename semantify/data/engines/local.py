@@ -1,19 +1,22 @@
 """The local engine: every batch in this process, with the driver's own objects.
 
-With a scorer that reads images, the batches go through two overlapped stages
-(:func:`semantify.data.rescore.overlapped`): this thread samples, makes the vertices and renders
-batch ``i + 1`` (the renderer's GL context stays in the thread that made it) while a second
-thread embeds batch ``i``; at most one rendered batch waits between them. Both stages run on one
-torch thread (:data:`~semantify.data.engines.work.BATCH_THREADS`), as every batch of every engine
-does, so the shards and the manifest are byte for byte those of ``LocalEngine(overlap=False)``,
-which does one batch after the other. A scorer that reads meshes (``measure``) has no render to
-overlap: its batches run one after the other.
+The batches go through two overlapped stages (:func:`semantify.data.rescore.overlapped`): this
+thread samples, makes the vertices and (for a scorer that reads images) renders batch ``i + 1``
+(the renderer's GL context stays in the thread that made it) while a second thread embeds batch
+``i``; at most one made batch waits between them. Both stages run on one torch thread
+(:data:`~semantify.data.engines.work.BATCH_THREADS`), as every batch of every engine does, so
+the shards and the manifest are byte for byte those of ``LocalEngine(overlap=False)``, which does
+one batch after the other.
+
+The run is the scorer's :meth:`~semantify.interfaces.Scorer.parallel` job of the samples left
+to do: the ``measure`` scorer measures them in worker processes (numpy's measuring does not
+scale over threads of one process), while this thread makes the next batch's vertices.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable, Iterator
-from contextlib import closing
+from contextlib import closing, nullcontext
 
 import numpy as np
 
@@ -22,7 +25,7 @@ from semantify.progress import Tally
 
 
 class LocalEngine(Engine):
-    """:param overlap: render the next batch while this one is embedded (the same files)"""
+    """:param overlap: make (and render) the next batch while this one is embedded (the same files)"""
 
     name = "local"
 
@@ -38,10 +41,11 @@ class LocalEngine(Engine):
         else:
             work, owned = BatchWork(job, *parts), False
         try:
-            if self.overlap and job.needs_images:
-                yield from _overlapped(work, job, shards, tally)
-            else:
-                yield from _one_after_another(work, job, shards, tally)
+            with work.scorer.parallel(tally.total - tally.done) if work.scorer is not None else nullcontext():
+                if self.overlap:
+                    yield from _overlapped(work, job, shards, tally)
+                else:
+                    yield from _one_after_another(work, job, shards, tally)
         finally:
             if owned:
                 work.close()
