@@ -282,7 +282,7 @@ def evaluate(dataset: Dataset, train_result: Any, scores: Any, model: Any = None
     always predicting the training mean (the "mean shape" baseline)."""
     import numpy as np
 
-    from semantify.mapping.mapper import vertex_error_mm
+    from semantify.mapping.mapper import vertex_errors_mm
 
     model = model if model is not None else dataset.model()
     c = dataset.coefficients
@@ -292,13 +292,13 @@ def evaluate(dataset: Dataset, train_result: Any, scores: Any, model: Any = None
     # meshes of at most EVAL_MESHES validation samples, evenly spread (a million would take hours)
     mesh_val = val if len(val) <= EVAL_MESHES else val[np.linspace(0, len(val) - 1, EVAL_MESHES).astype(np.int64)]
     pred = train_result.mapper.predict(scores[mesh_val])
-    mean = np.repeat(c[tr].mean(0, keepdims=True), len(mesh_val), 0)
+    mapped, mean_shape = vertex_errors_mm(model, dataset.space, c[mesh_val], [pred, c[tr].mean(0)])
     return {
         "val_samples": int(len(val)),
         "coefficient_rmse": float(train_result.val_rmse),
         "coefficient_rmse_mean_baseline": float(train_result.baseline_val_rmse),
-        "vertex_error_mm": vertex_error_mm(model, dataset.space, pred, c[mesh_val]),
-        "vertex_error_mm_mean_baseline": vertex_error_mm(model, dataset.space, mean, c[mesh_val]),
+        "vertex_error_mm": mapped,
+        "vertex_error_mm_mean_baseline": mean_shape,
         "vertex_error_samples": int(len(mesh_val)),
     }
 

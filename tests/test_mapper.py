@@ -250,6 +250,22 @@ def test_vertex_error_is_zero_for_equal_and_grows_with_offset(toy_model):
     assert 1.0 < err < 60.0  # one unit moves the most-moved vertex 60 mm
 
 
+def test_vertex_errors_against_one_target_equal_each_prediction_alone(toy_model):
+    """The evaluation's two errors (the mapper's, the mean shape's) against one target set: a
+    (D,) baseline is the error of that shape repeated for every sample."""
+    from semantify.mapping.mapper import vertex_errors_mm
+
+    sampler = toy_model.spaces["shape"].sampler
+    target, predicted = sampler.sample(np.arange(40), 1), sampler.sample(np.arange(40), 2)
+    mean = target.mean(0)
+    mapped, baseline = vertex_errors_mm(toy_model, "shape", target, [predicted, mean], batch_size=16)
+    assert mapped == pytest.approx(vertex_error_mm(toy_model, "shape", predicted, target), rel=1e-6)
+    assert baseline == pytest.approx(vertex_error_mm(toy_model, "shape", np.repeat(mean[None], 40, 0), target), rel=1e-6)
+    assert 0 < baseline and mapped > baseline  # random shapes are further off than their mean
+    with pytest.raises(InputError, match="prediction"):
+        vertex_errors_mm(toy_model, "shape", target, [predicted[:3]])
+
+
 def test_bundle_without_a_validation_split_still_saves(tmp_path):
     scores, coefficients = linear_problem(n=50)
     result = train_mapper(scores, coefficients, epochs=2, val_fraction=0.0)

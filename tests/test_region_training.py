@@ -77,3 +77,39 @@ def test_a_region_with_no_body_inside_the_ranges_falls_back_to_the_box(region):
                                  rescore=score, rounds=1, round_settings=32, region=far, epochs=2,
                                  hidden=(8,), batch_size=64)
     assert result.settings["consistency"]["settings_drawn"] == "box"
+
+
+def test_rounds_measured_by_worker_processes_train_the_mapper_bit_for_bit(toy_model, monkeypatch):
+    """The rounds' meshes of a large job are measured in the ``measure`` scorer's worker
+    processes (started for the rounds, stopped after them): the mapper's weights are those of
+    rounds measured in this process."""
+    import semantify
+    import torch
+    from semantify import nets
+    from semantify.data.rescore import MeshScorer
+    from semantify.scoring import measure
+
+    words = ["height", "build index"]
+    coefficients = toy_model.spaces["shape"].sampler.sample(np.arange(300), 2).astype(np.float32)
+    scorer = semantify.get_scorer("measure")
+    scorer.bind(toy_model)
+    rescore = MeshScorer(toy_model, "shape", scorer).rescore(words)
+    scores = rescore(coefficients).astype(np.float32)
+    low, high = scores.min(0), scores.max(0)
+    bounds = (np.full(coefficients.shape[1], -3.0), np.full(coefficients.shape[1], 3.0))
+
+    def train():
+        result, _ = train_consistent(scores, coefficients, words, low, high, bounds, rescore=rescore, rounds=2,
+                                     round_settings=64, epochs=4, hidden=(16,), batch_size=64, seed=0)
+        return result.mapper.network.state_dict()
+
+    monkeypatch.setattr(nets, "usable_cores", lambda: 2)
+    monkeypatch.setattr(nets, "cores_taken", lambda: False)
+    here = train()
+    monkeypatch.setattr(measure, "PROCESS_MIN_MESHES", 100)
+    used = []
+    real = measure.MeasureWorkers.measure
+    monkeypatch.setattr(measure.MeasureWorkers, "measure", lambda self, *a: used.append(len(a[0])) or real(self, *a))
+    there = train()
+    assert used == [64, 64] and scorer._workers is None
+    assert here.keys() == there.keys() and all(torch.equal(here[k], there[k]) for k in here)

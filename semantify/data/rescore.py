@@ -197,6 +197,11 @@ class MeshRescore:
     def __call__(self, coefficients: np.ndarray) -> np.ndarray:
         return self.mesh.scores(coefficients, self.descriptors, self.templates)
 
+    def parallel(self, samples: int):
+        """The scorer's :meth:`~semantify.interfaces.Scorer.parallel` context for a job of about
+        ``samples`` calls' coefficients (consistency training's rounds)."""
+        return self.mesh.scorer.parallel(samples)
+
     def render(self, coefficients: np.ndarray) -> np.ndarray:
         return self.mesh.render(self.mesh.vertices(coefficients))
 

@@ -29,6 +29,7 @@ bounded output keeps every coefficient inside the model's bounds.
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -222,45 +223,49 @@ def train_consistent(
     first = epochs if rounds == 0 else max(1, epochs // 2)
 
     tally = Tally(progress, epochs)  # one bar over every phase: each counts on from the last
-    result = train_mapper(s, c, bounds=bounds, extra_loss=term(score_fn or surrogate.network, 0), seed=seed,
-                          epochs=first, progress=tally.part(0), **train_options)
-    span = np.maximum(np.asarray(high, np.float64) - np.asarray(low, np.float64), 1e-12)
-    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 17]))
-    rounds_report = []
-    seen_c, seen_s = [c], [s]
-    done = first
-    for round_ in range(1, rounds + 1):
-        if region is None:
-            settings = rng.uniform(low, high, size=(int(round_settings), len(span))).astype(np.float32)
-        else:
-            settings = draw_settings(region, low, high, int(round_settings), rng)
-        predicted = result.mapper.predict(settings)
-        measured = np.asarray(rescore(predicted), np.float32)
-        before = np.abs(surrogate.predict(predicted) - measured) / span
-        rounds_report.append({"surrogate_error_at_outputs": float(before.mean()),
-                              "consistency_error": float((np.abs(measured - settings) / span).mean())})
-        repeat = max(1, len(s) // (4 * len(predicted)))  # the new pairs weigh a quarter of the dataset
-        seen_c += [predicted] * repeat
-        seen_s += [measured] * repeat
-        # the surrogate has these descriptors' shape (the selection's, cut to them, or the last
-        # round's): the refit starts from it; a small network, so on one thread
-        warm = same_shape(surrogate, c.shape[1], s.shape[1])
-        with torch_threads(1):
-            surrogate = fit_surrogate(np.concatenate(seen_c), np.concatenate(seen_s), descriptors, seed=seed + round_,
-                                      start=surrogate if warm else None, **({"steps": REFIT_STEPS} if warm else {}))
-        count = (epochs - first) // rounds + (1 if round_ <= (epochs - first) % rounds else 0)
-        if count < 1:
-            continue
-        net = result.mapper.network
-        xs, xv = torch.from_numpy(s[result.train_indices]), torch.from_numpy(s[result.val_indices])
-        mean, std = net.coef_mean.numpy(), net.coef_std.numpy()
-        ys = torch.from_numpy((c[result.train_indices] - mean) / std)
-        yv = torch.from_numpy((c[result.val_indices] - mean) / std)
-        history = fit_network(net, xs, ys, xv, yv, epochs=count, batch_size=train_options.get("batch_size", 1500),
-                       lr=train_options.get("lr", 1e-4), generator=torch.Generator().manual_seed(seed + round_),
-                       progress=tally.part(done), extra_loss=term(surrogate.network, round_))
-        result.history += [{**h, "epoch": h["epoch"] + done} for h in history]
-        done += count
+    # the rounds' meshes are one job for the scorer: measure's worker processes start here, during
+    # the first epochs, and are ready for the first round
+    parallel = getattr(rescore, "parallel", None) if rounds else None
+    with parallel(rounds * round_settings) if parallel is not None else contextlib.nullcontext():
+        result = train_mapper(s, c, bounds=bounds, extra_loss=term(score_fn or surrogate.network, 0), seed=seed,
+                              epochs=first, progress=tally.part(0), **train_options)
+        span = np.maximum(np.asarray(high, np.float64) - np.asarray(low, np.float64), 1e-12)
+        rng = np.random.default_rng(np.random.SeedSequence([int(seed), 17]))
+        rounds_report = []
+        seen_c, seen_s = [c], [s]
+        done = first
+        for round_ in range(1, rounds + 1):
+            if region is None:
+                settings = rng.uniform(low, high, size=(int(round_settings), len(span))).astype(np.float32)
+            else:
+                settings = draw_settings(region, low, high, int(round_settings), rng)
+            predicted = result.mapper.predict(settings)
+            measured = np.asarray(rescore(predicted), np.float32)
+            before = np.abs(surrogate.predict(predicted) - measured) / span
+            rounds_report.append({"surrogate_error_at_outputs": float(before.mean()),
+                                  "consistency_error": float((np.abs(measured - settings) / span).mean())})
+            repeat = max(1, len(s) // (4 * len(predicted)))  # the new pairs weigh a quarter of the dataset
+            seen_c += [predicted] * repeat
+            seen_s += [measured] * repeat
+            # the surrogate has these descriptors' shape (the selection's, cut to them, or the last
+            # round's): the refit starts from it; a small network, so on one thread
+            warm = same_shape(surrogate, c.shape[1], s.shape[1])
+            with torch_threads(1):
+                surrogate = fit_surrogate(np.concatenate(seen_c), np.concatenate(seen_s), descriptors, seed=seed + round_,
+                                          start=surrogate if warm else None, **({"steps": REFIT_STEPS} if warm else {}))
+            count = (epochs - first) // rounds + (1 if round_ <= (epochs - first) % rounds else 0)
+            if count < 1:
+                continue
+            net = result.mapper.network
+            xs, xv = torch.from_numpy(s[result.train_indices]), torch.from_numpy(s[result.val_indices])
+            mean, std = net.coef_mean.numpy(), net.coef_std.numpy()
+            ys = torch.from_numpy((c[result.train_indices] - mean) / std)
+            yv = torch.from_numpy((c[result.val_indices] - mean) / std)
+            history = fit_network(net, xs, ys, xv, yv, epochs=count, batch_size=train_options.get("batch_size", 1500),
+                           lr=train_options.get("lr", 1e-4), generator=torch.Generator().manual_seed(seed + round_),
+                           progress=tally.part(done), extra_loss=term(surrogate.network, round_))
+            result.history += [{**h, "epoch": h["epoch"] + done} for h in history]
+            done += count
     if rounds:
         val_mse, base_mse = validation_errors(result.mapper, s, c, result.val_indices, c[result.train_indices].mean(0))
         result.val_mse, result.val_rmse = val_mse, float(np.sqrt(val_mse))

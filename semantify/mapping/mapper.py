@@ -330,19 +330,41 @@ def vertex_error_mm(
 
     Other spaces stay neutral. Vertices are in metres, so the distance is multiplied by 1000.
     """
-    import torch
-
     p, t = np.asarray(predicted, np.float32), np.asarray(target, np.float32)
     if p.shape != t.shape or p.ndim != 2:
         raise InputError(f"predicted {p.shape} and target {t.shape} must be the same (B, D) shape")
-    if len(p) == 0:
-        return math.nan
-    total, count = 0.0, 0
+    return vertex_errors_mm(model, space, t, [p], batch_size)[0]
+
+
+def vertex_errors_mm(
+    model: MorphableModel,
+    space: str,
+    target: np.ndarray,
+    predictions: Sequence[np.ndarray],
+    batch_size: int = 256,
+) -> list[float]:
+    """:func:`vertex_error_mm` of each of ``predictions`` against one ``(B, D)`` ``target``, whose
+    meshes are made once. A prediction is ``(B, D)``, or ``(D,)``: one shape for every sample (a
+    baseline such as the mean shape), whose mesh is made once."""
+    import torch
+
+    t = np.asarray(target, np.float32)
+    preds = [np.asarray(p, np.float32) for p in predictions]
+    for p in preds:
+        if p.shape != t.shape and p.shape != t.shape[1:]:
+            raise InputError(f"a prediction {p.shape} must be the target's (B, D) shape {t.shape} or one (D,) shape")
+    if t.ndim != 2:
+        raise InputError(f"the target must be (B, D) coefficients, got shape {t.shape}")
+    if len(t) == 0:
+        return [math.nan] * len(preds)
+    totals = [0.0] * len(preds)
+    count = 0
     with torch.no_grad():
-        for i in range(0, len(p), batch_size):
-            vp = model.vertices(**{space: p[i : i + batch_size]})
+        single = {k: model.vertices(**{space: p[None]}) for k, p in enumerate(preds) if p.ndim == 1}
+        for i in range(0, len(t), batch_size):
             vt = model.vertices(**{space: t[i : i + batch_size]})
-            d = torch.linalg.norm(vp - vt, dim=-1)  # (b, V)
-            total += float(d.sum())
-            count += d.numel()
-    return 1000.0 * total / count
+            for k, p in enumerate(preds):
+                vp = single[k] if k in single else model.vertices(**{space: p[i : i + batch_size]})
+                totals[k] += float(torch.linalg.norm(vp - vt, dim=-1).sum())  # (b, V) distances
+            count += vt.shape[0] * vt.shape[1]
+    return [1000.0 * total / count for total in totals]

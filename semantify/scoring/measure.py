@@ -714,7 +714,7 @@ class MeasureScorer(Scorer):
         base = [n for n in MEASURES if n in needed]
         self._set_faces(faces)
         v = vertices.detach().cpu().numpy() if hasattr(vertices, "detach") else np.asarray(vertices)
-        measured = measure_meshes(v, self._faces, self.up, self.front, base, self._topology)
+        measured = measure_meshes(v, self._faces, self.up, self.front, base, self._topology, self._workers)
         full = np.zeros((measured.shape[0], 1, len(MEASURES)), np.float32)
         for k, n in enumerate(base):
             full[:, 0, list(MEASURES).index(n)] = measured[:, k]
