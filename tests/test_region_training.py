@@ -83,8 +83,9 @@ def test_rounds_measured_by_worker_processes_train_the_mapper_bit_for_bit(toy_mo
     """The rounds' meshes of a large job are measured in the ``measure`` scorer's worker
     processes (started for the rounds, stopped after them): the mapper's weights are those of
     rounds measured in this process."""
-    import semantify
     import torch
+
+    import semantify
     from semantify import nets
     from semantify.data.rescore import MeshScorer
     from semantify.scoring import measure
