@@ -93,10 +93,16 @@ def _out_of_limits(exc: Exception) -> str | None:
     return f"{name} must be {limits_text(lo, hi, whole)}, not {shown}"
 
 
+#: the exit status after Ctrl-C (128 + SIGINT, as a shell reports it)
+INTERRUPTED = 130
+
+
 def main() -> None:
     try:
         _add_commands()
         code = app(standalone_mode=False)
+        if code == INTERRUPTED:  # typer gives Ctrl-C inside a command as this status, silently
+            raise KeyboardInterrupt
     except SemantifyError as exc:
         typer.echo(f"error: {exc}", err=True)
         sys.exit(2)
@@ -118,7 +124,7 @@ def main() -> None:
         sys.exit(2)
     except (KeyboardInterrupt, typer.Abort):
         typer.echo("interrupted", err=True)
-        sys.exit(130)
+        sys.exit(INTERRUPTED)
     sys.exit(code if isinstance(code, int) else 0)
 
 

@@ -64,6 +64,41 @@ def test_the_program_exits_with_its_status_after_its_exit_work_and_its_threads(t
     assert profiled.returncode == 0 and (tmp_path / "prof").stat().st_size > 0, "a profiler writes its file on the way out"
 
 
+def test_ctrl_c_says_interrupted_stops_the_measuring_workers_and_keeps_the_finished_shards(tmp_path):
+    """Ctrl-C (SIGINT to the terminal's process group) in a long `generate` whose batches are
+    measured in worker processes: one line "interrupted", status 130, no traceback from the
+    program or its workers, the workers gone, and the shards written before it whole."""
+    import signal
+    import time
+
+    import numpy as np
+
+    out = tmp_path / "ds"
+    code = textwrap.dedent(f"""
+        import sys
+        import semantify.nets as nets
+        nets.cores_taken = lambda: False  # the suite's own load must not keep the workers from starting
+        sys.argv = ["semantify", "generate", "--plugin", "toy", "--scorer", "measure", "--samples", "500000",
+                    "--out", {str(out)!r}]
+        from semantify.cli import run
+        run()
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    deadline = time.monotonic() + 600
+    while not (out / "shard-00000.npz").exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    workers = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130 and err.splitlines()[-1] == "interrupted", err
+    assert "Traceback" not in err
+    assert len(workers) == 2, "the run measured in two worker processes"
+    assert not [w for w in workers if Path(f"/proc/{w}").exists()], "the workers ended with the run"
+    shards = sorted(out.glob("shard-*.npz"))
+    assert shards and all(len(np.load(s)["coefficients"]) == 250 for s in shards)
+
+
 def test_help_path_does_not_import_torch():
     code = textwrap.dedent("""
         import sys

@@ -67,6 +67,12 @@ class Job:
     def wants_images(self, indices: np.ndarray) -> bool:
         return self.image_rows is None or any(int(i) in self.image_rows for i in indices)
 
+    def image_mask(self, indices: np.ndarray) -> np.ndarray:
+        """Which of ``indices`` have images the driver keeps (``image_rows``; all when None)."""
+        if self.image_rows is None:
+            return np.ones(len(indices), bool)
+        return np.isin(np.asarray(indices, np.int64), np.fromiter(self.image_rows, np.int64, len(self.image_rows)))
+
 
 @dataclass
 class ShardResult:

@@ -61,16 +61,25 @@ class BatchWork:
             self.renderer.close()
 
     def render(self, indices: np.ndarray) -> dict[str, Any]:
-        """Coefficients, vertices and (when the scorer or the driver needs them) images."""
+        """Coefficients, vertices and (when the scorer or the driver needs them) images: of every
+        row for a scorer that reads images, else of the rows the driver keeps
+        (``image_indices``)."""
         indices = np.asarray(indices, np.int64)
         coeffs = self.sampler.sample(indices, self.job.seed).astype(np.float32)
         wants = self.job.wants_images(indices)
         needs_images = self.job.needs_images
+        shown = indices
         with batch_threads():
             verts = self.mesh.vertices(coeffs)
-            images = self.mesh.render(verts) if needs_images or wants else None
+            if needs_images:
+                images = self.mesh.render(verts)
+            elif wants:  # a mesh scorer's batch: only the rows the driver keeps (the contact sheet's)
+                keep = self.job.image_mask(indices)
+                shown, images = indices[keep], self.mesh.render(verts[keep])
+            else:
+                images = None
         return {"indices": indices, "coefficients": coeffs, "vertices": None if needs_images else verts,
-                "images": images, "return_images": wants}
+                "images": images, "image_indices": shown, "return_images": wants}
 
     def score(self, rendered: dict[str, Any]) -> dict[str, Any]:
         """The embeddings of a rendered batch; what the driver keeps of it."""
@@ -81,6 +90,7 @@ class BatchWork:
             "coefficients": rendered["coefficients"],
             "embeddings": emb,
             "images": rendered["images"] if rendered["return_images"] else None,
+            "image_indices": rendered.get("image_indices", rendered["indices"]),
         }
 
     def batch(self, indices: np.ndarray) -> dict[str, Any]:
@@ -94,7 +104,7 @@ def assemble(shard: range, batches: list[dict[str, Any]]):
     images: dict[int, np.ndarray] = {}
     for b in batches:
         if b["images"] is not None:
-            for j, index in enumerate(b["indices"]):
+            for j, index in enumerate(b.get("image_indices", b["indices"])):
                 images[int(index)] = b["images"][j]
     return ShardResult(
         shard,
