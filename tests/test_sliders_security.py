@@ -154,6 +154,42 @@ def test_the_app_starts_again_on_its_port_right_after_it_stopped(bundle):
         again.stop()
 
 
+def test_stop_ends_every_connection_and_the_servers_threads(bundle):
+    """A browser leaves connections that are no websocket (a spare one that has asked nothing
+    yet, one its page came through) and a tab may not answer the websocket's close: stop() ends
+    them all, and when it returns the server's threads are gone and nothing listens on the port."""
+    import threading
+
+    import viser
+
+    before = set(threading.enumerate())
+    port = free_port()
+    app = SlidersApp([bundle], port=port).start()
+    spare = socket.create_connection(("127.0.0.1", port))  # asks nothing
+    page = socket.create_connection(("127.0.0.1", port))
+    page.sendall(b"GET /index.html HTTP/1.1\r\nHost: x\r\n\r\n")
+    silent = socket.create_connection(("127.0.0.1", port))  # a websocket that never answers
+    silent.sendall(("\r\n".join(["GET / HTTP/1.1", f"Host: 127.0.0.1:{port}", "Upgrade: websocket",
+                                 "Connection: Upgrade", "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==",
+                                 "Sec-WebSocket-Version: 13", f"Sec-WebSocket-Protocol: viser-v{viser.__version__}"])
+                    + "\r\n\r\n").encode())
+    silent.settimeout(20)
+    assert silent.recv(12) == b"HTTP/1.1 101"
+    page.settimeout(20)
+    assert page.recv(12) == b"HTTP/1.1 200"
+    try:
+        app.stop()
+        left = [t for t in threading.enumerate() if t not in before and t.is_alive()]
+        assert not left, f"threads still running after stop(): {left}"
+        with pytest.raises(ConnectionRefusedError):
+            socket.create_connection(("127.0.0.1", port), timeout=5).close()
+        spare.settimeout(20)
+        assert spare.recv(100) == b"", "the server closed the connection that asked nothing"
+    finally:
+        for s in (spare, page, silent):
+            s.close()
+
+
 # --------------------------------------------------------------------------------------------
 # Text in the page
 # --------------------------------------------------------------------------------------------

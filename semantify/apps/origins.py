@@ -120,14 +120,16 @@ def origin_checked(policy: OriginPolicy):
     """While viser starts its server, its websocket handshakes go through ``policy`` first.
 
     viser has no hook for this, so the ``serve`` call it makes in this block is wrapped; the
-    block reports whether the check was installed, and the app refuses to run without it.
+    block yields the websockets servers it wrapped (the last one is the one that serves; none:
+    the check was not installed, and the app refuses to run without it). The app ends that
+    server's connections itself when it stops (``SlidersApp.stop``).
     """
     import http
 
     import websockets.asyncio.server as ws_server
 
     real = ws_server.serve
-    installed: list[bool] = []
+    servers: list[Any] = []
 
     def serve(handler, *args, process_request=None, **kwargs):
         def checked(connection, request):
@@ -137,11 +139,12 @@ def origin_checked(policy: OriginPolicy):
                     return connection.respond(http.HTTPStatus.FORBIDDEN, problem + "\n")
             return process_request(connection, request) if process_request is not None else None
 
-        installed.append(True)
-        return real(guarded(handler), *args, process_request=checked, **kwargs)
+        wrapped = real(guarded(handler), *args, process_request=checked, **kwargs)
+        servers.append(wrapped.server)  # viser tries the next port with a new one if it is taken
+        return wrapped
 
     ws_server.serve = serve
     try:
-        yield installed
+        yield servers
     finally:
         ws_server.serve = real

@@ -81,6 +81,8 @@ MESH_COLOR = (205, 170, 150)
 #: after a move, the exact body is solved once the sliders have rested this long (seconds): a
 #: drag shows the mapper's bodies, and no solve runs for values already left behind
 SETTLE_S = 0.1
+#: when the app stops, a tab has this long (seconds) to answer the websocket's close before it is cut off
+CLOSE_GRACE_S = 1.0
 #: the out-of-reach part of a track is drawn with marks this far apart (share of the range),
 #: close enough for the page's style to join them into one bar
 REACH_MARK_SPACING = 0.015
@@ -369,6 +371,7 @@ class SlidersApp:
         self.origins = OriginPolicy(port, allow_origins)
         self.layout = layout
         self.server = None
+        self._websockets = None  # the websockets server under viser's (``_end_connections``)
         self.refused = 0  # tabs turned away because the server was full
         self._local = threading.local()
         self._start_values: dict[str, dict[str, float]] = {}  # what new pages start from (a photo's fit)
@@ -406,9 +409,9 @@ class SlidersApp:
         import viser
 
         check_port_free(self.host, self.port)
-        with _quiet_stdout(), origin_checked(self.origins) as installed:  # viser prints a banner; we do not
+        with _quiet_stdout(), origin_checked(self.origins) as servers:  # viser prints a banner; we do not
             server = viser.ViserServer(host=self.host, port=self.port, label="Semantify", verbose=False)
-        if not installed:  # fail closed: no server without the Origin check
+        if not servers:  # fail closed: no server without the Origin check
             with _quiet_stdout():
                 server.stop()
             raise InputError(f"viser {viser.__version__} starts its server in a way semantify cannot guard; "
@@ -419,7 +422,7 @@ class SlidersApp:
             raise InputError(
                 f"port {self.port} on {self.host} is already in use; stop the other app or pick another with --port"
             )
-        self.server = server
+        self.server, self._websockets = server, servers[-1]
         self._stopping = False
         self._build_world()
         self._solver = threading.Thread(target=self._solve_loop, name="semantify-exact-bodies", daemon=True)
@@ -447,14 +450,50 @@ class SlidersApp:
                 thread.join()
         self._solver = self._reaper = None
         if self.server is not None:
+            self._end_connections()
             with _quiet_stdout():
                 self.server.stop()
-            self.server = None
+            self.server = self._websockets = None
         if not self.shared:
             with self._pages_changed:
                 pages, self._pages = list(self._pages.values()), {}
             for page in pages:
                 page.closed = True
+
+    def _end_connections(self, grace: float = CLOSE_GRACE_S) -> None:
+        """Stop listening and end every connection, so that viser's ``stop`` returns at once.
+
+        On its own, the websockets server viser runs closes only the open websockets (the tabs,
+        told "going away") and waits for the rest: a connection that has not sent its request yet
+        (a browser's spare one) until its open timeout, one it answered over plain HTTP (the page,
+        its scripts) until the client closes its end, 10 s each; viser gives up after 6 s and
+        leaves its thread behind. Here the server closes those itself (the client reads an end of
+        file, as after any answer), and cuts off a tab that has not answered the websocket close
+        within ``grace`` seconds."""
+        import asyncio
+
+        from websockets.protocol import State
+
+        ws = self._websockets
+
+        async def end() -> None:
+            ws.close()  # stops listening, tells the open websockets
+            await asyncio.sleep(0.05)  # requests already sent are read (and answered: shutting down)
+            for connection, handler in list(ws.handlers.items()):
+                if connection.protocol.state is not State.CONNECTING:
+                    continue
+                if connection.request is None:  # nothing asked: dropped (it would log a failed handshake)
+                    handler.cancel()
+                else:  # answered: the server closes its end first, as it would once the client did
+                    connection.transport.close()
+            try:
+                await asyncio.wait_for(ws.wait_closed(), grace)
+            except TimeoutError:
+                for connection in list(ws.handlers):
+                    connection.transport.abort()
+
+        with contextlib.suppress(RuntimeError, TimeoutError):  # the loop is gone already: nothing to end
+            asyncio.run_coroutine_threadsafe(end(), ws.get_loop()).result(grace + 5)
 
     def __enter__(self) -> SlidersApp:
         return self.start() if self.server is None else self
