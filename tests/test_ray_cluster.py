@@ -115,13 +115,15 @@ def ray_engine(**options):
     return get_engine("ray", **options)
 
 
-def alive_actors(kind: str = "_Worker") -> list[dict]:
-    """The run's actors of a class (``_Worker``: render workers; ``_Scorer``) alive now, from
-    Ray's own actor table in its GCS (``ray.util.state`` asks the dashboard's server, which
-    needs ``ray[default]``; the table is what it reads)."""
+def alive_actors(kind: str = "_Worker", alive: bool = True) -> list[dict]:
+    """The run's actors of a class (``_Worker``: render workers; ``_Scorer``) alive now (``alive``
+    False: also those asked for and still starting), from Ray's own actor table in its GCS
+    (``ray.util.state`` asks the dashboard's server, which needs ``ray[default]``; the table is
+    what it reads)."""
     import ray
 
-    return [a for a in ray._private.state.actors().values() if a["ActorClassName"] == kind and a["State"] == "ALIVE"]
+    return [a for a in ray._private.state.actors().values()
+            if a["ActorClassName"] == kind and (a["State"] == "ALIVE" if alive else a["State"] != "DEAD")]
 
 
 def alive_workers() -> list[str]:
@@ -178,12 +180,21 @@ def test_a_node_that_joins_mid_run_gets_work(nodes, toy_model, local_run, tmp_pa
 
     engine = ray_engine()
     joined: list[str] = []
+    known: set[str] = set()
 
     def add_node_d(done, total, **info):
+        # the run (this callback is its driver's loop) waits for the new node's worker: a little
+        # per batch until the run has asked for it (the pool looks for new nodes once a second),
+        # then as long as the worker takes to start (imports, the model: slow on a busy machine);
+        # from then on the run goes at its own pace and gives the new worker batches
         if done and not joined:
             joined.append(nodes.add("d").node_id)
-        elif joined and joined[0] not in engine.report.by_node:
-            time.sleep(1.0)  # the run waits for the new node's worker to start (imports, the model: slow when busy)
+            known.update(a["ActorID"] for a in alive_actors(alive=False))  # head's, a's and b's (and any still dying)
+        elif joined and joined[0] not in engine.report.by_node and joined[0] not in alive_workers():
+            if any(a["ActorID"] not in known for a in alive_actors(alive=False)):  # d's, asked for
+                assert wait_until(lambda: joined[0] in alive_workers(), 300), "the new node's worker started"
+            else:
+                time.sleep(0.2)
 
     try:
         generate_dataset(tmp_path / "ray", toy_model, engine=engine, progress=add_node_d, **RUN)
