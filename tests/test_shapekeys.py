@@ -325,7 +325,7 @@ def test_threejs_loads_the_keys_and_a_weight_changes_the_picture(toy, toy_keys, 
     try:
         driver.set_script_timeout(60)
         driver.get(f"http://127.0.0.1:{server.server_address[1]}/index.html")
-        WebDriverWait(driver, 60).until(lambda d: d.execute_script("return window.pageReady === true"))
+        WebDriverWait(driver, 60, poll_frequency=0.1).until(lambda d: d.execute_script("return window.pageReady === true"))
         def load(name: str, frame: bool = False) -> list[str]:
             return driver.execute_async_script(
                 "window.loadGlb(arguments[0], arguments[1]).then(arguments[2], arguments[2]);", name, frame)
@@ -378,7 +378,7 @@ def test_threejs_shows_exported_anny_standing_on_the_ground_in_the_shape_keys_co
     try:
         chromium.set_script_timeout(60)
         chromium.get(f"http://127.0.0.1:{server.server_address[1]}/index.html")
-        WebDriverWait(chromium, 60).until(lambda d: d.execute_script("return window.pageReady === true"))
+        WebDriverWait(chromium, 60, poll_frequency=0.1).until(lambda d: d.execute_script("return window.pageReady === true"))
         seen = {name: chromium.execute_async_script(
             "window.inspectGlb(arguments[0]).then(arguments[1], arguments[1]);", name) for name in ("tall.glb", "keys.glb")}
     finally:

@@ -169,7 +169,7 @@ def test_browser_moves_a_slider_and_the_server_mesh_changes(tab_app, chromium):
     app = tab_app
     driver = chromium
     driver.get(app.url)
-    wait = WebDriverWait(driver, 60)
+    wait = WebDriverWait(driver, 60, poll_frequency=0.1)
     wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, '[role="slider"]')) >= 4)
     wait.until(lambda d: d.find_elements(By.TAG_NAME, "canvas"))
     assert "tall" in driver.find_element(By.TAG_NAME, "body").text
@@ -279,7 +279,7 @@ def test_browser_number_boxes_hold_every_digit_and_the_thumb_shows_their_precisi
     try:
         driver = chromium
         driver.get(app.url)
-        WebDriverWait(driver, 60).until(lambda d: len(d.find_elements(By.CSS_SELECTOR, '[role="slider"]')) >= 3)
+        WebDriverWait(driver, 60, poll_frequency=0.1).until(lambda d: len(d.find_elements(By.CSS_SELECTOR, '[role="slider"]')) >= 3)
         boxes = driver.execute_script(BOXES_JS)
         assert len(boxes) >= 3 and all(b["value"] for b in boxes), boxes
         for b in boxes:  # the text's own width, in the box's font, against the room inside its padding

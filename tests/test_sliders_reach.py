@@ -212,7 +212,7 @@ def test_browser_marks_what_anny_cannot_reach_and_reports_a_request_outside_it(a
         name = app.names[0]
         driver = chromium
         driver.get(app.url)
-        wait = WebDriverWait(driver, 60)
+        wait = WebDriverWait(driver, 60, poll_frequency=0.1)
         wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, '[role="slider"]')) >= 3)
         assert app.wait_for_clients(1)
         session, c = app.sessions[name], app._controls[name]  # the browser tab's own page

@@ -232,7 +232,7 @@ def test_text_from_bundles_files_and_clients_shows_as_text_and_runs_nothing(toy_
     try:
         driver = chromium
         driver.get(app.url)
-        wait = WebDriverWait(driver, 60)
+        wait = WebDriverWait(driver, 60, poll_frequency=0.1)
         wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, '[role="slider"]')) >= 8)
         folder_bundle, scorer_bundle = app.names
 
