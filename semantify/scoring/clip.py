@@ -32,6 +32,7 @@ where open_clip caches it on a connected machine, and how to pass it.
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import os
 import socket
@@ -281,6 +282,26 @@ def _absolute_if_file(arg: str) -> str:
     return arg
 
 
+def _tokenizer(name: str):
+    """open_clip's tokenizer for a model, built once a process for each model config: it reads
+    and splits its whole vocabulary (about 0.1 s on an idle core), and a process may build many
+    scorers of one model (one per bundle in the sliders, one per run). It holds no state a text
+    changes but its cache of word pieces, so the scorers share it."""
+    import json
+
+    import open_clip
+
+    config = json.dumps(open_clip.get_model_config(name) or {}, sort_keys=True, default=str)
+    return _tokenizer_of(name, config)
+
+
+@functools.lru_cache(maxsize=8)
+def _tokenizer_of(name: str, config: str):  # ``config``: the key (a config JSON re-registered under the name)
+    import open_clip
+
+    return open_clip.get_tokenizer(name)
+
+
 class ClipScorer(Scorer):
     """open_clip image and text towers; score = logit scale x cosine similarity."""
 
@@ -440,7 +461,7 @@ class ClipScorer(Scorer):
         self._model = model
         self._cut_padding: bool | None = None  # decided on the first text batch
         self._preprocess = preprocess
-        self._tokenizer = open_clip.get_tokenizer(name)
+        self._tokenizer = _tokenizer(name)
         self.model_name = name
         size = model.visual.image_size
         self.image_size = tuple(size) if isinstance(size, (tuple, list)) else (int(size), int(size))
