@@ -83,26 +83,23 @@ def test_ctrl_c_says_interrupted_stops_the_measuring_workers_and_keeps_the_finis
         from semantify.cli import run
         run()
     """)
+    # a terminal's program starts with Ctrl-C at its default; pytest-xdist's workers ignore SIGINT,
+    # and a child would inherit that (Python then installs no KeyboardInterrupt handler)
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 600
     while not (out / "shard-00000.npz").exists() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.05)
     workers = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
-    # Python itself drops a KeyboardInterrupt that lands inside a __del__ or a garbage-collector
-    # callback ("Exception ignored in ..."); a user presses Ctrl-C again, and so does this test
-    for _ in range(4):
-        os.killpg(proc.pid, signal.SIGINT)
-        try:
-            _, err = proc.communicate(timeout=30)
-            break
-        except subprocess.TimeoutExpired:
-            continue
-    else:
-        proc.kill()
-        pytest.fail("the run did not stop after four Ctrl-C")
+    os.killpg(proc.pid, signal.SIGINT)
+    try:
+        _, err = proc.communicate(timeout=120)
+    except subprocess.TimeoutExpired:
+        proc.kill()  # and its workers end when their input does
+        proc.communicate()
+        pytest.fail("the run did not stop on Ctrl-C")
     assert proc.returncode == 130 and err.splitlines()[-1] == "interrupted", err
-    assert "worker_main" not in err and "_serve" not in err, "no traceback from the workers"
+    assert "Traceback" not in err
     assert len(workers) == 2, "the run measured in two worker processes"
     assert not [w for w in workers if Path(f"/proc/{w}").exists()], "the workers ended with the run"
     shards = sorted(out.glob("shard-*.npz"))
