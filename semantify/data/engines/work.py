@@ -90,7 +90,7 @@ class BatchWork:
             "coefficients": rendered["coefficients"],
             "embeddings": emb,
             "images": rendered["images"] if rendered["return_images"] else None,
-            "image_indices": rendered.get("image_indices", rendered["indices"]),
+            "image_indices": rendered["image_indices"],
         }
 
     def batch(self, indices: np.ndarray) -> dict[str, Any]:
@@ -104,7 +104,7 @@ def assemble(shard: range, batches: list[dict[str, Any]]):
     images: dict[int, np.ndarray] = {}
     for b in batches:
         if b["images"] is not None:
-            for j, index in enumerate(b.get("image_indices", b["indices"])):
+            for j, index in enumerate(b["image_indices"]):
                 images[int(index)] = b["images"][j]
     return ShardResult(
         shard,
