@@ -33,13 +33,15 @@ def test_a_logged_anny_run_writes_periodic_plain_progress_lines_and_no_gpu_warni
     out, err = tmp_path / "stdout.txt", tmp_path / "stderr.txt"
     args = [sys.executable, "-m", "semantify", "generate", "-p", "anny", "--scorer", "measure", "--samples", "48",
             "--batch-size", "4", "--size", "32", "--out", str(tmp_path / "ds")]
+    # a line every 0.1 s: 48 Anny bodies measured four at a time take about a second here, and
+    # a quicker machine still prints several lines before the run ends (the log is read as often)
     with open(out, "w") as o, open(err, "w") as e:
-        proc = subprocess.Popen(args, stdout=o, stderr=e, env=cli_env(SEMANTIFY_PROGRESS_SECONDS="1"))
+        proc = subprocess.Popen(args, stdout=o, stderr=e, env=cli_env(SEMANTIFY_PROGRESS_SECONDS="0.1"))
         seen_while_running: list[str] = []
         deadline = time.monotonic() + 600
         while proc.poll() is None and time.monotonic() < deadline:
             seen_while_running = err.read_text().splitlines()
-            time.sleep(0.2)
+            time.sleep(0.02)
         proc.wait(timeout=60)
     assert proc.returncode == 0, err.read_text()
     lines = err.read_text().splitlines()
