@@ -347,7 +347,10 @@ def _measure_chunk(v: np.ndarray, faces: np.ndarray, up: Sequence[float], front:
     """:func:`measure_meshes` of at most :data:`CHUNK` meshes, on this thread."""
     frame = axes(up, front)
     coords = v @ frame.T  # (B, V, 3): right, up, front
-    lo, hi = coords.min(1), coords.max(1)
+    # the extremes over each mesh's vertices, axis by axis: reduced along a contiguous copy (3 rows
+    # per mesh), ten times quicker than along the interleaved axis 1 (a tenth of all measuring)
+    rows = np.ascontiguousarray(coords.transpose(0, 2, 1))
+    lo, hi = rows.min(2), rows.max(2)
     extent = hi - lo
     out = np.zeros((v.shape[0], len(names)), np.float64)
     need_va = any(n in ("volume", "surface area") for n in names)
