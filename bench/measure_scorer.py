@@ -1,6 +1,6 @@
-"""The ``measure`` scorer on a batch of bodies: in a dataset's batches on one thread, on this
-process's threads, in worker processes, mesh by mesh, and (``--before DIR``) with another
-checkout's code, all in this one run.
+"""The ``measure`` scorer on a batch of bodies: in a dataset's batches on one thread, in worker
+processes, mesh by mesh, and (``--before DIR``) with another checkout's code (on one thread, and
+on its threads where it measured on threads), all in this one run.
 
 The main job (Anny + ``measure``) spends most of its dataset time measuring: twelve measures,
 seven of them girths (a horizontal cut, its loops, the largest loop's convex hull). A dataset
@@ -70,22 +70,26 @@ def measure_one(name: str, batch: int, before, repeat: int) -> list[str]:
     topology = measure.unique_edges(faces)
 
     def calls(module, workers=None, threads=None):
+        """``module``'s measuring in calls of CALL; ``threads``: a checkout that measured on threads
+        (``THREADS``, before measuring went to this thread alone) set to that many"""
         def run():
-            if threads is not None:
+            default = getattr(module, "THREADS", None)
+            if threads is not None and default is not None:
                 module.THREADS = threads
             try:
                 extra = {} if workers is None else {"workers": workers}
                 return np.concatenate([module.measure_meshes(vertices[i : i + CALL], faces, model.up, model.front, names,
                                                              topology, **extra) for i in range(0, batch, CALL)])
             finally:
-                module.THREADS = threads_default
+                if default is not None:
+                    module.THREADS = default
         return run
 
-    threads_default = measure.THREADS
-    rows = [("one thread", calls(measure, threads=1)), (f"{measure.THREADS} threads", calls(measure))]
+    rows = [("one thread", calls(measure))]
     if before is not None:
         rows.insert(0, ("before, one thread", calls(before, threads=1)))
-        rows.insert(1, (f"before, {before.THREADS} threads", calls(before)))
+        if getattr(before, "THREADS", 1) > 1:
+            rows.insert(1, (f"before, {before.THREADS} threads", calls(before)))
     results = {label: best(fn, repeat) for label, fn in rows}
     with measure.MeasureWorkers(measure.PROCESSES) as workers:
         calls(measure, workers)()  # the workers' start and first mesh, as a job's first batch pays them

@@ -80,19 +80,18 @@ def test_a_batch_is_measured_mesh_by_mesh_as_each_mesh_alone(toy_model):
     assert len(np.unique(together[:, names.index("waist girth")])) == CHUNK + 8
 
 
-def test_threads_and_few_measures_give_the_same_numbers(toy_model, monkeypatch):
-    """A batch measured on two threads, on one, and the few measures a bundle's sliders need
-    (``mesh_scores``, what re-scoring calls) are the same numbers, bit for bit."""
+def test_any_split_of_a_batch_and_few_measures_give_the_same_numbers(toy_model):
+    """A batch measured in one call (in chunks of CHUNK), in calls of 7, and the few measures a
+    bundle's sliders need (``mesh_scores``, what re-scoring calls) are the same numbers, bit for bit."""
     import semantify
     from semantify.scoring import measure
 
     bodies = toy_model.vertices_array(shape=toy_model.spaces["shape"].sampler.sample(np.arange(45), 9))
     names = tuple(measure.MEASURES)
-    monkeypatch.setattr(measure, "measure_threads", lambda count: min(2, count))
-    two = measure.measure_meshes(bodies, toy_model.faces, toy_model.up, toy_model.front, names)
-    monkeypatch.setattr(measure, "measure_threads", lambda count: 1)
-    one = measure.measure_meshes(bodies, toy_model.faces, toy_model.up, toy_model.front, names)
-    np.testing.assert_array_equal(two, one)
+    whole = measure.measure_meshes(bodies, toy_model.faces, toy_model.up, toy_model.front, names)
+    sevens = np.concatenate([measure.measure_meshes(bodies[i : i + 7], toy_model.faces, toy_model.up, toy_model.front,
+                                                    names) for i in range(0, len(bodies), 7)])
+    np.testing.assert_array_equal(whole, sevens)
     scorer = semantify.get_scorer("measure")
     scorer.bind(toy_model)
     words = ["height", "build index", "waist to hip"]

@@ -289,21 +289,6 @@ def section_girths(
 
 #: meshes measured at once (see :func:`measure_meshes`)
 CHUNK = 32
-#: threads a batch of meshes is measured on when the machine's cores are free (numpy's array work
-#: releases the GIL: 256 Anny bodies took 1.09 s on two threads against 2.30 s on one, the same
-#: measures bit for bit, since each mesh's measures never depend on the others in its chunk)
-THREADS = 2
-
-
-def measure_threads(count: int) -> int:
-    """Threads for measuring ``count`` meshes: :data:`THREADS`, at most the cores this process may
-    use, one when the cores are taken by other work (:func:`semantify.nets.cores_taken`)."""
-    from semantify.nets import cores_taken, usable_cores
-
-    cores = usable_cores()
-    if count < 2 or cores < 2 or cores_taken():
-        return 1
-    return min(THREADS, cores, count)
 
 
 def measure_meshes(
@@ -319,26 +304,20 @@ def measure_meshes(
 
     Meshes are measured :data:`CHUNK` at a time: a large batch's per-face arrays leave the CPU's
     caches (256 Anny bodies at once took 3.4x as long as in chunks of 32); the chunks go to
-    ``workers`` (worker processes, :class:`MeasureWorkers`) when given, else to
-    :func:`measure_threads` threads. Each mesh's measures are its own, so they have the same bits
-    however the meshes are split."""
+    ``workers`` (worker processes, :class:`MeasureWorkers`) when given, else are measured on this
+    thread. Threads of one process do not pay: numpy's many mid-sized arrays wait for each other's
+    allocations and page faults (Anny bodies in calls of 32 took 6.2 ms each on two threads, 4.3 ms
+    on one). Each mesh's measures are its own, so they have the same bits however the meshes are
+    split."""
     topology = topology if topology is not None else unique_edges(faces)
     if workers is not None and np.ndim(vertices) == 3 and len(vertices) > 1:
         return workers.measure(vertices, faces, up, front, names, topology)
     v = np.asarray(vertices, np.float64)
     if v.ndim == 2:
         v = v[None]
-    threads = measure_threads(v.shape[0])
-    if v.shape[0] > CHUNK or threads > 1:
-        step = min(CHUNK, -(-v.shape[0] // threads))
-        parts = [v[i : i + step] for i in range(0, v.shape[0], step)]
-        if threads == 1:
-            return np.concatenate([_measure_chunk(part, faces, up, front, names, topology) for part in parts])
-        from concurrent.futures import ThreadPoolExecutor
-
-        with ThreadPoolExecutor(threads) as pool:
-            return np.concatenate(list(pool.map(
-                lambda part: _measure_chunk(part, faces, up, front, names, topology), parts)))
+    if v.shape[0] > CHUNK:
+        return np.concatenate([_measure_chunk(v[i : i + CHUNK], faces, up, front, names, topology)
+                               for i in range(0, v.shape[0], CHUNK)])
     return _measure_chunk(v, faces, up, front, names, topology)
 
 
