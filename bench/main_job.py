@@ -28,6 +28,7 @@ import hashlib
 import importlib
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -131,12 +132,17 @@ def main() -> None:
     parser.add_argument("--before", type=Path, default=None, help="another semantify checkout, run first")
     parser.add_argument("--repeat", type=int, default=1, help="fresh runs per checkout, interleaved (the fastest counts)")
     parser.add_argument("--no-stages", action="store_true", help="only the fresh runs")
+    parser.add_argument("--keep", type=Path, default=None,
+                        help="copy each checkout's first fresh run (dataset and bundle) to KEEP/before, KEEP/now, "
+                             "e.g. for `semantify evaluate KEEP/now/bundle`")
     parser.add_argument("--staged-only", action="store_true", help=argparse.SUPPRESS)  # the child run of a checkout
     parser.add_argument("--out", type=Path, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.staged_only:  # in a child process whose import path is the checkout measured
         print(json.dumps(staged_run(args.out)))
         return
+    if args.keep is not None and args.keep.exists() and any(args.keep.iterdir()):
+        raise SystemExit(f"--keep {args.keep}: the folder is not empty; choose another or remove it")
     load = os.getloadavg()[0]
     print(f"`semantify {' '.join(COMMAND)}`: {os.cpu_count()} cores, load average {load:.1f}")
     codes = ([("before", args.before.resolve())] if args.before else []) + [("now", ROOT)]
@@ -150,6 +156,8 @@ def main() -> None:
                 walls[name].append(fresh_run(code, Path(tmp) / f"{name}-fresh-{r}"))
                 print(f"{name}, run {r + 1}: {walls[name][-1]:.1f} s (started at load average {start_load:.1f})")
                 files.setdefault(name, digests(Path(tmp) / f"{name}-fresh-{r}"))
+                if args.keep is not None and r == 0:
+                    shutil.copytree(Path(tmp) / f"{name}-fresh-{r}", args.keep / name, symlinks=True)
                 if digests(Path(tmp) / f"{name}-fresh-{r}") != files[name]:
                     print(f"    NOTE: {name}'s runs did not write the same files")
         if not args.no_stages:
