@@ -234,6 +234,12 @@ def train_consistent(
         rounds_report = []
         seen_c, seen_s = [c], [s]
         done = first
+        # the later epochs' data: the first epochs' split, standardised as the network does
+        net = result.mapper.network
+        xs, xv = torch.from_numpy(s[result.train_indices]), torch.from_numpy(s[result.val_indices])
+        mean, std = net.coef_mean.numpy(), net.coef_std.numpy()
+        ys = torch.from_numpy((c[result.train_indices] - mean) / std)
+        yv = torch.from_numpy((c[result.val_indices] - mean) / std)
         for round_ in range(1, rounds + 1):
             if region is None:
                 settings = rng.uniform(low, high, size=(int(round_settings), len(span))).astype(np.float32)
@@ -256,11 +262,6 @@ def train_consistent(
             count = (epochs - first) // rounds + (1 if round_ <= (epochs - first) % rounds else 0)
             if count < 1:
                 continue
-            net = result.mapper.network
-            xs, xv = torch.from_numpy(s[result.train_indices]), torch.from_numpy(s[result.val_indices])
-            mean, std = net.coef_mean.numpy(), net.coef_std.numpy()
-            ys = torch.from_numpy((c[result.train_indices] - mean) / std)
-            yv = torch.from_numpy((c[result.val_indices] - mean) / std)
             history = fit_network(net, xs, ys, xv, yv, epochs=count, batch_size=train_options.get("batch_size", 1500),
                            lr=train_options.get("lr", 1e-4), generator=torch.Generator().manual_seed(seed + round_),
                            progress=tally.part(done), extra_loss=term(surrogate.network, round_))
