@@ -35,6 +35,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import sys
 import tempfile
 import threading
@@ -162,10 +163,17 @@ def main() -> None:
     ap.add_argument("--descriptors", action="store_true", help="also time descriptor scoring (stored embeddings)")
     args = ap.parse_args()
 
+    tmp = Path(tempfile.mkdtemp(prefix="semantify-bench-"))  # the datasets and a 0.6 GB ViT-B-32: removed at the end
+    try:
+        run_all(args, tmp)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def run_all(args, tmp: Path) -> None:
     import semantify
     from semantify.errors import RendererError
 
-    tmp = Path(tempfile.mkdtemp(prefix="semantify-bench-"))
     model = semantify.get_model(args.plugin)
     n, bs = args.samples, args.batch_size
     run = {"samples": n, "batch_size": bs, "views": args.views, "size": args.size, "shard_size": n}

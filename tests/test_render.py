@@ -163,3 +163,45 @@ def test_osmesa_fallback_renders_and_survives_importing_clip_afterwards():
     line = [ln for ln in result.stdout.splitlines() if ln.startswith("OSMESA_OK")][0]
     _, platform, pixels = line.split()
     assert platform == "osmesa" and int(pixels) > 50  # the figure is drawn
+
+
+def test_soft_rasteriser_draws_the_nearest_triangle_at_every_pixel_centre():
+    """Random overlapping triangles of every size (a pixel to larger than the image) on a
+    non-square image against a direct point-in-triangle test: every pixel centre that is clearly
+    inside or outside each triangle gets the nearest covering one, whatever the slicing."""
+    import torch
+
+    from semantify.render.soft import rasterize
+
+    rng = np.random.default_rng(3)
+    h, w, n, per_image = 70, 96, 2, 90
+    centres = rng.uniform([-10, -10], [w + 10, h + 10], (n, per_image, 1, 2))
+    spans = np.exp(rng.uniform(np.log(0.8), np.log(160), (n, per_image, 1, 1)))
+    corners = centres + spans * rng.uniform(-1, 1, (n, per_image, 3, 2))  # (N, T, 3, 2)
+    depth = np.repeat(rng.uniform(-0.95, 0.95, (n, per_image, 1)), 3, -1)  # flat triangles, distinct depths
+    faces = np.arange(3 * per_image).reshape(per_image, 3)
+    px = torch.tensor(corners[..., 0].reshape(n, -1), dtype=torch.float32)
+    py = torch.tensor(corners[..., 1].reshape(n, -1), dtype=torch.float32)
+    pz = torch.tensor(depth.reshape(n, -1), dtype=torch.float32)
+    tri = torch.as_tensor(faces)
+    drawn = [rasterize(px, py, pz, tri, h, w, max_fragments=m)[0].numpy() for m in (64, 1 << 15, 10**8)]
+    assert all(np.array_equal(drawn[0], d) for d in drawn[1:])
+
+    c = np.stack([px.numpy().reshape(n, per_image, 3), py.numpy().reshape(n, per_image, 3)], -1).astype(np.float64)
+    yy, xx = np.mgrid[0:h, 0:w] + 0.5
+    p = np.stack([xx, yy], -1)[None, None]  # (1, 1, H, W, 2)
+
+    def edge(a, b):  # signed area of (a, b, p), normalised by the edge length: pixels from the edge
+        a, b = a[:, :, None, None], b[:, :, None, None]
+        cross = (b[..., 0] - a[..., 0]) * (p[..., 1] - a[..., 1]) - (b[..., 1] - a[..., 1]) * (p[..., 0] - a[..., 0])
+        return cross / np.maximum(np.hypot(*(b - a).transpose(4, 0, 1, 2, 3)), 1e-12)
+
+    e = np.stack([edge(c[:, :, 0], c[:, :, 1]), edge(c[:, :, 1], c[:, :, 2]), edge(c[:, :, 2], c[:, :, 0])])
+    u, v = c[:, :, 1] - c[:, :, 0], c[:, :, 2] - c[:, :, 0]
+    e = e * np.sign(u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0])[None, :, :, None, None]  # positive inside
+    inside, near_edge = (e > 1e-3).all(0), (np.abs(e) <= 1e-3).any(0) & (e > -1e-3).all(0)
+    clear = ~near_edge.any(1)  # (N, H, W): no triangle has an edge through the pixel centre
+    z = np.where(inside, depth[:, :, 0, None, None], np.inf)
+    expected = np.where(np.isinf(z.min(1)), -1, z.argmin(1))
+    assert clear.mean() > 0.9 and (expected[clear] >= 0).mean() > 0.5
+    np.testing.assert_array_equal(drawn[0][clear], expected[clear])

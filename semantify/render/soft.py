@@ -1,8 +1,10 @@
 """``soft``: a batched z-buffer rasteriser in torch, for machines without OpenGL.
 
-Every triangle of every image in a batch is expanded into the pixel centres of its bounding box
-at once; barycentric coordinates decide which lie inside, and one ``scatter_reduce(amin)`` over
-``(depth, triangle)`` keys keeps the nearest triangle per pixel. Shading is smooth (interpolated
+The triangles of every image in a batch are grouped by the size of their bounding box, and each
+group is tested on a dense grid of its boxes' pixel centres (a few tens of thousands at a time,
+so the arrays stay in the processor's cache); barycentric coordinates decide which lie inside,
+and ``scatter_reduce(amin)`` over ``(depth, triangle)`` keys keeps the nearest triangle per
+pixel. Only the pixels drawn are shaded. Shading is smooth (interpolated
 vertex normals) and two-sided, with a key, a fill and an ambient light fixed to the camera, and
 optional supersampling (``antialias=2`` renders at twice the size and averages).
 """
@@ -10,7 +12,7 @@ optional supersampling (``antialias=2`` renders at twice the size and averages).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -74,99 +76,181 @@ def plane_coefficients(tx, ty, tz, x_origin, y_origin):
     az = a0 * z[..., 0] + a1 * z[..., 1] + a2 * z[..., 2]
     bz = b0 * z[..., 0] + b1 * z[..., 1] + b2 * z[..., 2]
     cz = c0 * z[..., 0] + c1 * z[..., 1] + c2 * z[..., 2]
-    rows = [torch.stack(r, -1) for r in ((a0, b0, c0), (a1, b1, c1), (a2, b2, c2), (az, bz, cz))]
-    return torch.stack(rows, -2).float(), ok
+    out = torch.empty((*area.shape, 4, 3))
+    for i, row in enumerate(((a0, b0, c0), (a1, b1, c1), (a2, b2, c2), (az, bz, cz))):
+        for j, value in enumerate(row):
+            out[..., i, j] = value  # rounded to float32 as .float() would
+    return out, ok
 
 
-def rasterize(px, py, depth, faces, height: int, width: int, max_fragments: int = 1_000_000):
+class Planes(NamedTuple):
+    """The drawn triangles' planes, as :func:`nearest_faces` returns them: ``coef (K, 4, 3)``
+    (:func:`plane_coefficients`, relative to each box's corner), ``slot (N * F,)`` (the row of
+    ``coef`` of image ``i``'s triangle ``t`` at ``i * F + t``; -1 for one never drawn) and the
+    boxes' corners ``xmin, ymin (N * F,)``."""
+
+    coef: Any
+    slot: Any
+    xmin: Any
+    ymin: Any
+
+
+#: bounding-box sides (pixels) that triangles are grouped by: a triangle is tested on the pixel
+#: centres of the smallest listed width x height that holds its box (at most 1.25x it per side)
+_BOX_SIDES = (1, 2, 3, 4, 5, 6, 7, 8, 10, 12, 14, 16, 20, 24, 28, 32)
+#: candidate pixels tested at once: their arrays stay in the processor's cache
+SLICE_FRAGMENTS = 1 << 15
+
+
+def _box_sides(size: int):
+    import torch
+
+    sides = list(_BOX_SIDES)
+    while sides[-1] < size:
+        sides.append(sides[-1] + sides[-1] // 4)
+    return torch.tensor(sides)
+
+
+def rasterize(px, py, depth, faces, height: int, width: int, max_fragments: int = SLICE_FRAGMENTS):
     """Nearest triangle per pixel for ``N`` images of one mesh topology.
 
     :param px, py, depth: ``(N, V)`` pixel coordinates and NDC depth (-1 near, 1 far)
     :param faces: ``(F, 3)`` int64 torch tensor
+    :param max_fragments: candidate pixels tested at once (memory, not the result)
     :returns: ``face (N, H, W)`` int64 (-1 where nothing is drawn) and ``bary (N, H, W, 3)``
+    """
+    face, planes = nearest_faces(px, py, depth, faces, height, width, max_fragments)
+    return face, barycentric_at(face, planes)
+
+
+def nearest_faces(px, py, depth, faces, height: int, width: int, max_fragments: int = SLICE_FRAGMENTS):
+    """``face (N, H, W)`` as :func:`rasterize` returns it, and the drawn triangles'
+    :class:`Planes`, which :func:`barycentric_at` reads.
+
+    Triangles are grouped by the size of their bounding box; a group's triangles are tested on
+    a dense ``(triangles, rows, columns)`` grid of pixel centres at once (broadcast products, no
+    per-pixel gathers), and each pixel inside keeps the nearest ``(depth, triangle)`` key with
+    one ``scatter_reduce(amin)``: exact integers, so neither the grouping nor the slicing
+    changes a pixel.
     """
     import torch
 
-    n = px.shape[0]
-    tx, ty, tz = px[:, faces], py[:, faces], depth[:, faces]  # (N, F, 3)
-    xmin = torch.ceil(tx.min(-1).values - 0.5).clamp(0, width - 1).long()
-    xmax = torch.floor(tx.max(-1).values - 0.5).clamp(-1, width - 1).long()
-    ymin = torch.ceil(ty.min(-1).values - 0.5).clamp(0, height - 1).long()
-    ymax = torch.floor(ty.max(-1).values - 0.5).clamp(-1, height - 1).long()
-    bw = (xmax - xmin + 1).clamp(min=0)
-    bh = (ymax - ymin + 1).clamp(min=0)
-    coef, ok = plane_coefficients(tx, ty, tz, xmin, ymin)
-    visible = ok & (tz.min(-1).values <= 1) & (tz.max(-1).values >= -1)
-    counts = torch.where(visible, bw * bh, torch.zeros_like(bw))  # (N, F)
-    face_out = torch.full((n, height, width), -1, dtype=torch.long)
-    per_image = counts.sum(1).tolist()
-    start = 0
-    while start < n:  # chunks of whole images with a bounded number of fragments
-        stop, total = start + 1, per_image[start]
-        while stop < n and total + per_image[stop] <= max_fragments:
-            total += per_image[stop]
-            stop += 1
-        sl = slice(start, stop)
-        face_out[sl] = _rasterize_chunk(coef[sl], xmin[sl], ymin[sl], bw[sl], counts[sl], height, width)
-        start = stop
-    bary = barycentric_at(face_out, coef, xmin, ymin)
-    return face_out, bary
-
-
-def _rasterize_chunk(coef, xmin, ymin, bw, counts, height, width):
-    import torch
-
-    n, f = counts.shape
-    flat_counts = counts.reshape(-1)
-    total = int(flat_counts.sum())
-    if total == 0:
-        return torch.full((n, height, width), -1, dtype=torch.long)
-    keep = flat_counts > 0  # expand only triangles that cover pixel centres
-    faces_kept = torch.nonzero(keep).squeeze(1)
-    kept_counts = flat_counts[faces_kept]
-    gface = torch.repeat_interleave(faces_kept, kept_counts)  # image * F + face
-    first = torch.repeat_interleave(torch.cumsum(kept_counts, 0) - kept_counts, kept_counts)
-    offset = torch.arange(total) - first
-    w = torch.repeat_interleave(bw.reshape(-1)[faces_kept], kept_counts)
-    ly = torch.div(offset, w, rounding_mode="floor")
-    lx = offset - ly * w
-    c = torch.repeat_interleave(coef.reshape(-1, 12)[faces_kept], kept_counts, dim=0)  # (M, 12)
-    fx, fy = lx.float() + 0.5, ly.float() + 0.5
-    w0 = c[:, 0] * fx + c[:, 1] * fy + c[:, 2]
-    w1 = c[:, 3] * fx + c[:, 4] * fy + c[:, 5]
-    w2 = c[:, 6] * fx + c[:, 7] * fy + c[:, 8]
-    z = c[:, 9] * fx + c[:, 10] * fy + c[:, 11]
-    inside = torch.nonzero((w0 >= -1e-5) & (w1 >= -1e-5) & (w2 >= -1e-5) & (z >= -1) & (z <= 1)).squeeze(1)
-    gface, z = gface[inside], z[inside]
-    x = xmin.reshape(-1)[gface] + lx[inside]
-    y = ymin.reshape(-1)[gface] + ly[inside]
-    image = torch.div(gface, f, rounding_mode="floor")
-    pixel = (image * height + y) * width + x
-    zq = ((z + 1) * 0.5 * (_DEPTH_LEVELS - 1)).long()
-    key = (zq << _FACE_BITS) | (gface - image * f)
+    n, f = px.shape[0], faces.shape[0]
+    corners = faces.reshape(-1)
+    tx, ty, tz = (a.index_select(1, corners).reshape(n, f, 3) for a in (px, py, depth))  # (N, F, 3)
+    xmin = torch.ceil(_least(tx) - 0.5).clamp(0, width - 1).long()
+    xmax = torch.floor(_most(tx) - 0.5).clamp(-1, width - 1).long()
+    ymin = torch.ceil(_least(ty) - 0.5).clamp(0, height - 1).long()
+    ymax = torch.floor(_most(ty) - 0.5).clamp(-1, height - 1).long()
+    bw, bh = (xmax - xmin + 1).clamp(min=0).reshape(-1), (ymax - ymin + 1).clamp(min=0).reshape(-1)
+    xmin, ymin = xmin.reshape(-1), ymin.reshape(-1)
+    # triangles whose box holds a pixel centre, within the depth range, and not degenerate
+    some = torch.nonzero((bw > 0) & (bh > 0) & (_least(tz) <= 1).reshape(-1) & (_most(tz) >= -1).reshape(-1))
+    some = some.squeeze(1)  # image * F + face
+    coef, ok = plane_coefficients(*(t.reshape(-1, 3)[some] for t in (tx, ty, tz)), xmin[some], ymin[some])
+    kept, coef = some[ok], coef[ok]
+    slot = torch.full((n * f,), -1, dtype=torch.long)
+    slot[kept] = torch.arange(len(kept))
     empty = torch.iinfo(torch.long).max
     zbuf = torch.full((n * height * width,), empty, dtype=torch.long)
-    zbuf.scatter_reduce_(0, pixel, key, reduce="amin")
+    if len(kept):
+        sides = _box_sides(max(height, width))
+        kbw, kbh = bw[kept], bh[kept]
+        group = torch.searchsorted(sides, kbh) * len(sides) + torch.searchsorted(sides, kbw)
+        order = torch.argsort(group, stable=True)
+        kept, group, kbw, kbh = kept[order], group[order], kbw[order], kbh[order]
+        planes = coef.reshape(-1, 12)[order].T.contiguous()  # (12, K): one row per coefficient
+        image = torch.div(kept, f, rounding_mode="floor")
+        face_id = kept - image * f
+        corner = (image * height + ymin[kept]) * width + xmin[kept]
+        ids, sizes = torch.unique_consecutive(group, return_counts=True)
+        side, start = sides.tolist(), 0
+        for gid, count in zip(ids.tolist(), sizes.tolist(), strict=True):
+            gh, gw = side[gid // len(side)], side[gid % len(side)]
+            _draw_group(zbuf, planes, kbw, kbh, corner, face_id, start, start + count, gh, gw, width,
+                        max(1, int(max_fragments) // (gh * gw)))
+            start += count
     face = torch.where(zbuf == empty, torch.full_like(zbuf, -1), zbuf & ((1 << _FACE_BITS) - 1))
-    return face.reshape(n, height, width)
+    return face.reshape(n, height, width), Planes(coef, slot, xmin, ymin)
 
 
-def barycentric_at(face, coef, xmin, ymin):
+def _least(t):
+    """The smallest of each triangle's three values, ``(..., 3) -> (...)``."""
+    import torch
+
+    return torch.minimum(torch.minimum(t[..., 0], t[..., 1]), t[..., 2])
+
+
+def _most(t):
+    import torch
+
+    return torch.maximum(torch.maximum(t[..., 0], t[..., 1]), t[..., 2])
+
+
+def _weighted(values, w):
+    """``sum_k values[:, k] * w[:, k]`` over a triangle's three corners, in that order."""
+    p = values * w
+    return p[:, 0] + p[:, 1] + p[:, 2]
+
+
+def _draw_group(zbuf, planes, bw, bh, corner, face_id, first, stop, gh, gw, width, per_slice):
+    """Triangles ``first:stop`` (boxes of at most ``gh`` x ``gw`` pixels) into ``zbuf``,
+    ``per_slice`` triangles at a time."""
+    import torch
+
+    fx = torch.arange(gw).float() + 0.5  # pixel centres, relative to each box's corner
+    fy = (torch.arange(gh).float() + 0.5)[:, None]
+    gx, gy = torch.arange(gw), torch.arange(gh)[:, None]
+    cells = gh * gw
+    for a in range(first, stop, per_slice):
+        b = min(a + per_slice, stop)
+        c = planes[:, a:b, None, None]  # (12, T, 1, 1)
+        inside = (c[0] * fx + c[1] * fy + c[2]) >= -1e-5
+        inside &= (c[3] * fx + c[4] * fy + c[5]) >= -1e-5
+        inside &= (c[6] * fx + c[7] * fy + c[8]) >= -1e-5
+        z = c[9] * fx + c[10] * fy + c[11]  # (T, gh, gw)
+        inside &= (z >= -1) & (z <= 1)
+        inside &= gx < bw[a:b, None, None]
+        inside &= gy < bh[a:b, None, None]
+        at = torch.nonzero(inside.reshape(-1)).squeeze(1)
+        tri = torch.div(at, cells, rounding_mode="floor")
+        cell = at - tri * cells
+        row = torch.div(cell, gw, rounding_mode="floor")
+        tri += a
+        pixel = corner[tri] + row * width + (cell - row * gw)
+        zq = ((z.reshape(-1)[at] + 1) * 0.5 * (_DEPTH_LEVELS - 1)).long()
+        zbuf.scatter_reduce_(0, pixel, (zq << _FACE_BITS) | face_id[tri], reduce="amin")
+
+
+def barycentric_at(face, planes: Planes):
     """Barycentric weights ``(N, H, W, 3)`` of each pixel centre in its drawn triangle (0 elsewhere)."""
     import torch
 
     n, h, w = face.shape
     bary = torch.zeros((n, h, w, 3))
     hit = face >= 0
-    if not bool(hit.any()):
-        return bary
-    img, yy, xx = torch.nonzero(hit, as_tuple=True)
-    fid = face[hit]
-    pts = torch.stack([(xx - xmin[img, fid]).float() + 0.5, (yy - ymin[img, fid]).float() + 0.5,
-                       torch.ones(len(fid))], -1)
-    b = torch.einsum("mij,mj->mi", coef[img, fid, :3], pts).clamp(0, 1)
-    bary[hit] = b / b.sum(-1, keepdim=True).clamp(min=1e-12)
+    if bool(hit.any()):
+        bary[hit] = hit_barycentric(torch.nonzero(hit.reshape(-1)).squeeze(1), face, planes)
     return bary
+
+
+def hit_barycentric(hits, face, planes: Planes):
+    """Barycentric weights ``(P, 3)`` of the pixels at flat indices ``hits`` of ``face (N, H, W)``
+    (all drawn) in their triangles."""
+    import torch
+
+    n, h, w = face.shape
+    f = len(planes.slot) // n
+    image = torch.div(hits, h * w, rounding_mode="floor")
+    pixel = hits - image * (h * w)
+    yy = torch.div(pixel, w, rounding_mode="floor")
+    xx = pixel - yy * w
+    tri = image * f + face.reshape(-1)[hits]
+    pts = torch.stack([(xx - planes.xmin[tri]).float() + 0.5, (yy - planes.ymin[tri]).float() + 0.5,
+                       torch.ones(len(tri))], -1)
+    weights = planes.coef[:, :3].reshape(-1, 3, 3)[planes.slot[tri]]
+    b = torch.einsum("mij,mj->mi", weights, pts).clamp(0, 1)
+    return b / (b[:, 0] + b[:, 1] + b[:, 2]).clamp(min=1e-12)[:, None]
 
 
 def shade(normals, colors, light_dirs: Sequence[tuple[Sequence[float], float]], ambient: float):
@@ -191,7 +275,7 @@ class SoftRenderer(Renderer):
         antialias: int = 2,
         color: Sequence[float] = DEFAULT_COLOR,
         background: Sequence[float] = DEFAULT_BACKGROUND,
-        max_fragments: int = 1_000_000,
+        max_fragments: int = SLICE_FRAGMENTS,
     ):
         if int(antialias) < 1:
             raise RendererError("antialias must be 1 (off) or more (supersampling factor)")
@@ -223,19 +307,19 @@ class SoftRenderer(Renderer):
             out = torch.empty((b, len(cameras), int(size), int(size), 3), dtype=torch.uint8)
             for j, cam in enumerate(cameras):
                 px, py, depth, _ = project(v, cam, s)
-                face, bary = rasterize(px, py, depth, f, s, s, self.max_fragments)
+                face, planes = nearest_faces(px, py, depth, f, s, s, self.max_fragments)
                 rot = torch.as_tensor(cam.world_to_camera()[:3, :3], dtype=torch.float32)
-                n_cam = normals @ rot.T  # (B, V, 3)
-                hit = face >= 0
+                n_cam = (normals @ rot.T).reshape(-1, 3)  # (B * V, 3)
                 img = bg.expand(b, s, s, 3).clone()
-                if bool(hit.any()):
-                    bi = torch.nonzero(hit, as_tuple=True)[0]
-                    tri = f[face[hit]]  # (P, 3)
-                    w = bary[hit][..., None]  # (P, 3, 1)
-                    nrm = (n_cam[bi[:, None], tri] * w).sum(1)
+                hits = torch.nonzero(face.reshape(-1) >= 0).squeeze(1)
+                if len(hits):
+                    tri = f[face.reshape(-1)[hits]]  # (P, 3)
+                    w = hit_barycentric(hits, face, planes)[..., None]  # (P, 3, 1)
+                    first = torch.div(hits, s * s, rounding_mode="floor")[:, None] * nv
+                    nrm = _weighted(n_cam[first + tri], w)
                     nrm = torch.nn.functional.normalize(nrm, dim=-1, eps=1e-12)
-                    col = (base[tri] * w).sum(1)
-                    img[hit] = shade(nrm, col, (KEY_LIGHT, FILL_LIGHT), AMBIENT).clamp(0, 1)
+                    col = _weighted(base[tri], w)
+                    img.view(-1, 3)[hits] = shade(nrm, col, (KEY_LIGHT, FILL_LIGHT), AMBIENT).clamp(0, 1)
                 if self.antialias > 1:
                     img = torch.nn.functional.avg_pool2d(img.permute(0, 3, 1, 2), self.antialias).permute(0, 2, 3, 1)
                 out[:, j] = (img * 255 + 0.5).clamp(0, 255).to(torch.uint8)
