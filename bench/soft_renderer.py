@@ -67,14 +67,13 @@ def main() -> None:
                 c, t = time.process_time(), time.perf_counter()
                 renderer.render(verts, model.faces, cams, args.size, model.vertex_colors)
                 runs[key].append((time.perf_counter() - t, time.process_time() - c))
-        first = min(runs[next(iter(renderers))])[0]
+        base = next(iter(renderers))  # the ratios' reference: "before" where given
         print(f"{name}: {model.num_vertices:,} vertices, {len(model.faces):,} faces")
         for key, times in runs.items():
             wall, cpu = min(times)
-            same = "" if key == "before" else f"  same bytes as before: {np.array_equal(images[key], images['before'])}" \
-                if "before" in images else ""
+            same = f"  same bytes as before: {np.array_equal(images[key], images[base])}" if key != base else ""
             print(f"  {key:<8} {wall:7.3f} s a batch ({1000 * wall / (args.batch * len(cams)):5.1f} ms an image)  "
-                  f"CPU {cpu:6.3f} s  {first / wall:5.2f}x of {next(iter(renderers))}{same}")
+                  f"CPU {cpu:6.3f} s  {min(runs[base])[0] / wall:5.2f}x of {base}{same}")
     print(f"load average at the end {os.getloadavg()[0]:.1f}")
 
 

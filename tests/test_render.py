@@ -171,7 +171,7 @@ def test_soft_rasteriser_draws_the_nearest_triangle_at_every_pixel_centre():
     inside or outside each triangle gets the nearest covering one, whatever the slicing."""
     import torch
 
-    from semantify.render.soft import rasterize
+    from semantify.render.soft import nearest_faces
 
     rng = np.random.default_rng(3)
     h, w, n, per_image = 70, 96, 2, 90
@@ -184,7 +184,7 @@ def test_soft_rasteriser_draws_the_nearest_triangle_at_every_pixel_centre():
     py = torch.tensor(corners[..., 1].reshape(n, -1), dtype=torch.float32)
     pz = torch.tensor(depth.reshape(n, -1), dtype=torch.float32)
     tri = torch.as_tensor(faces)
-    drawn = [rasterize(px, py, pz, tri, h, w, max_fragments=m)[0].numpy() for m in (64, 1 << 15, 10**8)]
+    drawn = [nearest_faces(px, py, pz, tri, h, w, max_fragments=m)[0].numpy() for m in (64, 1 << 15, 10**8)]
     assert all(np.array_equal(drawn[0], d) for d in drawn[1:])
 
     c = np.stack([px.numpy().reshape(n, per_image, 3), py.numpy().reshape(n, per_image, 3)], -1).astype(np.float64)

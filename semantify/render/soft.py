@@ -4,9 +4,9 @@ The triangles of every image in a batch are grouped by the size of their boundin
 group is tested on a dense grid of its boxes' pixel centres (a few tens of thousands at a time,
 so the arrays stay in the processor's cache); barycentric coordinates decide which lie inside,
 and ``scatter_reduce(amin)`` over ``(depth, triangle)`` keys keeps the nearest triangle per
-pixel. Only the pixels drawn are shaded. Shading is smooth (interpolated
-vertex normals) and two-sided, with a key, a fill and an ambient light fixed to the camera, and
-optional supersampling (``antialias=2`` renders at twice the size and averages).
+pixel. Only the pixels drawn are shaded. Shading is smooth (interpolated vertex normals) and
+two-sided, with a key, a fill and an ambient light fixed to the camera, and optional
+supersampling (``antialias=2`` renders at twice the size and averages).
 """
 
 from __future__ import annotations
@@ -86,13 +86,14 @@ def plane_coefficients(tx, ty, tz, x_origin, y_origin):
 class Planes(NamedTuple):
     """The drawn triangles' planes, as :func:`nearest_faces` returns them: ``coef (K, 4, 3)``
     (:func:`plane_coefficients`, relative to each box's corner), ``slot (N * F,)`` (the row of
-    ``coef`` of image ``i``'s triangle ``t`` at ``i * F + t``; -1 for one never drawn) and the
-    boxes' corners ``xmin, ymin (N * F,)``."""
+    ``coef`` of image ``i``'s triangle ``t`` at ``i * F + t``; -1 for one never drawn), the
+    boxes' corners ``xmin, ymin (N * F,)`` and ``F``, the triangles of one image."""
 
     coef: Any
     slot: Any
     xmin: Any
     ymin: Any
+    per_image: int
 
 
 #: bounding-box sides (pixels) that triangles are grouped by: a triangle is tested on the pixel
@@ -111,21 +112,14 @@ def _box_sides(size: int):
     return torch.tensor(sides)
 
 
-def rasterize(px, py, depth, faces, height: int, width: int, max_fragments: int = SLICE_FRAGMENTS):
-    """Nearest triangle per pixel for ``N`` images of one mesh topology.
+def nearest_faces(px, py, depth, faces, height: int, width: int, max_fragments: int = SLICE_FRAGMENTS):
+    """Nearest triangle per pixel for ``N`` images of one mesh topology: ``face (N, H, W)`` int64
+    (-1 where nothing is drawn), and the drawn triangles' :class:`Planes`, which
+    :func:`hit_barycentric` reads.
 
     :param px, py, depth: ``(N, V)`` pixel coordinates and NDC depth (-1 near, 1 far)
     :param faces: ``(F, 3)`` int64 torch tensor
     :param max_fragments: candidate pixels tested at once (memory, not the result)
-    :returns: ``face (N, H, W)`` int64 (-1 where nothing is drawn) and ``bary (N, H, W, 3)``
-    """
-    face, planes = nearest_faces(px, py, depth, faces, height, width, max_fragments)
-    return face, barycentric_at(face, planes)
-
-
-def nearest_faces(px, py, depth, faces, height: int, width: int, max_fragments: int = SLICE_FRAGMENTS):
-    """``face (N, H, W)`` as :func:`rasterize` returns it, and the drawn triangles'
-    :class:`Planes`, which :func:`barycentric_at` reads.
 
     Triangles are grouped by the size of their bounding box; a group's triangles are tested on
     a dense ``(triangles, rows, columns)`` grid of pixel centres at once (broadcast products, no
@@ -171,7 +165,7 @@ def nearest_faces(px, py, depth, faces, height: int, width: int, max_fragments: 
                         max(1, int(max_fragments) // (gh * gw)))
             start += count
     face = torch.where(zbuf == empty, torch.full_like(zbuf, -1), zbuf & ((1 << _FACE_BITS) - 1))
-    return face.reshape(n, height, width), Planes(coef, slot, xmin, ymin)
+    return face.reshape(n, height, width), Planes(coef, slot, xmin, ymin, f)
 
 
 def _least(t):
@@ -182,6 +176,7 @@ def _least(t):
 
 
 def _most(t):
+    """The largest of each triangle's three values, ``(..., 3) -> (...)``."""
     import torch
 
     return torch.maximum(torch.maximum(t[..., 0], t[..., 1]), t[..., 2])
@@ -222,30 +217,15 @@ def _draw_group(zbuf, planes, bw, bh, corner, face_id, first, stop, gh, gw, widt
         zbuf.scatter_reduce_(0, pixel, (zq << _FACE_BITS) | face_id[tri], reduce="amin")
 
 
-def barycentric_at(face, planes: Planes):
-    """Barycentric weights ``(N, H, W, 3)`` of each pixel centre in its drawn triangle (0 elsewhere)."""
+def hit_barycentric(hits, image, fid, planes: Planes, height: int, width: int):
+    """Barycentric weights ``(P, 3)`` of drawn pixels in their triangles: ``hits`` are the pixels'
+    flat indices in ``face (N, height, width)``, ``image`` and ``fid`` their image and triangle."""
     import torch
 
-    n, h, w = face.shape
-    bary = torch.zeros((n, h, w, 3))
-    hit = face >= 0
-    if bool(hit.any()):
-        bary[hit] = hit_barycentric(torch.nonzero(hit.reshape(-1)).squeeze(1), face, planes)
-    return bary
-
-
-def hit_barycentric(hits, face, planes: Planes):
-    """Barycentric weights ``(P, 3)`` of the pixels at flat indices ``hits`` of ``face (N, H, W)``
-    (all drawn) in their triangles."""
-    import torch
-
-    n, h, w = face.shape
-    f = len(planes.slot) // n
-    image = torch.div(hits, h * w, rounding_mode="floor")
-    pixel = hits - image * (h * w)
-    yy = torch.div(pixel, w, rounding_mode="floor")
-    xx = pixel - yy * w
-    tri = image * f + face.reshape(-1)[hits]
+    pixel = hits - image * (height * width)
+    yy = torch.div(pixel, width, rounding_mode="floor")
+    xx = pixel - yy * width
+    tri = image * planes.per_image + fid
     pts = torch.stack([(xx - planes.xmin[tri]).float() + 0.5, (yy - planes.ymin[tri]).float() + 0.5,
                        torch.ones(len(tri))], -1)
     weights = planes.coef[:, :3].reshape(-1, 3, 3)[planes.slot[tri]]
@@ -311,12 +291,13 @@ class SoftRenderer(Renderer):
                 rot = torch.as_tensor(cam.world_to_camera()[:3, :3], dtype=torch.float32)
                 n_cam = (normals @ rot.T).reshape(-1, 3)  # (B * V, 3)
                 img = bg.expand(b, s, s, 3).clone()
-                hits = torch.nonzero(face.reshape(-1) >= 0).squeeze(1)
+                flat = face.reshape(-1)
+                hits = torch.nonzero(flat >= 0).squeeze(1)
                 if len(hits):
-                    tri = f[face.reshape(-1)[hits]]  # (P, 3)
-                    w = hit_barycentric(hits, face, planes)[..., None]  # (P, 3, 1)
-                    first = torch.div(hits, s * s, rounding_mode="floor")[:, None] * nv
-                    nrm = _weighted(n_cam[first + tri], w)
+                    image, fid = torch.div(hits, s * s, rounding_mode="floor"), flat[hits]
+                    tri = f[fid]  # (P, 3)
+                    w = hit_barycentric(hits, image, fid, planes, s, s)[..., None]  # (P, 3, 1)
+                    nrm = _weighted(n_cam[image[:, None] * nv + tri], w)
                     nrm = torch.nn.functional.normalize(nrm, dim=-1, eps=1e-12)
                     col = _weighted(base[tri], w)
                     img.view(-1, 3)[hits] = shade(nrm, col, (KEY_LIGHT, FILL_LIGHT), AMBIENT).clamp(0, 1)
