@@ -23,7 +23,9 @@ from collections import Counter
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-TICK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+sys.path.insert(0, str(ROOT))
+
+from semantify.nets import process_times  # noqa: E402 - after the checkout is on the path
 
 
 def kind_of(cmdline: str) -> str:
@@ -41,16 +43,6 @@ def kind_of(cmdline: str) -> str:
     return "other"
 
 
-def _cpu_seconds(pid: str) -> tuple[float, str] | None:
-    """(CPU seconds, start time) of a process, or None when it is gone."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            fields = f.read().rsplit(")", 1)[1].split()
-    except OSError:
-        return None
-    return (int(fields[11]) + int(fields[12])) / TICK, fields[19]
-
-
 def _cmdline(pid: str) -> str:
     try:
         with open(f"/proc/{pid}/cmdline", "rb") as f:
@@ -63,7 +55,7 @@ def machine_busy() -> float:
     """CPU seconds the whole machine spent busy since boot (not idle, not waiting for I/O)."""
     with open("/proc/stat") as f:
         values = [int(v) for v in f.readline().split()[1:]]
-    return (sum(values) - values[3] - values[4]) / TICK
+    return (sum(values) - values[3] - values[4]) / os.sysconf("SC_CLK_TCK")
 
 
 class Sampler:
@@ -72,7 +64,6 @@ class Sampler:
     def __init__(self, every: float):
         self.every = every
         self.before = {p for p in os.listdir("/proc") if p.isdigit()}
-        self.me = str(os.getpid())
         self.seen: dict[str, list] = {}  # pid -> [kind, CPU seconds counted, start time]
         self.total: Counter[str] = Counter()
         self.count: Counter[str] = Counter()
@@ -80,9 +71,9 @@ class Sampler:
 
     def sample(self) -> None:
         for pid in os.listdir("/proc"):
-            if not pid.isdigit() or pid in self.before or pid == self.me:
+            if not pid.isdigit() or pid in self.before:  # this process is in it too
                 continue
-            now = _cpu_seconds(pid)
+            now = process_times(pid)
             if now is None:
                 continue
             cpu, started = now
@@ -106,6 +97,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--every", type=float, default=0.5, help="seconds between samples")
     known, pytest_args = ap.parse_known_args()
+    if not known.every > 0:
+        sys.exit(f"error: --every {known.every:g}: give the seconds between samples, more than 0 (e.g. 0.5)")
     if not os.path.isdir("/proc/self"):
         sys.exit("error: this bench reads /proc: run it on Linux")
     sampler = Sampler(known.every)

@@ -80,13 +80,23 @@ def own_cpu() -> float:
     t = os.times()
     cpu = time.process_time() + t.children_user + t.children_system
     for pid in tuple(_helpers):
-        try:
-            with open(f"/proc/{pid}/stat", "rb") as f:
-                fields = f.read().rsplit(b")", 1)[1].split()
-            cpu += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-        except (OSError, ValueError, IndexError):  # ended, or no /proc here
-            continue
+        times = process_times(pid)
+        if times is not None:  # None: ended, or no /proc here
+            cpu += times[0]
     return cpu
+
+
+def process_times(pid: int | str = "self") -> tuple[float, int] | None:
+    """``(CPU seconds, start time in clock ticks since boot)`` of a process from
+    ``/proc/PID/stat``, or None when it has ended or the system has no /proc."""
+    import os
+
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            fields = f.read().rsplit(b")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK"), int(fields[19])
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 def own_load() -> float:
@@ -117,14 +127,15 @@ def _process_age() -> float:
     """Seconds since this process started (0 where the system does not say)."""
     import os
 
+    times = process_times()
+    if times is None:
+        return 0.0
     try:
-        with open("/proc/self/stat", "rb") as f:
-            fields = f.read().rsplit(b")", 1)[1].split()
         with open("/proc/uptime", "rb") as f:
             uptime = float(f.read().split()[0])
-        return max(0.0, uptime - int(fields[19]) / os.sysconf("SC_CLK_TCK"))
     except (OSError, ValueError, IndexError):
         return 0.0
+    return max(0.0, uptime - times[1] / os.sysconf("SC_CLK_TCK"))
 
 
 def cores_taken() -> bool:
