@@ -150,12 +150,13 @@ def fit_surrogate(
     net.c_std.copy_(torch.from_numpy(np.where(c_std > 1e-8, c_std, 1.0).astype(np.float32)))
     net.s_mean.copy_(torch.from_numpy(s[train].mean(0)))
     net.s_std.copy_(torch.from_numpy(np.where(s_std > 1e-8, s_std, 1.0).astype(np.float32)))
-    x = torch.from_numpy(c[train])
+    x = (torch.from_numpy(c[train]) - net.c_mean) / net.c_std  # the network's input, standardised once
     y = (torch.from_numpy(s[train]) - net.s_mean) / net.s_std
-    opt = torch.optim.Adam(net.net.parameters(), lr=lr)
+    # foreach: one call per Adam operation over all the layers (the same arithmetic and bits)
+    opt = torch.optim.Adam(net.net.parameters(), lr=lr, foreach=True)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=steps, eta_min=lr * 0.02)
     for _ in range(int(steps)):
-        loss = torch.mean((net.net((x - net.c_mean) / net.c_std) - y) ** 2)
+        loss = torch.mean((net.net(x) - y) ** 2)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
