@@ -14,6 +14,7 @@ from semantify.apps.slider_session import SliderSession
 from semantify.apps.sliders import SlidersApp
 from semantify.errors import InputError
 from semantify.mapping.bundle import load_bundle
+from tests.fixtures.browser import PAGE_LIGHTING
 from tests.fixtures.cli import one_line_error, run_cli
 
 ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts"
@@ -275,7 +276,7 @@ def test_browser_number_boxes_hold_every_digit_and_the_thumb_shows_their_precisi
     from selenium.webdriver.common.by import By
     from selenium.webdriver.support.ui import WebDriverWait
 
-    app = SlidersApp([load_bundle(anny_measure_bundle.path)], port=free_port()).start()
+    app = SlidersApp([load_bundle(anny_measure_bundle.path)], port=free_port(), lighting=PAGE_LIGHTING).start()
     try:
         driver = chromium
         driver.get(app.url)

@@ -15,6 +15,7 @@ import pytest
 from semantify.apps.slider_session import SliderSession, value_decimals
 from semantify.apps.sliders import REACH_COLOR, REACH_MARK_SPACING, SlidersApp, reach_marks, reach_notice
 from semantify.mapping.bundle import load_bundle
+from tests.fixtures.browser import PAGE_LIGHTING
 from tests.test_sliders import free_port
 
 ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts"
@@ -207,7 +208,7 @@ def test_browser_marks_what_anny_cannot_reach_and_reports_a_request_outside_it(a
     from selenium.webdriver.common.keys import Keys
     from selenium.webdriver.support.ui import WebDriverWait
 
-    app = SlidersApp([anny], port=free_port()).start()
+    app = SlidersApp([anny], port=free_port(), lighting=PAGE_LIGHTING).start()
     try:
         name = app.names[0]
         driver = chromium

@@ -17,6 +17,7 @@ from semantify.apps.slider_session import SliderSession
 from semantify.apps.sliders import SlidersApp
 from semantify.errors import InputError
 from tests import test_sliders
+from tests.fixtures.browser import PAGE_LIGHTING
 from tests.test_sliders import free_port
 
 bundle = test_sliders.bundle  # the same module-scoped bundle fixture
@@ -228,7 +229,7 @@ def test_text_from_bundles_files_and_clients_shows_as_text_and_runs_nothing(toy_
     from viser import UploadedFile
 
     bundles = planted_bundles(toy_app_bundle, tmp_path)
-    app = SlidersApp(list(bundles), port=free_port(), save_dir=tmp_path / "exports").start()
+    app = SlidersApp(list(bundles), port=free_port(), save_dir=tmp_path / "exports", lighting=PAGE_LIGHTING).start()
     try:
         driver = chromium
         driver.get(app.url)

@@ -302,6 +302,30 @@ def test_the_introduction_says_what_the_scorers_sliders_are(anny, toy, toy_app_b
             app.stop()
 
 
+def test_plain_lighting_reaches_every_tab_and_full_is_viser_s_own(toy, toy_app_bundle, viser_tabs, tmp_path):
+    for lighting in ("plain", "full"):
+        app = SlidersApp([toy], port=free_port(), lighting=lighting).start()
+        try:
+            tabs, mesh = viser_tabs(app.url, 2), MESH.format(app.names[0])
+            for tab in tabs:
+                tab.wait(lambda t=tab, m=mesh: t.mesh(m) is not None, "its body")
+                light = tab.nodes.get(("/plain-light", ""))
+                if lighting == "plain":  # what the body is first drawn with: no environment map, no shadows
+                    assert tab.settings["EnvironmentMapMessage"]["hdri_data"] is None
+                    assert tab.settings["EnableLightsMessage"] == {**tab.settings["EnableLightsMessage"],
+                                                                   "enabled": True, "cast_shadow": False}
+                    assert light is not None and light["type"] == "HemisphereLightMessage" and light["intensity"] > 0
+                else:  # viser's defaults, untouched: its environment map and shadows
+                    assert tab.settings == {} and light is None
+        finally:
+            app.stop()
+    with pytest.raises(InputError, match=r"^--lighting must be one of full, plain, not 'dim'$"):
+        SlidersApp([toy], port=free_port(), lighting="dim")
+    refused = run_cli("sliders", toy_app_bundle.path, "--lighting", "dim", "--save-dir", tmp_path / "none")
+    assert one_line_error(refused) == "error: --lighting must be one of full, plain, not 'dim'"
+    assert not (tmp_path / "none").exists()
+
+
 def test_the_body_stands_on_the_ground_for_every_setting(anny, toy):
     for bundle, descriptor in ((anny, "height"), (anny, "volume"), (toy, "tall")):
         s = SliderSession(bundle, exact=False)

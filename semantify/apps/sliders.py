@@ -78,6 +78,15 @@ from semantify.limits import (
 )
 
 MESH_COLOR = (205, 170, 150)
+#: how the page lights the bodies: ``full`` is viser's own light (an environment map and default
+#: lights that cast shadows); ``plain`` draws no environment map and no shadows, a hemisphere
+#: light in their place. In a browser that renders WebGL in software (no GPU, a VM, a remote
+#: desktop: viser's page says "Software WebGL rendering detected") a plain page costs about two
+#: fifths of the CPU of a full one, to load and while open, so slider moves show sooner and an
+#: open tab keeps less of a core busy (bench/page_lighting.py)
+LIGHTINGS = ("full", "plain")
+#: the plain lighting's hemisphere light: white from above, warm grey from below
+PLAIN_SKY, PLAIN_GROUND, PLAIN_INTENSITY = (255, 255, 255), (120, 110, 100), 2.0
 #: after a move, the exact body is solved once the sliders have rested this long (seconds): a
 #: drag shows the mapper's bodies, and no solve runs for values already left behind
 SETTLE_S = 0.1
@@ -339,6 +348,7 @@ class SlidersApp:
     :param shared: one page for every tab (``--shared``) instead of one per tab
     :param max_clients: tabs with a page of their own at once; the next is told the server is full
     :param idle_timeout: seconds after which an untouched page is closed (per-tab mode)
+    :param lighting: how the page lights the bodies (:data:`LIGHTINGS`: ``full`` or ``plain``)
     """
 
     def __init__(
@@ -355,11 +365,13 @@ class SlidersApp:
         shared: bool = False,
         max_clients: int = DEFAULT_MAX_CLIENTS,
         idle_timeout: float = DEFAULT_IDLE_TIMEOUT_S,
+        lighting: str = "full",
     ):
         if not bundles:
             raise InputError("no bundle given; pass one or more bundle folders")
         if layout not in ("side by side", "one at a time"):
             raise InputError(f"layout must be 'side by side' or 'one at a time', not {layout!r}")
+        self.lighting = check_lighting(lighting)
         self.max_clients = check_count(max_clients, "--max-clients", 1, MAX_SLIDER_CLIENTS)
         self.idle_timeout = check_number(idle_timeout, "--idle-timeout", MIN_IDLE_TIMEOUT_S, MAX_IDLE_TIMEOUT_S)
         self.host, self.port = host, int(port)
@@ -807,6 +819,11 @@ class SlidersApp:
         up = self._up
         self.server.gui.configure_theme(control_width="large")
         self.server.scene.set_up_direction(tuple(float(x) for x in up))
+        if self.lighting == "plain":  # before any tab connects: its first frame is already plain
+            self.server.scene.configure_environment_map(None)
+            self.server.scene.configure_default_lights(True, cast_shadow=False)
+            self.server.scene.add_light_hemisphere("/plain-light", sky_color=PLAIN_SKY, ground_color=PLAIN_GROUND,
+                                                   intensity=PLAIN_INTENSITY)
         placed = []
         for name in self.names:
             v = self.bundles[name].model.neutral_vertices()
@@ -1218,6 +1235,13 @@ class SlidersApp:
         self._on_photo(self.page(client), self._name(name), uploaded)
 
 
+def check_lighting(lighting: str) -> str:
+    """``lighting`` if it is one of :data:`LIGHTINGS`, else an InputError in one line."""
+    if lighting not in LIGHTINGS:
+        raise InputError(f"--lighting must be one of {', '.join(LIGHTINGS)}, not {str(lighting)[:40]!r}")
+    return lighting
+
+
 def serve(
     bundle_paths: Sequence[str | Path],
     host: str = "127.0.0.1",
@@ -1233,6 +1257,7 @@ def serve(
     shared: bool = False,
     max_clients: int = DEFAULT_MAX_CLIENTS,
     idle_timeout: float = DEFAULT_IDLE_TIMEOUT_S,
+    lighting: str = "full",
 ) -> SlidersApp:
     """Load bundles and start the app (returns it running; call ``serve_forever()`` to block).
 
@@ -1247,6 +1272,8 @@ def serve(
     :param torch_threads: torch's intra-op threads for this process; 1 is fastest for one
         slider's ``(1, K)`` forward pass (with 2+ threads on a busy machine an update can take
         20 ms instead of 1 ms). ``None`` leaves torch's setting alone.
+    :param lighting: ``full`` (viser's environment light and shadows) or ``plain`` (neither:
+        cheaper frames where the browser renders in software, :data:`LIGHTINGS`)
     """
     import torch
 
@@ -1257,7 +1284,7 @@ def serve(
     bundles = [load_bundle(p, model_path=model_path) for p in bundle_paths]
     app = SlidersApp(bundles, host=host, port=port, pose=pose, save_dir=save_dir, layout=layout,
                      allow_origins=allow_origins, exact=exact, shared=shared, max_clients=max_clients,
-                     idle_timeout=idle_timeout)
+                     idle_timeout=idle_timeout, lighting=lighting)
     if image is not None:  # before the server starts, so an unreadable photo leaves no server behind
         from semantify.apps.image_to_shape import load_image
 

@@ -82,13 +82,18 @@ def sliders_command(
         float, typer.Option("--idle-timeout", min=MIN_IDLE_TIMEOUT_S, max=MAX_IDLE_TIMEOUT_S,
                             help="Seconds after which a tab's sliders, untouched, are closed and their memory freed.")
     ] = DEFAULT_IDLE_TIMEOUT_S,
+    lighting: Annotated[
+        str, typer.Option("--lighting", help="full: viser's environment light and shadows; plain: neither, each "
+                          "frame two fifths of the cost where the browser renders without a GPU.")
+    ] = "full",
 ) -> None:
     """Open the web sliders: one slider per descriptor, the mesh updates as you move them."""
-    from semantify.apps.sliders import check_port_free, serve
+    from semantify.apps.sliders import check_lighting, check_port_free, serve
     from semantify.commands._progress import status
     from semantify.io.atomic import check_writable
 
-    check_port_free(host, port)  # before the bundles' models are built
+    check_lighting(lighting)  # as the port: before the bundles' models are built
+    check_port_free(host, port)
     if save_dir is None:  # the default folder: refused only when a file is in its way
         save_dir = Path("semantify-exports")
         if save_dir.exists() and not save_dir.is_dir():
@@ -99,7 +104,7 @@ def sliders_command(
         app = serve(bundles, host=host, port=port, model_path=model_path, pose=pose, save_dir=save_dir,
                     layout="one at a time" if one_at_a_time else "side by side", image=image,
                     allow_origins=allow_origin or (), exact=exact, shared=shared, max_clients=max_clients,
-                    idle_timeout=idle_timeout)
+                    idle_timeout=idle_timeout, lighting=lighting)
     sessions = "one page for every tab" if shared else f"each tab its own sliders, up to {max_clients} at once"
     typer.echo(f"sliders for {', '.join(app.names)} at {app.url}, {sessions}  (Ctrl-C to stop)")
     app.serve_forever()
