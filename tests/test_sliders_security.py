@@ -191,6 +191,42 @@ def test_stop_ends_every_connection_and_the_servers_threads(bundle):
             s.close()
 
 
+def test_stop_lets_a_page_being_built_finish_before_the_connections_end(bundle, viser_tabs, monkeypatch):
+    """Ctrl-C right after a tab connects: its page, half built, is finished before the
+    connections end, so nothing is queued on a closed connection (viser warns of each such
+    message on the terminal), and the stop still returns."""
+    import threading
+    import time
+    import warnings
+
+    app = SlidersApp([bundle], port=free_port()).start()
+    building, built = threading.Event(), threading.Event()
+    made, build = app._new_sessions, app._build_page
+
+    def slow_sessions(key):  # the tab's sessions take a while (a large model)
+        building.set()
+        time.sleep(0.5)
+        return made(key)
+
+    def build_page(*args):
+        try:
+            return build(*args)
+        finally:
+            built.set()
+
+    monkeypatch.setattr(app, "_new_sessions", slow_sessions)
+    monkeypatch.setattr(app, "_build_page", build_page)
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        viser_tabs(app.url, 1)
+        assert building.wait(20), "the tab's page started"
+        app.stop()
+        assert built.wait(20), "the page was built"
+    queued = [str(w.message) for w in seen if "closed connection" in str(w.message)]
+    assert not queued, queued[:3]
+    assert app.server is None and not app.clients()
+
+
 # --------------------------------------------------------------------------------------------
 # Text in the page
 # --------------------------------------------------------------------------------------------

@@ -92,6 +92,9 @@ PLAIN_SKY, PLAIN_GROUND, PLAIN_INTENSITY = (255, 255, 255), (120, 110, 100), 2.0
 SETTLE_S = 0.1
 #: when the app stops, a tab has this long (seconds) to answer the websocket's close before it is cut off
 CLOSE_GRACE_S = 1.0
+#: when the app stops, the pages being built have this long (seconds) to finish before the
+#: connections end (a page takes a fraction of a second; a stop never waits longer than this)
+BUILD_WAIT_S = 10.0
 #: the out-of-reach part of a track is drawn with marks this far apart (share of the range),
 #: close enough for the page's style to join them into one bar
 REACH_MARK_SPACING = 0.015
@@ -409,6 +412,7 @@ class SlidersApp:
         self._solver: threading.Thread | None = None
         self._reaper: threading.Thread | None = None
         self._gone = 0  # tabs gone or pages closed since the last garbage collection
+        self._building = 0  # tabs whose page is being built now (``stop`` lets them finish first)
 
     # -- lifecycle -----------------------------------------------------------------------
     @property
@@ -461,6 +465,9 @@ class SlidersApp:
             if thread is not None:
                 thread.join()
         self._solver = self._reaper = None
+        with self._pages_changed:  # a page half built when the connections end would queue the rest of
+            # its elements on a closed connection (viser warns of each); no new one starts now
+            self._pages_changed.wait_for(lambda: self._building == 0, timeout=BUILD_WAIT_S)
         if self.server is not None:
             self._end_connections()
             with _quiet_stdout():
@@ -543,6 +550,16 @@ class SlidersApp:
         with self._pages_changed:
             if self._stopping:
                 return
+            self._building += 1
+        try:
+            self._connect_page(client)
+        finally:
+            with self._pages_changed:
+                self._building -= 1
+                self._pages_changed.notify_all()
+
+    def _connect_page(self, client: Any) -> None:
+        with self._pages_changed:
             full = len(self._pages) >= self.max_clients
             if full:
                 self.refused += 1
