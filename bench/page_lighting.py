@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import socket
 import sys
 import tempfile
 import time
@@ -27,7 +26,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from bench.web_page import anny_bundle, browser  # noqa: E402 - after the checkout is on the path
+from bench.slider_latency import free_port  # noqa: E402 - after the checkout is on the path
+from bench.suite_cpu import _cmdline, kind_of  # noqa: E402
+from bench.web_page import anny_bundle, browser  # noqa: E402
 from semantify.nets import process_times  # noqa: E402
 
 
@@ -35,14 +36,9 @@ def chromium_cpu(before: set[str]) -> dict[str, float]:
     """CPU seconds of each Chromium process that was not running at the start (pid -> seconds)."""
     out = {}
     for pid in os.listdir("/proc"):
-        if not pid.isdigit() or pid in before:
+        if not pid.isdigit() or pid in before or kind_of(_cmdline(pid)) != "chromium":
             continue
-        try:
-            with open(f"/proc/{pid}/cmdline", "rb") as f:
-                command = f.read()
-        except OSError:
-            continue
-        times = process_times(pid) if b"chrom" in command else None
+        times = process_times(pid)
         if times is not None:
             out[pid] = times[0]
     return out
@@ -51,12 +47,6 @@ def chromium_cpu(before: set[str]) -> dict[str, float]:
 def used(start: dict[str, float], end: dict[str, float]) -> float:
     """CPU seconds spent between two :func:`chromium_cpu` readings (a process new since: all its own)."""
     return sum(cpu - start.get(pid, 0.0) for pid, cpu in end.items())
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def main() -> None:

@@ -312,8 +312,8 @@ def test_plain_lighting_reaches_every_tab_and_full_is_viser_s_own(toy, toy_app_b
                 light = tab.nodes.get(("/plain-light", ""))
                 if lighting == "plain":  # what the body is first drawn with: no environment map, no shadows
                     assert tab.settings["EnvironmentMapMessage"]["hdri_data"] is None
-                    assert tab.settings["EnableLightsMessage"] == {**tab.settings["EnableLightsMessage"],
-                                                                   "enabled": True, "cast_shadow": False}
+                    lights = tab.settings["EnableLightsMessage"]
+                    assert (lights["enabled"], lights["cast_shadow"]) == (True, False)
                     assert light is not None and light["type"] == "HemisphereLightMessage" and light["intensity"] > 0
                 else:  # viser's defaults, untouched: its environment map and shadows
                     assert tab.settings == {} and light is None
