@@ -47,6 +47,24 @@ def local_run(toy_model, clip, tmp_path_factory):
     return out
 
 
+#: the retry and resume tests' runs: the toy measured, its contact sheet rendered (the batches
+#: carry vertices and images as a CLIP run's carry images). Losing a worker and resuming are the
+#: engine's, whatever the scorer; the CLIP scorer on Ray is the first test's, in both of its
+#: layouts. A measuring actor starts in about half the CPU of a CLIP one (no open_clip, torchvision
+#: or CLIP model to load), and these tests start five of them
+MEASURED = {**SMALL, "scorer": "measure", "save_images": True}
+
+
+@pytest.fixture(scope="module")
+def measured_run(toy_model, tmp_path_factory):
+    """The local run every Ray run of :data:`MEASURED` must equal, byte for byte."""
+    from semantify.data.generate import generate_dataset
+
+    out = tmp_path_factory.mktemp("measured") / "ds"
+    generate_dataset(out, toy_model, **MEASURED)
+    return out
+
+
 def ray_engine(**options):
     from semantify.data.engines import get_engine
 
@@ -107,7 +125,7 @@ def test_a_ray_run_writes_the_files_of_a_local_run(ray_cluster, toy_model, clip,
         generate_dataset(tmp_path / "gpu", toy_model, scorer=clip, engine=ray_engine(gpus_per_scorer=1), **SMALL)
 
 
-def test_a_killed_worker_is_retried_to_the_same_files(ray_cluster, toy_model, clip, local_run, tmp_path):
+def test_a_killed_worker_is_retried_to_the_same_files(ray_cluster, toy_model, measured_run, tmp_path):
     from semantify.data.generate import generate_dataset
 
     killed, notes = [], []
@@ -121,17 +139,16 @@ def test_a_killed_worker_is_retried_to_the_same_files(ray_cluster, toy_model, cl
             killed.append(pids[0])
 
     engine = ray_engine()
-    generate_dataset(tmp_path / "ray", toy_model, scorer=clip, save_images=True, engine=engine,
-                     progress=kill_a_worker, **SMALL)
+    generate_dataset(tmp_path / "ray", toy_model, engine=engine, progress=kill_a_worker, **MEASURED)
     assert killed and wait_until(lambda: killed[0] not in worker_pids())
-    assert folder_files(tmp_path / "ray") == folder_files(local_run)
+    assert folder_files(tmp_path / "ray") == folder_files(measured_run)
     # only the killed worker's batches (at most 2 were waiting on it) were computed again, and the run said so
     report = engine.report
     assert report.lost == 1 and 1 <= report.redone <= 2 and report.batches == 7  # 4 shards of 2, 2, 2 and 1 batches
     assert f"{report.redone} batch" in notes[-1] and "redone (1 Ray worker lost)" in notes[-1]
 
 
-def test_an_interrupted_driver_resumes_to_the_same_files(ray_cluster, toy_model, clip, local_run, tmp_path):
+def test_an_interrupted_driver_resumes_to_the_same_files(ray_cluster, toy_model, measured_run, tmp_path):
     from semantify.data.dataset import open_dataset
     from semantify.data.generate import generate_dataset
 
@@ -142,16 +159,14 @@ def test_an_interrupted_driver_resumes_to_the_same_files(ray_cluster, toy_model,
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        generate_dataset(out, toy_model, scorer=clip, save_images=True, engine=ray_engine(workers=1), progress=interrupt,
-                         **SMALL)
+        generate_dataset(out, toy_model, engine=ray_engine(workers=1), progress=interrupt, **MEASURED)
     written = open_dataset(out)
     assert 0 < written.num_samples < 20 and not list(out.glob(".*tmp*"))
     assert wait_until(lambda: not worker_pids()), "the interrupted run's workers are stopped"
     seen = []
-    generate_dataset(out, toy_model, scorer=clip, save_images=True, engine=ray_engine(workers=1),
-                     progress=lambda d, t: seen.append(d), **SMALL)
+    generate_dataset(out, toy_model, engine=ray_engine(workers=1), progress=lambda d, t: seen.append(d), **MEASURED)
     assert seen[0] == written.num_samples, "the resumed run starts after the finished shards"
-    assert folder_files(out) == folder_files(local_run)
+    assert folder_files(out) == folder_files(measured_run)
 
 
 def test_a_worker_that_cannot_load_the_model_stops_the_run_with_its_error(ray_cluster, tmp_path, request):
@@ -239,10 +254,11 @@ def test_a_local_run_on_two_threads_writes_the_files_of_ray_workers_on_one(tmp_p
 @pytest.mark.slow
 def test_cli_fit_model_on_ray_writes_the_dataset_of_a_local_generate(ray_cluster, tmp_path):
     common = ["--scorer", "measure", "--samples", "30", "--size", "32", "--batch-size", "8"]
-    # the engine is what is tested here: the quickest selection and training
-    fit = run_process("fit-model", "--plugin", "toy", *common, "--epochs", "3", "--engine", "ray",
-                      "--address", ray_cluster, "--selection", "paper", "--no-consistency", "--no-wordnet",
-                      "--k-range", "2..3", "--out", tmp_path / "fit")
+    # the engine is what is tested here: the quickest selection and training. In this process,
+    # which is connected to that cluster already (a cluster reached by address from a process of
+    # its own: the driver tests in tests/test_ray_cluster.py and the unreachable address below)
+    fit = run_cli("fit-model", "--plugin", "toy", *common, "--epochs", "3", "--engine", "ray", "--address", ray_cluster,
+                  "--selection", "paper", "--no-consistency", "--no-wordnet", "--k-range", "2..3", "--out", tmp_path / "fit")
     assert fit.returncode == 0, fit.stderr
     assert "30/30" in fit.stderr and "samples/s" in fit.stderr  # one bar over the workers (progress: stderr)
     assert (tmp_path / "fit" / "bundle" / "mapper.json").exists()

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import pytest
 
+from tests.fixtures.cli import run_cli
 from tests.test_ray import folder_files, run_process, wait_until
 
 pytestmark = pytest.mark.xdist_group("ray-nodes")
@@ -236,7 +237,7 @@ def test_the_driver_dies_the_cluster_stays_and_a_rerun_resumes(nodes, toy_model,
         "every node of the cluster is still up"
     assert wait_until(lambda: not alive_workers(), 60), "the dead driver's workers are stopped"
 
-    rerun = run_process(*args)
+    rerun = run_cli(*args)  # here: this process is connected to the cluster already, as the dead driver was
     assert rerun.returncode == 0, rerun.stderr
     for name, stat in written.items():
         p = out / name
@@ -302,8 +303,6 @@ def test_the_ray_start_recipe_of_the_docs_writes_the_files_of_a_local_run(tmp_pa
     start --address`` (each node with its own --temp-dir: nothing shared), then ``semantify
     generate --engine ray --address HEAD:PORT`` from a process that is no node."""
     import socket
-
-    from tests.fixtures.cli import run_cli
 
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))

@@ -9,6 +9,7 @@ page must agree with too).
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import shutil
 from pathlib import Path
@@ -26,8 +27,10 @@ from tests.fixtures.browser import serve_folder
 from tests.fixtures.cli import one_line_error, run_cli
 from tests.fixtures.modelfiles import write_smplx
 
-pytest.importorskip("onnxruntime")
-pytest.importorskip("onnxscript")
+# looked up, not imported: onnxscript takes more than a second to import, and only the worker
+# that exports a page needs it (pytest-xdist's workers each collect every file)
+if importlib.util.find_spec("onnxruntime") is None or importlib.util.find_spec("onnxscript") is None:
+    pytest.skip("needs onnxruntime and onnxscript (pip install 'semantify-3dmm[web]')", allow_module_level=True)
 
 #: planted in every text a bundle gives the page (its folder's name, its scorer's name)
 HOSTILE = '<img src=x onerror="window.__pwned=1">'
