@@ -48,7 +48,7 @@ def local_run(toy_model, clip, tmp_path_factory):
 
 
 #: the retry and resume tests' runs: the toy measured, its contact sheet rendered (the batches
-#: carry vertices and images as a CLIP run's carry images). Losing a worker and resuming are the
+#: carry vertices, and the renders of the rows the sheet shows). Losing a worker and resuming are the
 #: engine's, whatever the scorer; the CLIP scorer on Ray is the first test's, in both of its
 #: layouts. A measuring actor starts in about half the CPU of a CLIP one (no open_clip, torchvision
 #: or CLIP model to load), and these tests start five of them
