@@ -48,7 +48,8 @@ STAGES = [
     ("semantify.mapping.consistency", "train_consistent", "mapper training (with rounds)"),
     ("semantify.mapping.mapper", "fit_network", "  mapper epochs"),
     ("semantify.data.rescore", "MeshScorer.rescore", "  rescoring rounds' meshes"),
-    ("semantify.pipeline", "reachable_points", "reachable points"),
+    ("semantify.pipeline", "reach_bodies", "reachable points: bodies drawn"),
+    ("semantify.pipeline", "reachable_points", "reachable points: scored"),
     ("semantify.pipeline", "evaluate", "evaluation"),
     ("semantify.mapping.bundle", "save_bundle", "bundle written"),
 ]

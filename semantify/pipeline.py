@@ -265,16 +265,23 @@ REACH_SAMPLES = 12_000
 CONSISTENCY_REGION = True
 
 
-def reachable_points(scores: Any, surrogate: Any, sampler: Any, seed: int, count: int = REACH_SAMPLES) -> Any:
-    """``(N + count, K)`` scores of bodies the model makes: the dataset's own, and ``count`` more
-    drawn by the dataset's sampler from indices no dataset uses, scored by the score model (the
-    bundle's reachable ranges, :meth:`semantify.mapping.bundle.Bundle.reachable`)."""
+def reachable_points(scores: Any, surrogate: Any, bodies: Any) -> Any:
+    """``(N + len(bodies), K)`` scores of bodies the model makes: the dataset's own, and those of
+    ``bodies`` (:func:`reach_bodies`) by the score model (the bundle's reachable ranges,
+    :meth:`semantify.mapping.bundle.Bundle.reachable`)."""
     import numpy as np
 
-    from semantify.models.sampling import HELD_OUT_OFFSET
+    return np.concatenate([np.asarray(scores, np.float64), np.asarray(surrogate.predict(bodies), np.float64)])
 
-    extra = sampler.sample(np.arange(HELD_OUT_OFFSET, HELD_OUT_OFFSET + count), int(seed) + 11)
-    return np.concatenate([np.asarray(scores, np.float64), np.asarray(surrogate.predict(extra), np.float64)])
+
+def reach_bodies(model: Any, space: str, seed: int, count: int = REACH_SAMPLES) -> Any:
+    """``(count, D)`` coefficients the space's sampler draws at indices no dataset uses: the bodies
+    whose scores by the score model, with the dataset's, are the reachable points. Drawn once per
+    training: the consistency region and the bundle's points score the same bodies (12,000 draws
+    take about 0.3 s)."""
+    from semantify.models.sampling import held_out_coefficients
+
+    return held_out_coefficients(model, space, count, int(seed) + 11)
 
 
 def evaluate(dataset: Dataset, train_result: Any, scores: Any, model: Any = None) -> dict[str, float]:
@@ -375,11 +382,11 @@ def run_training(
 
         mesh = MeshScorer.from_facts(model, dataset.space, dataset.scorer(), dataset.manifest)
         rescore = mesh.rescore(words, templates)
-        sampler = model.spaces[dataset.space].sampler
-        region = reachable_points(scores, surrogate, sampler, seed) if CONSISTENCY_REGION else None
+        bodies = reach_bodies(model, dataset.space, seed)
+        region = reachable_points(scores, surrogate, bodies) if CONSISTENCY_REGION else None
         result, final = train_consistent(scores, dataset.coefficients, words, low, high, bounds, surrogate=surrogate,
                                          rescore=rescore, region=region, seed=seed, **options)
-        reach_points = reachable_points(scores, final or surrogate, model.spaces[dataset.space].sampler, seed)
+        reach_points = reachable_points(scores, final or surrogate, bodies)
     else:
         reach_points = None
         result = train_mapper(scores, dataset.coefficients, bounds=bounds, seed=seed, **options)

@@ -15,7 +15,7 @@ the most-moved vertex by ``SCALE`` metres: one unit of a coefficient is one stan
 from __future__ import annotations
 
 import hashlib
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import numpy as np
 
@@ -98,6 +98,24 @@ def orthonormal(bases: np.ndarray) -> np.ndarray:
     return q.T.reshape(bases.shape)
 
 
+@lru_cache(maxsize=8)
+def _toy_arrays(rings: int, segments: int) -> tuple[np.ndarray, ...]:
+    """The toy's template ``(V, 3)``, faces ``(F, 3)``, shape ``(V, 3, 4)`` and expression
+    ``(V, 3, 2)`` directions, made once per mesh size (13 ms each: the suite and a session of
+    commands build the toy hundreds of times); read-only, :class:`ToyModel` copies them."""
+    verts, faces = capsule(rings, segments)
+    dirs = {}
+    for space, b in _bases(verts).items():
+        q = orthonormal(b)
+        peak = np.linalg.norm(q, axis=2).max(axis=1)  # the most-moved vertex per basis
+        dirs[space] = (q / peak[:, None, None] * SCALE[space]).astype(np.float32)
+    arrays = (verts.astype(np.float32), faces, np.ascontiguousarray(dirs["shape"].transpose(1, 2, 0)),
+              np.ascontiguousarray(dirs["expression"].transpose(1, 2, 0)))
+    for a in arrays:
+        a.flags.writeable = False
+    return arrays
+
+
 class ToyModel(MorphableModel):
     """A deterministic capsule figure with shape (4) and expression (2) spaces; no files needed."""
 
@@ -110,15 +128,9 @@ class ToyModel(MorphableModel):
         for option, value in (("rings", self._rings), ("segments", self._segments)):
             if not 4 <= value <= 512:  # the mesh has rings x segments vertices
                 raise InputError(f"the toy model's {option} must be from 4 to 512, not {value}")
-        verts, self._faces = capsule(self._rings, self._segments)
-        self.v_template = verts.astype(np.float32)
-        dirs = {}
-        for space, b in _bases(verts).items():
-            q = orthonormal(b)
-            peak = np.linalg.norm(q, axis=2).max(axis=1)  # the most-moved vertex per basis
-            dirs[space] = (q / peak[:, None, None] * SCALE[space]).astype(np.float32)
-        self.shapedirs = np.ascontiguousarray(dirs["shape"].transpose(1, 2, 0))  # (V, 3, 4)
-        self.exprdirs = np.ascontiguousarray(dirs["expression"].transpose(1, 2, 0))  # (V, 3, 2)
+        # each model its own arrays (a caller may change them), copied from the ones made once
+        self.v_template, self._faces, self.shapedirs, self.exprdirs = (
+            a.copy() for a in _toy_arrays(self._rings, self._segments))
 
     @property
     def faces(self) -> np.ndarray:

@@ -112,7 +112,18 @@ def unique_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     faces = np.asarray(faces, np.int64)
     sides = np.stack([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]], 1).reshape(-1, 2)
     sides.sort(axis=1)
-    edges, inverse = np.unique(sides, axis=0, return_inverse=True)
+    if len(sides) == 0:
+        return np.zeros((0, 2), np.int64), np.zeros((0, 3), np.int64)
+    # each side as one number, (first - lowest) * n + (second - lowest): their order is the
+    # pairs' order, and a 1-D unique is ten times faster than np.unique(axis=0) (0.007 against
+    # 0.073 s for Anny's 27,420 faces, which every measuring worker binds), with the same edges
+    lowest = int(sides.min())
+    n = int(sides.max()) - lowest + 1
+    if n > 3_000_000_000:  # n * n would not fit in int64
+        edges, inverse = np.unique(sides, axis=0, return_inverse=True)
+        return edges, inverse.reshape(-1, 3)
+    keys, inverse = np.unique((sides[:, 0] - lowest) * n + (sides[:, 1] - lowest), return_inverse=True)
+    edges = np.stack([keys // n + lowest, keys % n + lowest], 1)
     return edges, inverse.reshape(-1, 3)
 
 
