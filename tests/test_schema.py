@@ -70,6 +70,13 @@ def test_deep_nesting_and_nan_are_refused_before_parsing():
     with pytest.raises(DatasetError, match="NaN is not a JSON number"):
         parse_json('{"a": NaN}', "m.json", DatasetError, "fix it")
     assert parse_json('{"a": "[[[[ not nesting"}', "m.json", DatasetError, "x") == {"a": "[[[[ not nesting"}
+    # an escaped quote does not end a string, an escaped backslash does not escape the quote after it
+    assert parse_json(f'["a\\" {"[" * 100}", "b\\\\"]', "m.json", DatasetError, "x") == ['a" ' + "[" * 100, "b\\"]
+    with pytest.raises(DatasetError, match="levels deep"):
+        parse_json(f'["b\\\\", {"[" * 100}1{"]" * 100}]', "m.json", DatasetError, "fix it")
+    # brackets after a string that never ends are inside it: not valid JSON, not too deep
+    with pytest.raises(DatasetError, match="is not valid JSON"):
+        parse_json('{"a": "never ends ' + "[" * 100, "m.json", DatasetError, "fix it")
 
 
 # --------------------------------------------------------------------------------------------

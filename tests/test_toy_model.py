@@ -82,3 +82,11 @@ def test_vertices_array_is_the_batched_numpy_mesh(toy_model):
     np.testing.assert_array_equal(arrays, toy_model.vertices(shape=coefficients).numpy())
     # the height coefficient makes the first figure taller than the neutral one
     assert np.ptp(arrays[0, :, 1]) > np.ptp(toy_model.neutral_vertices()[:, 1]) + 0.01
+
+
+def test_each_toy_model_has_arrays_of_its_own():
+    first, second = ToyModel(), ToyModel()
+    first.v_template[:, 1] *= 2.0  # a caller may change a model's arrays in place
+    first.shapedirs[:] = 0.0
+    assert np.ptp(second.v_template[:, 1]) == pytest.approx(np.ptp(first.v_template[:, 1]) / 2)
+    assert np.abs(second.shapedirs).max() > 0 and np.abs(ToyModel().shapedirs).max() > 0

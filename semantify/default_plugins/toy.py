@@ -101,8 +101,8 @@ def orthonormal(bases: np.ndarray) -> np.ndarray:
 @lru_cache(maxsize=8)
 def _toy_arrays(rings: int, segments: int) -> tuple[np.ndarray, ...]:
     """The toy's template ``(V, 3)``, faces ``(F, 3)``, shape ``(V, 3, 4)`` and expression
-    ``(V, 3, 2)`` directions, made once per mesh size (13 ms each: the suite and a session of
-    commands build the toy hundreds of times); read-only, :class:`ToyModel` copies them."""
+    ``(V, 3, 2)`` directions, made once per mesh size (13 ms each; a command builds the toy
+    several times, the suite hundreds); read-only, :class:`ToyModel` copies them."""
     verts, faces = capsule(rings, segments)
     dirs = {}
     for space, b in _bases(verts).items():

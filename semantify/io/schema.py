@@ -374,7 +374,7 @@ _NOT_BRACKETS = bytes(b for b in range(256) if b not in b"[]{}")
 def _nesting(text: str) -> int:
     """The deepest bracket nesting outside strings, at most ``MAX_JSON_DEPTH + 1`` (counted, so a
     deep file cannot recurse). The strings are cut out by a regular expression and the brackets
-    summed by numpy: a bundle's 850 kB in 5 ms, against 75 ms a character at a time."""
+    summed by numpy: a bundle's 850 kB in 2 ms, against 50-75 ms a character at a time."""
     import numpy as np
 
     outside = _STRING.sub("", text)
